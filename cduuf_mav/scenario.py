@@ -1,0 +1,220 @@
+"""Scenario files: the fleet (UAV features, limits and starts; USV paths and features), the
+scripted events and the controller overrides, as TOML data.
+
+A scenario is looked up by name among the packaged files (``cduuf_mav/scenarios/NAME.toml``) or
+read from a path. Unknown keys are rejected with the field named. Frames: ENU metres about the
+fleet datum ``datum = [lat_deg, lon_deg, alt_m]``; ids are 1-based in file order.
+"""
+
+from __future__ import annotations
+
+import itertools
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+import numpy as np
+
+from cduuf_mav.fleet import FeatureRule
+from cduuf_mav.paths import UsvPath
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the file and the field."""
+
+
+class _S(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    pass
+
+
+class FeatureDecl(_S):
+    name: str
+    rule: Literal["ge", "le"] = "ge"
+
+
+class UavDecl(_S):
+    """One UAV: its landing feature values (by feature name), acceleration limit xi (m/s^2) and,
+    optionally, a fixed start position (ENU m); without one it is drawn from ``uav_start``."""
+
+    features: dict[str, float]
+    accel_limit_mps2: float = 10.0
+    position_m: tuple[float, float, float] | None = None
+    velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class UsvDecl(_S):
+    """One USV: its path and its landing feature values at t = 0."""
+
+    path: UsvPath
+    features: dict[str, float]
+
+
+class UavStart(_S):
+    """Seeded random starts (the paper: heights 25-30 m, pairwise distance > D_min)."""
+
+    x_m: tuple[float, float] = (-20.0, 20.0)
+    y_m: tuple[float, float] = (-20.0, 20.0)
+    z_m: tuple[float, float] = (25.0, 30.0)
+    min_separation_m: float = 1.0
+    default_seed: int = 0
+
+
+class Event(_S):
+    """A scripted event at ``t_s``: ``set_features`` (e.g. the paper's USV-6 charging failure,
+    ``features = { energy_wh = 0.0 }``), ``silent`` (the USV stops publishing) or ``resume``."""
+
+    t_s: float
+    usv: int
+    kind: Literal["set_features", "silent", "resume"]
+    features: dict[str, float] = {}
+
+
+class Scenario(_S):
+    name: str
+    description: str = ""
+    duration_s: float = 20.0
+    datum: tuple[float, float, float] = (30.5, 114.4, 0.0)
+    features: list[FeatureDecl] = msgspec.field(
+        default_factory=lambda: [FeatureDecl("size_m"), FeatureDecl("energy_wh")]
+    )
+    uav_start: UavStart = UavStart()
+    uavs: list[UavDecl] = []
+    usvs: list[UsvDecl] = []
+    events: list[Event] = []
+    controller: dict[str, Any] = {}
+
+    # ---- derived views -------------------------------------------------------------------
+    @property
+    def feature_rules(self) -> tuple[FeatureRule, ...]:
+        return tuple(FeatureRule(f.name, f.rule) for f in self.features)
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.features)
+
+    def uav_feature_matrix(self) -> np.ndarray:
+        """(n_a, n_f) UAV feature values in feature order."""
+        return np.array([[u.features[n] for n in self.feature_names] for u in self.uavs], dtype=float)
+
+    def usv_feature_matrix(self, t_s: float = 0.0) -> np.ndarray:
+        """(n_s, n_f) USV feature values in force at ``t_s`` (events applied, in time order)."""
+        f = np.array([[s.features[n] for n in self.feature_names] for s in self.usvs], dtype=float)
+        for ev in sorted(self.events, key=lambda e: e.t_s):
+            if ev.kind == "set_features" and ev.t_s <= t_s:
+                for n, v in ev.features.items():
+                    f[ev.usv - 1, self.feature_names.index(n)] = v
+        return f
+
+    def usv_silent(self, t_s: float) -> np.ndarray:
+        """(n_s,) bool: USVs whose scripted state at ``t_s`` is silent."""
+        silent = np.zeros(len(self.usvs), dtype=bool)
+        for ev in sorted(self.events, key=lambda e: e.t_s):
+            if ev.t_s <= t_s and ev.kind in ("silent", "resume"):
+                silent[ev.usv - 1] = ev.kind == "silent"
+        return silent
+
+    def usv_states(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(n_s, 3) positions m, velocities m/s, accelerations m/s^2 (ENU) at ``t_s``."""
+        states = [s.path.state(t_s) for s in self.usvs]
+        return tuple(np.array([st[k] for st in states]) for k in range(3))  # type: ignore[return-value]
+
+    def uav_initial_states(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(n_a, 3) start positions (m) and velocities (m/s), ENU. UAVs without a fixed
+        ``position_m`` are drawn uniformly from ``uav_start`` with ``seed`` (rejection sampling
+        keeps every pair farther apart than ``min_separation_m``)."""
+        st = self.uav_start
+        rng = np.random.default_rng(st.default_seed if seed is None else seed)
+        pos = np.zeros((len(self.uavs), 3))
+        fixed = [u.position_m is not None for u in self.uavs]
+        for k, u in enumerate(self.uavs):
+            if u.position_m is not None:
+                pos[k] = u.position_m
+        lo = np.array([st.x_m[0], st.y_m[0], st.z_m[0]])
+        hi = np.array([st.x_m[1], st.y_m[1], st.z_m[1]])
+        for k in range(len(self.uavs)):
+            if fixed[k]:
+                continue
+            for _ in range(10_000):
+                cand = rng.uniform(lo, hi)
+                others = [pos[m] for m in range(len(self.uavs)) if fixed[m] or m < k]
+                if all(np.linalg.norm(cand - o) > st.min_separation_m for o in others):
+                    pos[k] = cand
+                    break
+            else:
+                raise ScenarioError(f"{self.name}: uav_start box too small for {len(self.uavs)} UAVs")
+        vel = np.array([u.velocity_mps for u in self.uavs], dtype=float).reshape(-1, 3)
+        return pos, vel
+
+    def validate(self) -> None:
+        """Cross-field checks; raises ScenarioError naming the field."""
+        names = self.feature_names
+        if len(set(names)) != len(names):
+            raise ScenarioError(f"{self.name}: features: duplicate feature name")
+        if not self.uavs or not self.usvs:
+            raise ScenarioError(f"{self.name}: needs at least one entry in `uavs` and in `usvs`")
+        for kind, decls in (("uavs", self.uavs), ("usvs", self.usvs)):
+            for k, d in enumerate(decls, start=1):
+                missing = set(names) - set(d.features)
+                extra = set(d.features) - set(names)
+                if missing or extra:
+                    raise ScenarioError(
+                        f"{self.name}: {kind}[{k}].features: missing {sorted(missing)} unknown {sorted(extra)}"
+                    )
+                if not all(np.isfinite(v) for v in d.features.values()):
+                    raise ScenarioError(f"{self.name}: {kind}[{k}].features: values must be finite")
+        for k, u in enumerate(self.uavs, start=1):
+            if not (np.isfinite(u.accel_limit_mps2) and u.accel_limit_mps2 > 0):
+                raise ScenarioError(f"{self.name}: uavs[{k}].accel_limit_mps2 must be > 0")
+        for k, ev in enumerate(self.events, start=1):
+            if not 1 <= ev.usv <= len(self.usvs):
+                raise ScenarioError(f"{self.name}: events[{k}].usv = {ev.usv} is not a USV id 1..{len(self.usvs)}")
+            unknown = set(ev.features) - set(names)
+            if unknown:
+                raise ScenarioError(f"{self.name}: events[{k}].features: unknown {sorted(unknown)}")
+        if self.duration_s <= 0:
+            raise ScenarioError(f"{self.name}: duration_s must be > 0")
+        st = self.uav_start
+        for fld in ("x_m", "y_m", "z_m"):
+            a, b = getattr(st, fld)
+            if not a <= b:
+                raise ScenarioError(f"{self.name}: uav_start.{fld} must be [low, high]")
+
+
+def packaged_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    root = resources.files("cduuf_mav") / "scenarios"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a packaged scenario by name or a scenario file by path; validated."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.exists():
+        text, label = p.read_text(), str(p)
+    else:
+        res = resources.files("cduuf_mav") / "scenarios" / f"{name_or_path}.toml"
+        if not res.is_file():
+            raise ScenarioError(
+                f"unknown scenario {name_or_path!r}: not a file, and not one of {packaged_scenarios()}"
+            )
+        text, label = res.read_text(), str(name_or_path)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{label}: not valid TOML: {exc}") from exc
+    try:
+        sc = msgspec.convert(raw, Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{label}: {exc}") from exc
+    sc.validate()
+    return sc
+
+
+def min_pairwise_distance(points: np.ndarray) -> float:
+    """Smallest distance between any two rows of (n, 3) ``points`` (inf for n < 2)."""
+    best = float("inf")
+    for a, b in itertools.combinations(range(len(points)), 2):
+        best = min(best, float(np.linalg.norm(points[a] - points[b])))
+    return best
