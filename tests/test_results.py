@@ -1,0 +1,141 @@
+"""results.py: recorder, trajectory.csv round trip, and summarize() on a hand-made trajectory
+whose every figure is known by construction."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cduuf_mav.fleet import FeatureRule, TickDiagnostics
+from cduuf_mav.results import (
+    TrajectoryRecorder,
+    read_trajectory_csv,
+    summarize,
+    trajectory_columns,
+    write_run,
+    write_trajectory_csv,
+)
+
+RULES = (FeatureRule("size_m", "ge"),)
+
+
+def _diag(ms: float, status: str = "optimal") -> TickDiagnostics:
+    return TickDiagnostics(status=status, backend="test", wall_time_s=ms / 1e3, solver_time_s=ms / 2e3,
+                           objective=None if status != "optimal" else 1.5, fallback=status != "optimal",
+                           switched=False, message="m,with comma" if status != "optimal" else "")
+
+
+def hand_made():
+    """2 UAVs, 2 stationary USVs at (0,0,0) and (10,0,0); ticks t = 0..4 s.
+
+    UAV1 at (0,0,z1), z1 = 4, 2, 0.05, 0.2, 0.05, assigned USV 2 then USV 1 from t = 1.
+    UAV2 at (10,0,z2) except at t = 2 where it is at (0.5,0,0.05); assigned USV 1 then USV 2.
+    USV2's platform shrinks to 0.1 m at t = 3 (UAV2, 0.8 m, becomes incompatible with it).
+    """
+    rec = TrajectoryRecorder((1, 2), (1, 2), ("size_m",), np.array([[0.3], [0.8]]), RULES)
+    z1 = [4.0, 2.0, 0.05, 0.2, 0.05]
+    z2 = [3.0, 0.05, 0.05, 0.05, 0.05]
+    x2 = [10.0, 10.0, 0.5, 10.0, 10.0]
+    assign = [(2, 1), (1, 2), (1, 2), (1, 2), (1, 2)]
+    eta = np.array([[0.0, 0, 0], [10.0, 0, 0]])
+    for k in range(5):
+        q = np.array([[0.0, 0.0, z1[k]], [x2[k], 0.0, z2[k]]])
+        v = np.array([[0.1 * k, 0, -1.0], [0, 0.2, -0.5]])
+        f = np.array([[0.5], [1.0 if k < 3 else 0.1]])
+        rec.record(float(k), q, v, assign[k], eta, f, _diag(k + 1.0, "infeasible" if k == 2 else "optimal"))
+    return rec.trajectory()
+
+
+def test_columns_exactly_as_the_issue_lists():
+    cols = trajectory_columns((1, 2), (1,), ("size_m", "energy_wh"))
+    assert cols == [
+        "t",
+        "uav1_x", "uav1_y", "uav1_z", "uav1_vx", "uav1_vy", "uav1_vz", "uav1_usv",
+        "uav2_x", "uav2_y", "uav2_z", "uav2_vx", "uav2_vy", "uav2_vz", "uav2_usv",
+        "usv1_x", "usv1_y", "usv1_z", "usv1_size_m", "usv1_energy_wh",
+    ]
+
+
+def test_csv_round_trip(tmp_path):
+    traj = hand_made()
+    traj.assignment[0, 0] = 0  # an unassigned UAV survives the round trip as 0 / empty cell
+    from cduuf_mav.results import write_ticks_csv
+
+    p = write_trajectory_csv(tmp_path / "trajectory.csv", traj)
+    write_ticks_csv(tmp_path / "ticks.csv", traj.ticks, traj.t_s)
+    back = read_trajectory_csv(p, traj.uav_features, RULES)
+    assert back.uav_ids == (1, 2) and back.usv_ids == (1, 2) and back.feature_names == ("size_m",)
+    for name in ("t_s", "uav_position_enu_m", "uav_velocity_enu_mps", "assignment", "usv_position_enu_m", "usv_features"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(traj, name), err_msg=name)
+    assert back.ticks == traj.ticks
+    assert p.read_text().splitlines()[1].split(",")[7] == ""  # uav1_usv empty when unassigned
+
+
+def test_reader_rejects_a_foreign_csv(tmp_path):
+    p = tmp_path / "x.csv"
+    p.write_text("time,a\n0,1\n")
+    with pytest.raises(ValueError, match="trajectory.csv"):
+        read_trajectory_csv(p)
+
+
+def test_summarize_known_answers():
+    s = summarize(hand_made(), d_min_m=1.0, landing_threshold_m=0.1, final_window_s=1.5)
+    assert s["n_ticks"] == 5 and s["duration_s"] == 4.0
+    assert s["assignment_segments"] == [
+        {"t_start_s": 0.0, "t_end_s": 0.0, "assignment": [2, 1]},
+        {"t_start_s": 1.0, "t_end_s": 4.0, "assignment": [1, 2]},
+    ]
+    assert s["final_assignment"] == [1, 2]
+    assert s["switches"] == 1 and s["switches_per_uav"] == [1, 1]
+    # UAV1's error: 4, 2, 0.05, 0.2, 0.05 -> below 0.1 m for good from t = 4
+    # UAV2's error: |(10,0,3)-(0,0,0)|, 0.05, 9.5..., 0.05, 0.05 -> from t = 3
+    assert s["landing_time_s"] == [4.0, 3.0]
+    assert s["final_window_max_error_m"] == pytest.approx([0.2, 0.05])
+    assert s["final_error_m"] == pytest.approx([0.05, 0.05])
+    assert s["min_distance"]["distance_m"] == pytest.approx(0.5)
+    assert s["min_distance"]["t_s"] == 2.0 and s["min_distance"]["pair"] == [1, 2]
+    assert s["first_below_d_min"] == {"t_s": 2.0, "pair": [1, 2], "distance_m": pytest.approx(0.5)}
+    assert s["ticks_below_d_min"] == 1
+    assert s["one_uav_per_usv"] is True and s["max_uavs_per_usv"] == 1
+    # UAV2 (0.8 m) on USV1 (0.5 m) at t = 0, and on USV2 (0.1 m) from t = 3
+    assert s["incompatible_assignment_ticks"] == 3
+    assert s["first_incompatible_assignment"] == {"t_s": 0.0, "uav": 2, "usv": 1}
+    assert s["final_usv_compatible"] == [True, False]
+    assert s["infeasible_ticks"] == 1 and s["fallback_ticks"] == 1
+    assert s["status_counts"] == {"optimal": 4, "infeasible": 1}
+    assert s["backend"] == ["test"]
+    assert s["solve_wall_ms"] == pytest.approx({"median": 3.0, "p95": 4.8, "max": 5.0})
+    assert s["solver_ms"]["max"] == pytest.approx(2.5)
+
+
+def test_summarize_counts_two_uavs_on_one_usv():
+    traj = hand_made()
+    traj.assignment[3] = [2, 2]
+    s = summarize(traj)
+    assert s["max_uavs_per_usv"] == 2 and s["one_uav_per_usv"] is False
+    assert s["switches"] == 3  # at t = 1, into and out of the shared tick
+
+
+def test_landing_time_none_when_the_error_ends_high():
+    traj = hand_made()
+    traj.uav_position_enu_m[-1, 0] = [0.0, 0.0, 1.0]
+    s = summarize(traj)
+    assert s["landing_time_s"][0] is None
+    assert s["final_window_max_error_m"][0] == pytest.approx(1.0)
+
+
+def test_write_run_folder(tmp_path):
+    traj = hand_made()
+    paths = write_run(tmp_path / "run", traj, title="hand-made")
+    names = {p.name for p in paths.values()}
+    assert {"trajectory.csv", "ticks.csv", "summary.json", "trajectories_3d.png", "top_view.png",
+            "landing_errors.png", "inter_uav_distances.png"} <= names
+    for p in paths.values():
+        if p.suffix == ".png":
+            assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["switches"] == 1 and s["first_below_d_min"]["pair"] == [1, 2]
+    back = read_trajectory_csv(tmp_path / "run" / "trajectory.csv")
+    assert back.ticks is not None and len(back.ticks) == 5
