@@ -1,0 +1,300 @@
+"""The consumer's view of the USV fleet on Zenoh: the latest valid state per USV, with its age.
+
+A :class:`FleetView` subscribes to ``cduuf/<fleet>/usv/*/state`` and keeps, per USV id, the
+newest valid :class:`~cduuf_mav.usv_schema.UsvState`. A sample is rejected (counted by reason,
+logged at a bounded rate, never raised) when it is not JSON (``json``), has a missing or unknown
+schema (``schema``), fails validation (``invalid``: wrong types, missing fields, NaN, out of
+bounds), disagrees with its key (``key``), lacks a feature the view needs (``features``), comes
+from a USV id the view was not told about (``unknown_id``), or is not newer than the state held
+(``out_of_order``: ``t_s`` <= the held ``t_s``; a sample older than the held one is accepted
+only once the held one is stale, so a restarted publisher is picked up again).
+
+Ages: ``age_s`` = now - the sample's measurement time (``stamp_unix_s``, wall clock) by default;
+with ``age_basis="receipt"`` it is the time since the sample arrived here (for hosts whose
+clocks are not synchronised). A USV is stale when its age exceeds ``stale_after_s``.
+:meth:`FleetView.snapshot` is thread-safe and cheap; the ground station calls it every tick.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from cduuf_mav.usv_schema import (
+    DEFAULT_FLEET,
+    SchemaError,
+    UsvState,
+    decode_usv_state,
+    usv_state_selector,
+)
+
+log = logging.getLogger(__name__)
+
+REJECT_REASONS = ("json", "schema", "invalid", "key", "features", "unknown_id", "out_of_order", "internal")
+SampleListener = Callable[[str, bytes, float, "UsvState | None", "str | None"], None]
+"""``listener(key, payload, receipt_unix_s, state_or_None, reject_reason_or_None)``, called for
+every sample (accepted or not) from the Zenoh thread; exceptions it raises are logged and dropped."""
+
+
+@dataclass(frozen=True)
+class FleetViewSnapshot:
+    """The fleet at one instant, rows in ``usv_ids`` order (ENU, SI).
+
+    Rows of USVs never heard from are zeros with ``available`` False and ``age_s`` inf.
+    ``accel_enu_mps2`` is zero where the USV does not publish it (``accel_known`` False).
+    ``features`` is (n, n_f) in ``feature_names`` order. ``available`` = heard, not stale and
+    status not ``unavailable``. ``t_s`` is each state's mission-clock measurement time (nan if
+    never heard).
+    """
+
+    now_unix_s: float
+    usv_ids: tuple[int, ...]
+    feature_names: tuple[str, ...]
+    position_enu_m: np.ndarray
+    velocity_enu_mps: np.ndarray
+    accel_enu_mps2: np.ndarray
+    accel_known: np.ndarray
+    features: np.ndarray
+    available: np.ndarray
+    stale: np.ndarray
+    age_s: np.ndarray
+    t_s: np.ndarray
+    status: tuple[str, ...]
+    counters: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_usv(self) -> int:
+        return len(self.usv_ids)
+
+    @property
+    def stale_ids(self) -> tuple[int, ...]:
+        """Ids of USVs that are stale or never heard from."""
+        return tuple(i for i, s in zip(self.usv_ids, self.stale) if s)
+
+
+@dataclass
+class _Held:
+    state: UsvState
+    receipt_unix_s: float
+    receipt_mono_s: float
+
+
+class _RateLimitedLog:
+    """At most one log line per reason every ``interval_s``, saying how many were suppressed."""
+
+    def __init__(self, interval_s: float) -> None:
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warn(self, reason: str, message: str) -> None:
+        now = time.monotonic()
+        last = self._last.get(reason)
+        if last is not None and now - last < self.interval_s:
+            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+            return
+        n = self._suppressed.pop(reason, 0)
+        self._last[reason] = now
+        extra = f" ({n} more {reason} rejects since the last line)" if n else ""
+        log.warning("USV sample rejected (%s): %s%s", reason, message, extra)
+
+
+class FleetView:
+    """Latest valid USV states from Zenoh (or from :meth:`ingest`), with ages and counters.
+
+    ``session``: an open ``zenoh.Session`` (None: no subscription; feed :meth:`ingest`).
+    ``usv_ids``: the USV ids expected (rows of the snapshot; samples of other ids are rejected
+    as ``unknown_id``); None accepts any id and lists those heard, sorted. ``feature_names``:
+    features each state must carry (columns of ``features``). ``stale_after_s``: age after
+    which a USV is stale (s). ``log_interval_s``: at most one reject log line per reason per
+    interval. Keep the view (it holds the subscriber) and :meth:`close` it when done.
+    """
+
+    def __init__(
+        self,
+        session: object | None,
+        fleet: str = DEFAULT_FLEET,
+        *,
+        usv_ids: Sequence[int] | None = None,
+        feature_names: Sequence[str] = ("size_m", "energy_wh"),
+        stale_after_s: float = 1.0,
+        age_basis: Literal["stamp", "receipt"] = "stamp",
+        log_interval_s: float = 5.0,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if not stale_after_s > 0:
+            raise ValueError(f"stale_after_s must be > 0, got {stale_after_s}")
+        if age_basis not in ("stamp", "receipt"):
+            raise ValueError(f"age_basis must be 'stamp' or 'receipt', got {age_basis!r}")
+        self.fleet = fleet
+        self.selector = usv_state_selector(fleet)
+        self.usv_ids = None if usv_ids is None else tuple(int(i) for i in usv_ids)
+        self._expected = None if self.usv_ids is None else frozenset(self.usv_ids)
+        self.feature_names = tuple(feature_names)
+        self.stale_after_s = float(stale_after_s)
+        self.age_basis = age_basis
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._held: dict[int, _Held] = {}
+        self._counters: dict[str, int] = {"received": 0, "accepted": 0, "rejected": 0}
+        self._counters.update({f"rejected_{r}": 0 for r in REJECT_REASONS})
+        self._log = _RateLimitedLog(log_interval_s)
+        self._listeners: list[SampleListener] = []
+        self._subscriber = None
+        if session is not None:
+            # Keep the subscriber referenced: dropping it undeclares it.
+            self._subscriber = session.declare_subscriber(self.selector, self._on_sample)
+
+    # ---- input ---------------------------------------------------------------------------
+    def add_listener(self, listener: SampleListener) -> None:
+        """Call ``listener`` for every sample received (e.g. a recorder)."""
+        self._listeners.append(listener)
+
+    def _on_sample(self, sample: object) -> None:
+        try:
+            key = str(sample.key_expr)  # type: ignore[attr-defined]
+            payload = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        except Exception as exc:  # noqa: BLE001 - never raise into Zenoh's thread
+            with self._lock:
+                self._counters["received"] += 1
+            self._reject("internal", f"unreadable sample: {exc}")
+            return
+        self.ingest(key, payload)
+
+    def ingest(self, key: str, payload: bytes, receipt_unix_s: float | None = None) -> str | None:
+        """Process one sample; returns None when accepted, else the reject reason. Never raises."""
+        t_rx = self._clock() if receipt_unix_s is None else receipt_unix_s
+        with self._lock:
+            self._counters["received"] += 1
+        state: UsvState | None = None
+        reason: str | None = None
+        try:
+            try:
+                state = decode_usv_state(payload, key)
+            except SchemaError as exc:
+                reason, detail = exc.reason, str(exc)
+            else:
+                reason, detail = self._store(state, t_rx)
+            if reason is not None:
+                state = None
+                self._reject(reason, f"{key}: {detail}")
+        except Exception as exc:  # noqa: BLE001
+            state, reason = None, "internal"
+            self._reject(reason, f"{key}: {type(exc).__name__}: {exc}")
+        for fn in self._listeners:
+            try:
+                fn(key, bytes(payload), t_rx, state, reason)
+            except Exception as exc:  # noqa: BLE001
+                log.warning("fleet view listener %r raised %s: %s", fn, type(exc).__name__, exc)
+        return reason
+
+    def _store(self, state: UsvState, t_rx: float) -> tuple[str | None, str]:
+        uid = state.usv_id
+        if self._expected is not None and uid not in self._expected:
+            return "unknown_id", f"usv_id {uid} not among {sorted(self._expected)}"
+        missing = [n for n in self.feature_names if n not in state.features]
+        if missing:
+            return "features", f"usv {uid} lacks features {missing}"
+        with self._lock:
+            held = self._held.get(uid)
+            if held is not None and state.t_s <= held.state.t_s:
+                if not self._is_stale(held, self._clock()):
+                    return "out_of_order", f"usv {uid} t_s {state.t_s} <= held {held.state.t_s}"
+            self._held[uid] = _Held(state, t_rx, time.monotonic())
+            self._counters["accepted"] += 1
+        return None, ""
+
+    def _reject(self, reason: str, message: str) -> None:
+        with self._lock:
+            self._counters["rejected"] += 1
+            self._counters[f"rejected_{reason}"] = self._counters.get(f"rejected_{reason}", 0) + 1
+        self._log.warn(reason, message)
+
+    # ---- output --------------------------------------------------------------------------
+    def _age(self, held: _Held, now_unix_s: float) -> float:
+        if self.age_basis == "stamp":
+            return max(0.0, now_unix_s - held.state.stamp_unix_s)
+        return max(0.0, now_unix_s - held.receipt_unix_s)
+
+    def _is_stale(self, held: _Held, now_unix_s: float) -> bool:
+        return self._age(held, now_unix_s) > self.stale_after_s
+
+    def latest(self, usv_id: int) -> tuple[UsvState, float] | None:
+        """The latest valid state of ``usv_id`` and its age (s), or None if never heard."""
+        with self._lock:
+            held = self._held.get(int(usv_id))
+            return None if held is None else (held.state, self._age(held, self._clock()))
+
+    def counters(self) -> dict[str, int]:
+        """Copy of the counters: ``received``, ``accepted``, ``rejected``, ``rejected_<reason>``."""
+        with self._lock:
+            return dict(self._counters)
+
+    def snapshot(self, now_unix_s: float | None = None) -> FleetViewSnapshot:
+        """The fleet now (``now_unix_s`` defaults to the clock), rows in USV-id order. Thread-safe."""
+        with self._lock:
+            now = self._clock() if now_unix_s is None else now_unix_s
+            held = dict(self._held)
+            counters = dict(self._counters)
+        ids = self.usv_ids if self.usv_ids is not None else tuple(sorted(held))
+        n, nf = len(ids), len(self.feature_names)
+        pos, vel, acc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        acc_known = np.zeros(n, dtype=bool)
+        feats = np.full((n, nf), np.nan)
+        available, stale = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+        age, t_s = np.full(n, np.inf), np.full(n, np.nan)
+        status = []
+        for k, uid in enumerate(ids):
+            h = held.get(uid)
+            if h is None:
+                status.append("unheard")
+                continue
+            st = h.state
+            pos[k], vel[k] = st.position_enu_m, st.velocity_enu_mps
+            if st.accel_enu_mps2 is not None:
+                acc[k], acc_known[k] = st.accel_enu_mps2, True
+            for c, name in enumerate(self.feature_names):
+                feats[k, c] = st.features[name]
+            age[k] = self._age(h, now)
+            t_s[k] = st.t_s
+            stale[k] = age[k] > self.stale_after_s
+            available[k] = not stale[k] and st.status != "unavailable"
+            status.append(st.status)
+        return FleetViewSnapshot(
+            now_unix_s=now,
+            usv_ids=tuple(ids),
+            feature_names=self.feature_names,
+            position_enu_m=pos,
+            velocity_enu_mps=vel,
+            accel_enu_mps2=acc,
+            accel_known=acc_known,
+            features=feats,
+            available=available,
+            stale=stale,
+            age_s=age,
+            t_s=t_s,
+            status=tuple(status),
+            counters=counters,
+        )
+
+    # ---- lifetime ------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare the subscriber (the session stays open: it is the caller's)."""
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception as exc:  # noqa: BLE001 - session may already be closed
+                log.debug("undeclare failed: %s", exc)
+
+    def __enter__(self) -> "FleetView":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
