@@ -180,6 +180,25 @@ class Scenario(_S):
             a, b = getattr(st, fld)
             if not a <= b:
                 raise ScenarioError(f"{self.name}: uav_start.{fld} must be [low, high]")
+        self._check_assumption1()
+
+    def _check_assumption1(self) -> None:
+        """Assumption 1 of the paper: at t = 0 and after every ``set_features`` event, every
+        UAV has at least one compatible USV (eq. 8)."""
+        from cduuf_mav.features import compatibility
+
+        fa = self.uav_feature_matrix()
+        times = [0.0] + sorted({ev.t_s for ev in self.events if ev.kind == "set_features"})
+        for t in times:
+            m = compatibility(fa, self.usv_feature_matrix(t), self.feature_rules)
+            bad = [int(k) + 1 for k in np.flatnonzero(np.asarray(m).sum(axis=0) < 1)]
+            if bad:
+                fields = ", ".join(f"uavs[{k}].features" for k in bad)
+                when = "at t = 0" if t == 0.0 else f"from t = {t} s (after events)"
+                raise ScenarioError(
+                    f"{self.name}: Assumption 1 fails {when}: no USV's features (usvs[*].features) are"
+                    f" compatible with {fields}"
+                )
 
 
 def packaged_scenarios() -> list[str]:

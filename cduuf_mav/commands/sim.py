@@ -1,0 +1,92 @@
+"""``cduuf sim``: fly a scenario in-process (no sockets), print a short summary and write the run
+folder (trajectory.csv, ticks.csv, summary.json, PNG figures)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+DESCRIPTION = """Fly a scenario through the controller in-process and write its results.
+
+The controller configuration is the default profile, then --config FILE, then the scenario's
+[controller] table, then every --set key=value (values are TOML: 1e-6, true, "gurobi",
+[[1,0,0],[0,1,0],[0,0,1]]; a bare word is taken as a string)."""
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected key=value")
+        try:
+            out[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = value
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="cduuf sim", description=DESCRIPTION,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", required=True, metavar="NAME|FILE",
+                    help="a packaged scenario (paper-circles, paper-sinusoid, paper-sinusoid-nocbf) or a .toml file")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the random UAV starts (default: the scenario's)")
+    ap.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="run folder to write (default: runs/sim-<scenario>-seed<S>)")
+    ap.add_argument("--config", type=Path, default=None, metavar="FILE", help="controller configuration TOML")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one controller configuration key (repeatable)")
+    ap.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario's duration_s")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``cduuf sim``; returns the exit status (2 on bad input)."""
+    args = build_parser().parse_args(argv)
+    import msgspec
+
+    from cduuf_mav.config import ConfigError, load_config
+    from cduuf_mav.results import format_summary, write_run
+    from cduuf_mav.scenario import ScenarioError, load_scenario
+    from cduuf_mav.sim import simulate
+
+    try:
+        scenario = load_scenario(args.scenario)
+        if args.duration is not None:
+            if not args.duration > 0:
+                raise ScenarioError(f"--duration must be > 0, got {args.duration}")
+            scenario = msgspec.structs.replace(scenario, duration_s=args.duration)
+        overrides = {**scenario.controller, **_parse_set(args.sets)}
+        config = load_config(args.config, overrides)
+    except (ScenarioError, ConfigError, ValueError) as exc:
+        print(f"cduuf sim: {exc}", file=sys.stderr)
+        return 2
+    seed = scenario.uav_start.default_seed if args.seed is None else args.seed
+    out = args.out if args.out is not None else Path("runs") / f"sim-{scenario.name}-seed{seed}"
+    def _term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _term)
+    try:
+        res = simulate(scenario, config, seed=seed, progress=False if args.no_progress else None)
+    except KeyboardInterrupt:
+        print("cduuf sim: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    summary = res.summary()
+    paths = write_run(out, res.trajectory, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
+                      title=f"{scenario.name} seed {seed}")
+    print(f"scenario {scenario.name}  seed {seed}  profile {config.profile}  cbf {config.cbf_enabled}"
+          f"  dt {config.dt_s} s  wall {res.wall_time_s:.1f} s")
+    print(format_summary(summary))
+    print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
+    return 0

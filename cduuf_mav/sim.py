@@ -1,0 +1,152 @@
+"""In-process closed-loop simulator: the scenario's fleet flown through the same
+``Controller.tick(FleetSnapshot)`` the ground station calls, with no sockets and no I/O in the loop.
+
+Model (paper eq. 5): every UAV is a double integrator q' = p, p' = u. The command u of a tick is
+held constant over the step (zero-order hold) and saturated per axis at the UAV's xi, and the
+state is advanced exactly over the step: q += p dt + u dt^2 / 2, p += u dt. The step is the
+controller's period ``dt_s``; ticks are at t_k = k dt_s for k = 0..round(duration_s / dt_s).
+USVs follow their scripted paths exactly (``Scenario.usv_states``), with scripted feature events
+(``Scenario.usv_feature_matrix``). A USV that is silent (a ``silent`` event) is passed as
+``usv_available`` False, with its last published state frozen, as a ground station would see it.
+Frames: ENU metres, z up, sea surface z = 0.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from cduuf_mav.config import ControllerConfig, load_config
+from cduuf_mav.fleet import FleetSnapshot, TickResult
+from cduuf_mav.results import Trajectory, TrajectoryRecorder, summarize
+from cduuf_mav.scenario import Scenario
+
+OnTick = Callable[[FleetSnapshot, TickResult], None]
+
+
+@dataclass
+class SimResult:
+    """One simulated run: its inputs, the recorded trajectory (true states, ENU) and timing."""
+
+    scenario: Scenario
+    config: ControllerConfig
+    seed: int
+    trajectory: Trajectory
+    wall_time_s: float
+    backend: str
+
+    def summary(self, **kwargs: Any) -> dict[str, Any]:
+        """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), plus
+        the run's scenario, seed, profile, step and wall time."""
+        kwargs.setdefault("d_min_m", self.config.d_min_m)
+        s = summarize(self.trajectory, **kwargs)
+        run = {
+            "scenario": self.scenario.name,
+            "seed": self.seed,
+            "profile": self.config.profile,
+            "cbf_enabled": self.config.cbf_enabled,
+            "dt_s": self.config.dt_s,
+            "wall_time_s": self.wall_time_s,
+            "controller_backend": self.backend,
+        }
+        return {**run, **s}
+
+
+def _progress_enabled(progress: bool | None) -> bool:
+    if progress is None:
+        return bool(getattr(sys.stderr, "isatty", lambda: False)())
+    return bool(progress)
+
+
+def simulate(
+    scenario: Scenario,
+    config: ControllerConfig | None = None,
+    seed: int | None = None,
+    progress: bool | None = None,
+    on_tick: OnTick | None = None,
+) -> SimResult:
+    """Fly ``scenario`` in-process for its ``duration_s``.
+
+    ``config`` defaults to ``load_config(overrides=scenario.controller)`` (the default profile
+    with the scenario's ``[controller]`` table applied). ``seed`` draws the UAV starts (None: the
+    scenario's ``uav_start.default_seed``). ``progress``: a tqdm bar on stderr (None: only when
+    stderr is a terminal; it appears after 2 s, so short runs stay quiet). ``on_tick(snapshot,
+    result)`` is called after every tick (for live views or recording).
+    """
+    from cduuf_mav.controller import Controller
+
+    cfg = config if config is not None else load_config(overrides=scenario.controller)
+    seed_used = scenario.uav_start.default_seed if seed is None else int(seed)
+    n_a, n_s = len(scenario.uavs), len(scenario.usvs)
+    dt = float(cfg.dt_s)
+    n_steps = int(round(scenario.duration_s / dt))
+
+    q, p = scenario.uav_initial_states(seed_used)
+    q = q.astype(float).copy()
+    p = p.astype(float).copy()
+    xi = np.array([u.accel_limit_mps2 for u in scenario.uavs], dtype=float)
+    uav_features = scenario.uav_feature_matrix()
+    uav_ids = tuple(range(1, n_a + 1))
+    usv_ids = tuple(range(1, n_s + 1))
+
+    controller = Controller(cfg, scenario.feature_rules, n_a, n_s)
+    recorder = TrajectoryRecorder(uav_ids, usv_ids, scenario.feature_names, uav_features, scenario.feature_rules)
+
+    # last state each USV published (frozen while it is silent)
+    seen_eta, seen_nu, seen_tau = (a.copy() for a in scenario.usv_states(0.0))
+    seen_f = scenario.usv_feature_matrix(0.0)
+
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=n_steps + 1, desc=scenario.name, unit="tick", delay=2.0, file=sys.stderr,
+        disable=not _progress_enabled(progress), leave=False,
+    )
+    try:
+        for k in range(n_steps + 1):
+            t = k * dt
+            eta, nu, tau = scenario.usv_states(t)
+            feats = scenario.usv_feature_matrix(t)
+            silent = scenario.usv_silent(t)
+            live = ~silent
+            seen_eta[live], seen_nu[live], seen_tau[live], seen_f[live] = eta[live], nu[live], tau[live], feats[live]
+            snap = FleetSnapshot(
+                t_s=t,
+                uav_ids=uav_ids,
+                uav_position_enu_m=q.copy(),
+                uav_velocity_enu_mps=p.copy(),
+                uav_features=uav_features,
+                uav_accel_limit_mps2=xi,
+                usv_ids=usv_ids,
+                usv_position_enu_m=seen_eta.copy(),
+                usv_velocity_enu_mps=seen_nu.copy(),
+                usv_accel_enu_mps2=seen_tau.copy(),
+                usv_features=seen_f.copy(),
+                usv_available=live.copy(),
+                uav_controlled=np.ones(n_a, dtype=bool),
+            )
+            result = controller.tick(snap)
+            recorder.record(t, q, p, result.assignment, eta, feats, result.diagnostics)
+            if on_tick is not None:
+                on_tick(snap, result)
+            u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))
+            u = np.clip(u, -xi[:, None], xi[:, None])
+            q += p * dt + 0.5 * u * dt * dt
+            p += u * dt
+            bar.update(1)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    return SimResult(
+        scenario=scenario,
+        config=cfg,
+        seed=seed_used,
+        trajectory=recorder.trajectory(),
+        wall_time_s=wall,
+        backend=str(getattr(controller, "backend_name", "?")),
+    )
