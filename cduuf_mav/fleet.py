@@ -85,6 +85,7 @@ class TickDiagnostics:
     fallback: bool = False
     switched: bool = False
     message: str = ""
+    counters: dict[str, int] = field(default_factory=dict)  # running totals since the controller started
 
 
 @dataclass(frozen=True)

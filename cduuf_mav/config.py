@@ -1,0 +1,203 @@
+"""The controller's configuration: every parameter of the MIQP (17) and every open choice the
+paper leaves (P, W3, control period, solver limits, fallback), in one typed, validated place.
+
+Two profiles:
+
+- ``literal``: the paper exactly as written (C = 1e5, l = 1e-5, eps = 0.5, kappa = 1e5,
+  delta_max = 1e4, D_min = 1 m), with the open choices of the literal reproduction in
+  ``paper/NOTES.md`` (P = [[0.5 I, I], [I, 3 I]], W3 = 0.5 V, 0.02 s period), no matched-slack
+  cap and no hysteresis.
+- ``default`` (the project default): the same paper parameters plus the documented refinements
+  that make the fleet land (see ``docs/controller.md``): an explicit cap on the matched slack
+  (``matched_slack_cap``), a faster, saturating W3 and (17d) scaled by 1/kappa.
+
+``load_config(path, overrides)`` starts from the chosen profile's values, then applies the
+file's keys, then the overrides; unknown keys, wrong shapes, negative limits and a P that is
+not positive definite are rejected with a :class:`ConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+import numpy as np
+
+Profile = Literal["literal", "default"]
+Backend = Literal["auto", "gurobi", "scip", "cvxpy"]
+W3Form = Literal["linear", "saturating"]
+FallbackRule = Literal["brake", "zero"]
+FallbackAssignment = Literal["keep", "drop"]
+
+Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+_I = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def _diag(v: float) -> Matrix3:
+    return ((v, 0.0, 0.0), (0.0, v, 0.0), (0.0, 0.0, v))
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the field."""
+
+
+class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Parameters of the MIQP (17) and of the control tick. Units: SI (m, s, m/s^2).
+
+    Paper parameters: ``c_assign`` = C, ``l_slack`` = l, ``eps`` = epsilon in gamma(h) = eps h^3,
+    ``kappa``, ``delta_max``, ``d_min_m`` = D_min. CLF matrix P = [[p1, p2], [p2^T, p3]]
+    (3x3 blocks, ENU). W3(z) = ``w3_rate`` * V (``linear``) or
+    ``w3_rate`` * V / sqrt(1 + V / ``w3_sat_v``) (``saturating``: linear near the USV, growing
+    like sqrt(V) far away so the matched CLF stays feasible with |u| <= xi).
+    """
+
+    profile: Profile = "default"
+    # --- the paper's parameters ---------------------------------------------------------
+    c_assign: float = 1e5
+    l_slack: float = 1e-5
+    eps: float = 0.5
+    kappa: float = 1e5
+    delta_max: float = 1e4
+    d_min_m: float = 1.0
+    # --- open choices of the CLF ---------------------------------------------------------
+    p1: Matrix3 = _diag(0.5)
+    p2: Matrix3 = _I
+    p3: Matrix3 = _diag(3.0)
+    w3_form: W3Form = "linear"
+    w3_rate: float = 0.5
+    w3_sat_v: float = 10.0
+    # --- refinements beside the literal model (inf / 0 / False = literal) ----------------
+    matched_slack_cap: float = 1e-6
+    scale_17d: bool = True
+    cbf_rhs_clip: bool = True
+    hysteresis_rel: float = 0.0
+    verify_switches: bool = True
+    cbf_enabled: bool = True
+    # --- control tick ----------------------------------------------------------------------
+    dt_s: float = 0.02
+    backend: Backend = "auto"
+    time_limit_s: float = 0.5
+    threads: int = 1
+    feasibility_tol: float = 1e-9
+    integrality_tol: float = 1e-9
+    optimality_tol: float = 1e-9
+    mip_gap: float = 1e-9
+    solution_check_tol: float = 1e-4
+    fallback: FallbackRule = "brake"
+    brake_gain_per_s: float = 2.0
+    fallback_assignment: FallbackAssignment = "keep"
+
+    # ---- derived ----------------------------------------------------------------------
+    def p_matrix(self) -> np.ndarray:
+        """The 6x6 CLF matrix P = [[P1, P2], [P2^T, P3]]."""
+        p1, p2, p3 = (np.asarray(m, dtype=float) for m in (self.p1, self.p2, self.p3))
+        return np.block([[p1, p2], [p2.T, p3]])
+
+    def validate(self) -> ControllerConfig:
+        """Cross-field checks; raises ConfigError naming the field. Returns self."""
+        positive = ("c_assign", "l_slack", "eps", "kappa", "delta_max", "d_min_m", "dt_s",
+                    "time_limit_s", "w3_rate", "w3_sat_v", "feasibility_tol", "integrality_tol",
+                    "optimality_tol", "solution_check_tol")
+        for name in positive:
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.hysteresis_rel >= 1:
+            raise ConfigError(f"hysteresis_rel must be < 1, got {self.hysteresis_rel!r}")
+        if self.kappa <= 1:
+            raise ConfigError(f"kappa must be > 1 (paper: kappa > 1), got {self.kappa!r}")
+        if self.threads < 1:
+            raise ConfigError(f"threads must be >= 1, got {self.threads!r}")
+        if not self.matched_slack_cap >= 0:  # inf = no cap (literal); NaN fails too
+            raise ConfigError(f"matched_slack_cap must be >= 0 (inf = no cap), got {self.matched_slack_cap!r}")
+        for name in ("p1", "p2", "p3"):
+            m = np.asarray(getattr(self, name), dtype=float)
+            if not np.all(np.isfinite(m)):
+                raise ConfigError(f"{name} must be finite")
+        for name in ("p1", "p3"):
+            m = np.asarray(getattr(self, name), dtype=float)
+            if not np.allclose(m, m.T):
+                raise ConfigError(f"{name} must be symmetric")
+        p2 = np.asarray(self.p2, dtype=float)
+        if np.min(np.linalg.eigvalsh(0.5 * (p2 + p2.T))) <= 0:
+            raise ConfigError("p2 must be positive definite (paper, eq. 12)")
+        p = self.p_matrix()
+        if np.min(np.linalg.eigvalsh(p)) <= 0:
+            raise ConfigError("P = [[p1, p2], [p2^T, p3]] is not positive definite (p1, p2, p3)")
+        return self
+
+
+_LITERAL: dict[str, Any] = {
+    "w3_form": "linear",
+    "w3_rate": 0.5,
+    "matched_slack_cap": float("inf"),
+    "scale_17d": False,
+    "cbf_rhs_clip": False,
+    "hysteresis_rel": 0.0,
+}
+
+
+def profile_values(profile: Profile) -> dict[str, Any]:
+    """The field values a profile sets (on top of the struct defaults)."""
+    if profile == "literal":
+        return {"profile": "literal", **_LITERAL}
+    if profile == "default":
+        return {"profile": "default"}
+    raise ConfigError(f"profile must be 'literal' or 'default', got {profile!r}")
+
+
+def _convert(raw: Mapping[str, Any], label: str) -> ControllerConfig:
+    try:
+        cfg = msgspec.convert(dict(raw), ControllerConfig)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"{label}: {exc}") from exc
+    try:
+        return cfg.validate()
+    except ConfigError as exc:
+        raise ConfigError(f"{label}: {exc}") from exc
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> ControllerConfig:
+    """Build a ControllerConfig: profile values, then the TOML file at ``path`` (top-level keys
+    or a ``[controller]`` table), then ``overrides`` (e.g. a scenario's ``[controller]``)."""
+    file_raw: dict[str, Any] = {}
+    label = "controller config"
+    if path is not None:
+        p = Path(path)
+        label = str(p)
+        try:
+            file_raw = tomllib.loads(p.read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"{label}: no such file") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{label}: not valid TOML: {exc}") from exc
+        if set(file_raw) == {"controller"} and isinstance(file_raw["controller"], dict):
+            file_raw = file_raw["controller"]
+    over = dict(overrides or {})
+    profile = over.get("profile", file_raw.get("profile", "default"))
+    base = profile_values(profile)
+    return _convert({**base, **file_raw, **over}, label)
+
+
+def literal_config(**overrides: Any) -> ControllerConfig:
+    """The paper exactly as written (profile ``literal``), with optional overrides."""
+    return load_config(overrides={"profile": "literal", **overrides})
+
+
+def default_config(**overrides: Any) -> ControllerConfig:
+    """The project default profile, with optional overrides."""
+    return load_config(overrides={"profile": "default", **overrides})
+
+
+def to_toml_dict(cfg: ControllerConfig) -> dict[str, Any]:
+    """Plain dict of every field, ready for a TOML writer."""
+    d = msgspec.to_builtins(cfg)
+    return {k: ([list(r) for r in v] if k in ("p1", "p2", "p3") else v) for k, v in d.items()}

@@ -1,0 +1,271 @@
+"""The control tick: fleet snapshot in, accelerations and assignment out (pure, no I/O).
+
+``Controller.tick(snap)`` computes M (eq. 8), the CLF/CBF rows (13), (16), solves the MIQP (17)
+on the configured backend and returns a :class:`TickResult`. It never raises:
+
+- invalid input (wrong shapes, NaN/inf in a used state, xi <= 0) -> status ``invalid_input``;
+- infeasible, time limit, solver error, or a solver answer that fails the independent
+  feasibility check -> status ``infeasible`` / ``timeout`` / ``error``.
+
+In every non-optimal case the safe fallback is sent: ``brake`` (default) commands
+u = -clip(k v, -xi, xi) per axis (k = ``brake_gain_per_s``, v the UAV's ENU velocity): maximum
+braking within the box |u| <= xi once |v| >= xi / k, no commanded motion otherwise; ``zero``
+commands u = 0 (hold velocity). The assignment reported on a fallback tick is the last optimal
+one (``fallback_assignment = "keep"``, default; it is also what the next switch check compares
+against) or none (``"drop"``, and the next optimal tick starts afresh).
+
+Modelling choices for partial fleets: an unavailable USV (``usv_available`` False) is taken out
+of the problem (alpha[j, :] = 0, its CLF rows and slack cost off); an uncontrolled UAV
+(``uav_controlled`` False) gets u = 0 (its current velocity is held in the CBF prediction), no
+assignment and no CLF rows, but stays in the CBF rows as an obstacle for the others (dropped
+from them only if its own state is not finite).
+
+Switch check: when the optimal assignment differs from the previous one and
+``verify_switches`` is on, the fixed-assignment convex QP of the previous assignment is solved;
+if it is cheaper (or within ``hysteresis_rel`` relative cost, 0 in the literal profile: an
+exact tie keeps the previous assignment, which is also optimal), the previous assignment and
+its QP solution are used. This catches solvers reporting OPTIMAL for a non-optimal assignment.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Sequence
+
+import numpy as np
+
+from cduuf_mav.config import ControllerConfig
+from cduuf_mav.constraints import cbf_rows, clf_rows
+from cduuf_mav.features import compatibility
+from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
+from cduuf_mav.miqp import BackendUnavailable, make_backend
+from cduuf_mav.miqp.problem import Solution, TickProblem
+
+log = logging.getLogger(__name__)
+
+
+class InvalidInput(ValueError):
+    """A snapshot the controller cannot use (shape or non-finite value)."""
+
+
+class Controller:
+    """The paper's landing controller for a fleet of ``n_uav`` UAVs and ``n_usv`` USVs."""
+
+    def __init__(self, config: ControllerConfig, feature_rules: Sequence[FeatureRule], n_uav: int, n_usv: int) -> None:
+        self.config = config.validate()
+        self.rules = tuple(feature_rules)
+        self.n_uav = int(n_uav)
+        self.n_usv = int(n_usv)
+        self.counters: Counter[str] = Counter()
+        self._prev: np.ndarray | None = None  # (n_a,) 0-based USV per UAV, -1 none
+        self._backend = None
+        self._backend_error = ""
+        self._open_backend(config.backend)
+        cfg = self.config
+        self._p1, self._p2, self._p3 = (np.asarray(m, dtype=float) for m in (cfg.p1, cfg.p2, cfg.p3))
+
+    # ---- backend handling ------------------------------------------------------------------
+    def _open_backend(self, name: str) -> None:
+        try:
+            self._backend = make_backend(self.config, name)
+        except BackendUnavailable as exc:
+            self._backend = None
+            self._backend_error = str(exc)
+            log.warning("MIQP backend %s unavailable: %s", name, exc)
+        except Exception as exc:  # noqa: BLE001 - a tick must never raise
+            self._backend = None
+            self._backend_error = f"{type(exc).__name__}: {exc}"
+            log.warning("MIQP backend %s failed to start: %s", name, exc)
+
+    @property
+    def backend_name(self) -> str:
+        """Name of the backend solving the ticks (``none`` if no backend could start)."""
+        return self._backend.name if self._backend is not None else "none"
+
+    def _solve(self, prob: TickProblem, fixed: np.ndarray | None = None) -> Solution:
+        if self._backend is None:
+            return Solution(status="error", message=f"no MIQP backend: {self._backend_error}")
+        try:
+            return self._backend.solve(prob, fixed_assignment=fixed)
+        except BackendUnavailable as exc:
+            if self.config.backend == "auto" and self._backend.name != "scip":
+                log.warning("MIQP backend %s refused the model (%s); switching to scip", self._backend.name, exc)
+                self.counters["backend_switches"] += 1
+                self._open_backend("scip")
+                return self._solve(prob, fixed)
+            return Solution(status="error", message=str(exc))
+
+    # ---- input ----------------------------------------------------------------------------------
+    def _check(self, snap: FleetSnapshot) -> None:
+        n_a, n_s, n_f = self.n_uav, self.n_usv, len(self.rules)
+        shapes = {
+            "uav_position_enu_m": (n_a, 3), "uav_velocity_enu_mps": (n_a, 3), "uav_features": (n_a, n_f),
+            "uav_accel_limit_mps2": (n_a,), "usv_position_enu_m": (n_s, 3), "usv_velocity_enu_mps": (n_s, 3),
+            "usv_accel_enu_mps2": (n_s, 3), "usv_features": (n_s, n_f), "usv_available": (n_s,),
+            "uav_controlled": (n_a,),
+        }
+        for name, shape in shapes.items():
+            arr = np.asarray(getattr(snap, name))
+            if arr.shape != shape:
+                raise InvalidInput(f"{name}: shape {arr.shape}, expected {shape}")
+        if len(snap.uav_ids) != n_a or len(snap.usv_ids) != n_s:
+            raise InvalidInput(f"ids: {len(snap.uav_ids)} UAVs / {len(snap.usv_ids)} USVs, expected {n_a} / {n_s}")
+        if not np.isfinite(snap.t_s):
+            raise InvalidInput("t_s is not finite")
+        ctl = np.asarray(snap.uav_controlled, dtype=bool)
+        avail = np.asarray(snap.usv_available, dtype=bool)
+        for name in ("uav_position_enu_m", "uav_velocity_enu_mps"):
+            if not np.all(np.isfinite(np.asarray(getattr(snap, name))[ctl])):
+                raise InvalidInput(f"{name}: not finite for a controlled UAV")
+        xi = np.asarray(snap.uav_accel_limit_mps2, dtype=float)
+        if not np.all(np.isfinite(xi[ctl]) & (xi[ctl] > 0)):
+            raise InvalidInput("uav_accel_limit_mps2: must be finite and > 0")
+        if np.any(np.isnan(np.asarray(snap.uav_features, dtype=float)[ctl])):
+            raise InvalidInput("uav_features: NaN for a controlled UAV")
+        for name in ("usv_position_enu_m", "usv_velocity_enu_mps", "usv_accel_enu_mps2"):
+            if not np.all(np.isfinite(np.asarray(getattr(snap, name))[avail])):
+                raise InvalidInput(f"{name}: not finite for an available USV")
+        if np.any(np.isnan(np.asarray(snap.usv_features, dtype=float)[avail])):
+            raise InvalidInput("usv_features: NaN for an available USV")
+
+    def problem(self, snap: FleetSnapshot) -> TickProblem:
+        """The tick's MIQP data (after input checks); public for tests, replay and benchmarks."""
+        cfg = self.config
+        ctl = np.asarray(snap.uav_controlled, dtype=bool)
+        avail = np.asarray(snap.usv_available, dtype=bool)
+        qa = np.nan_to_num(np.asarray(snap.uav_position_enu_m, dtype=float))
+        pa = np.nan_to_num(np.asarray(snap.uav_velocity_enu_mps, dtype=float))
+        qs = np.where(avail[:, None], np.asarray(snap.usv_position_enu_m, dtype=float), 0.0)
+        vs = np.where(avail[:, None], np.asarray(snap.usv_velocity_enu_mps, dtype=float), 0.0)
+        ts = np.where(avail[:, None], np.asarray(snap.usv_accel_enu_mps2, dtype=float), 0.0)
+        xi = np.nan_to_num(np.asarray(snap.uav_accel_limit_mps2, dtype=float), nan=0.0, posinf=0.0)
+        m = compatibility(np.nan_to_num(snap.uav_features, nan=np.inf), np.nan_to_num(snap.usv_features, nan=-np.inf),
+                          self.rules)
+        m = m * avail[:, None]  # an unavailable USV leaves the problem: no slack cost, alpha = 0
+        clf = clf_rows(qa, pa, qs, vs, ts, self._p1, self._p2, self._p3, cfg.w3_form, cfg.w3_rate, cfg.w3_sat_v)
+        b = clf.b.copy()
+        rhs = clf.rhs.copy()
+        off = ~ctl[:, None] | ~avail[None, :]  # rows switched off: -delta <= 0
+        b[off] = 0.0
+        rhs[off] = 0.0
+        # an uncontrolled UAV cannot be made to brake: xi_k = 0 in its pairs' h (15)
+        cbf = cbf_rows(qa, pa, np.where(ctl, xi, 0.0), cfg.d_min_m, cfg.eps, clip=cfg.cbf_rhs_clip)
+        g, crhs = cbf.g.copy(), cbf.rhs.copy()
+        finite = np.all(np.isfinite(snap.uav_position_enu_m), axis=1) & np.all(np.isfinite(snap.uav_velocity_enu_mps), axis=1)
+        if cbf.pairs.size:
+            drop = ~(finite[cbf.pairs[:, 0]] & finite[cbf.pairs[:, 1]])
+            drop |= ~(ctl[cbf.pairs[:, 0]] | ctl[cbf.pairs[:, 1]])  # nobody to command
+            g[drop] = 0.0
+            crhs[drop] = 1.0
+        return TickProblem(
+            m=m, clf_b=b, clf_rhs=rhs, cbf_pairs=cbf.pairs, cbf_g=g, cbf_rhs=crhs, xi=xi, controlled=ctl,
+            available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
+            matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
+        )
+
+    # ---- the tick --------------------------------------------------------------------------------
+    def tick(self, snap: FleetSnapshot) -> TickResult:
+        """One control tick. Never raises; see the module docstring for the fallback rules."""
+        t0 = time.perf_counter()
+        self.counters["ticks"] += 1
+        solver_time = 0.0
+        try:
+            try:
+                self._check(snap)
+            except InvalidInput as exc:
+                return self._fallback(snap, "invalid_input", str(exc), t0, 0.0)
+            prob = self.problem(snap)
+            sol = self._solve(prob)
+            solver_time += sol.solver_time_s
+            if not sol.ok:
+                return self._fallback(snap, sol.status, sol.message, t0, solver_time)  # type: ignore[arg-type]
+            viol = prob.max_violation(sol.u, sol.delta, sol.alpha)
+            if not viol <= self.config.solution_check_tol:
+                self.counters["check_failed"] += 1
+                return self._fallback(snap, "error", f"solution check failed: violation {viol:.3g}", t0, solver_time)
+            new = sol.assignment()
+            prev = self._prev
+            switched = False
+            message = ""
+            if prev is not None and not np.array_equal(new, prev):
+                usable = bool(np.all((prev >= 0) == prob.controlled)) and bool(
+                    np.all(prob.available[prev[prev >= 0]])
+                )
+                if usable and self.config.verify_switches:
+                    alt = self._solve(prob, fixed=prev)
+                    solver_time += alt.solver_time_s
+                    self.counters["switch_checks"] += 1
+                    if alt.ok and alt.objective is not None and sol.objective is not None:
+                        scale = 1.0 + abs(sol.objective)
+                        if alt.objective < sol.objective - 1e-7 * scale:
+                            self.counters["switch_rejected_not_optimal"] += 1
+                            message = f"solver's switch not optimal: kept previous ({alt.objective:.6g} < {sol.objective:.6g})"
+                            log.info(message)
+                            sol, new = alt, prev
+                        elif alt.objective <= sol.objective + self.config.hysteresis_rel * abs(sol.objective) + 1e-9 * scale:
+                            self.counters["switch_held"] += 1
+                            sol, new = alt, prev
+                switched = not np.array_equal(new, prev)
+                if switched:
+                    self.counters["switches"] += 1
+            self._prev = new
+            self.counters["optimal"] += 1
+            u = np.where(prob.controlled[:, None], sol.u, 0.0)
+            u = np.clip(u, -prob.xi[:, None], prob.xi[:, None])
+            return TickResult(
+                accel_enu_mps2=u,
+                assignment=self._ids(snap, new),
+                diagnostics=TickDiagnostics(
+                    status="optimal", backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
+                    solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=switched,
+                    message=message, counters=dict(self.counters),
+                ),
+            )
+        except Exception as exc:  # noqa: BLE001 - the control loop must never see an exception
+            log.exception("control tick failed")
+            return self._fallback(snap, "error", f"{type(exc).__name__}: {exc}", t0, solver_time)
+
+    @staticmethod
+    def _ids(snap: FleetSnapshot, assign: np.ndarray | None) -> tuple[int | None, ...]:
+        if assign is None:
+            return tuple(None for _ in snap.uav_ids)
+        return tuple(snap.usv_ids[j] if 0 <= j < len(snap.usv_ids) else None for j in assign)
+
+    def _fallback(self, snap: FleetSnapshot, status: str, message: str, t0: float, solver_time: float) -> TickResult:
+        self.counters[status] += 1
+        self.counters["fallbacks"] += 1
+        n_a = len(snap.uav_ids)
+        try:
+            v = np.nan_to_num(np.asarray(snap.uav_velocity_enu_mps, dtype=float).reshape(n_a, 3))
+            xi = np.nan_to_num(np.asarray(snap.uav_accel_limit_mps2, dtype=float).reshape(n_a), nan=0.0, posinf=0.0)
+            xi = np.maximum(xi, 0.0)
+            ctl = np.asarray(snap.uav_controlled, dtype=bool).reshape(n_a)
+            if self.config.fallback == "brake":
+                u = -np.clip(self.config.brake_gain_per_s * v, -xi[:, None], xi[:, None])
+            else:
+                u = np.zeros((n_a, 3))
+            u = np.where(ctl[:, None], u, 0.0)
+        except Exception:  # noqa: BLE001 - malformed snapshot: command nothing
+            u = np.zeros((max(n_a, 0), 3))
+        if self.config.fallback_assignment == "drop":
+            self._prev = None
+        assign = self._ids(snap, self._prev) if len(snap.uav_ids) == (len(self._prev) if self._prev is not None else -1) \
+            else tuple(None for _ in snap.uav_ids)
+        if self._prev is None:
+            assign = tuple(None for _ in snap.uav_ids)
+        return TickResult(
+            accel_enu_mps2=u,
+            assignment=assign,
+            diagnostics=TickDiagnostics(
+                status=status, backend=self.backend_name, wall_time_s=time.perf_counter() - t0,  # type: ignore[arg-type]
+                solver_time_s=solver_time, objective=None, fallback=True, switched=False, message=message,
+                counters=dict(self.counters),
+            ),
+        )
+
+    def reset(self) -> None:
+        """Forget the last assignment and the counters."""
+        self._prev = None
+        self.counters.clear()

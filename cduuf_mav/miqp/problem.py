@@ -1,0 +1,155 @@
+"""The backend-independent data of one tick's MIQP (17), and its solution.
+
+Variables (0-based indices; UAV i, USV j):
+  u      (n_a, 3)   acceleration, ENU m/s^2, |u_ik| <= xi_i          (17g)
+  delta  (n_a, n_s) CLF slacks, 0 <= delta_ij <= delta_max           (17h)
+  alpha  (n_s, n_a) binary assignment, alpha[j, i] = 1: UAV i -> USV j
+
+Objective (17a), with Pi_i and M_i 0/1 diagonals so that C |Pi_i alpha_i|^2 is linear:
+  sum_i  C sum_j pi[j, i] alpha[j, i] + |u_i|^2 + l sum_j m[j, i] delta[i, j]^2
+
+Rows:
+  (17b) b[i, j] @ u_i - delta[i, j] <= clf_rhs[i, j]
+  (17c) g[p] @ (u_i - u_k) <= cbf_rhs[p]                           (if cbf rows are given)
+  (17d) delta[i, m] >= kappa (delta[i, j] - delta_max (1 - alpha[j, i])), m != j;
+        stored scaled by 1/kappa when ``scale_17d`` (same feasible set, coefficients <= delta_max)
+  (17d') delta[i, j] <= cap + delta_max (1 - alpha[j, i])  (refinement; absent when cap = inf)
+  (17e) sum_j alpha[j, i] = 1 for a controlled UAV (0 for an uncontrolled one)
+  (17f) sum_i alpha[j, i] <= 1; alpha[j, :] = 0 for an unavailable USV
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class TickProblem:
+    """One tick's numbers. ``pi`` = diag(Pi_i) per UAV as (n_s, n_a) (= 1 - M), ``m`` = M."""
+
+    m: np.ndarray  # (n_s, n_a) int, eq. (8)
+    clf_b: np.ndarray  # (n_a, n_s, 3)
+    clf_rhs: np.ndarray  # (n_a, n_s)
+    cbf_pairs: np.ndarray  # (n_p, 2) int
+    cbf_g: np.ndarray  # (n_p, 3)
+    cbf_rhs: np.ndarray  # (n_p,)
+    xi: np.ndarray  # (n_a,) per-axis acceleration limit, m/s^2
+    controlled: np.ndarray  # (n_a,) bool; False: u_i = 0, no assignment
+    available: np.ndarray  # (n_s,) bool; False: alpha[j, :] = 0
+    c_assign: float = 1e5
+    l_slack: float = 1e-5
+    kappa: float = 1e5
+    delta_max: float = 1e4
+    matched_slack_cap: float = float("inf")
+    scale_17d: bool = False
+    cbf_enabled: bool = True
+
+    @property
+    def n_a(self) -> int:
+        return int(self.m.shape[1])
+
+    @property
+    def n_s(self) -> int:
+        return int(self.m.shape[0])
+
+    @property
+    def pi(self) -> np.ndarray:
+        return 1 - np.asarray(self.m, dtype=int)
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.cbf_pairs.shape[0]) if self.cbf_enabled else 0
+
+    @property
+    def has_cap(self) -> bool:
+        return bool(np.isfinite(self.matched_slack_cap))
+
+    def n_variables(self) -> int:
+        """3 n_a + 2 n_a n_s, as counted by the size-limited gurobipy licence."""
+        return 3 * self.n_a + 2 * self.n_a * self.n_s
+
+    # ---- pure evaluation of a candidate point ------------------------------------------
+    def objective(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
+        """(17a) at (u, delta, alpha)."""
+        assign = float(self.c_assign * np.sum(self.pi * alpha))
+        effort = float(np.sum(u**2))
+        slack = float(self.l_slack * np.sum(self.m.T * delta**2))
+        return assign + effort + slack
+
+    def max_violation(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
+        """Largest violation of (17b)-(17h) at the point, in the rows' own units (17d unscaled
+        divided by kappa, i.e. in slack units); alpha must be 0/1 (rounded by the caller)."""
+        viol = [0.0]
+        xi = self.xi[:, None]
+        viol.append(float(np.max(np.abs(u) - xi)))
+        ctl = self.controlled
+        if np.any(~ctl):
+            viol.append(float(np.max(np.abs(u[~ctl]))))
+        viol.append(float(np.max(-delta)))
+        viol.append(float(np.max(delta - self.delta_max)))
+        lhs = np.einsum("ija,ia->ij", self.clf_b, u) - delta
+        rows = ctl[:, None] & np.ones_like(lhs, dtype=bool)
+        if rows.any():
+            viol.append(float(np.max((lhs - self.clf_rhs)[rows])))
+        if self.n_pairs:
+            i, k = self.cbf_pairs[:, 0], self.cbf_pairs[:, 1]
+            lhs_c = np.einsum("pa,pa->p", self.cbf_g, u[i] - u[k])
+            viol.append(float(np.max(lhs_c - self.cbf_rhs)))
+        # (17d) in slack units: kappa (delta_ij - dmax (1 - alpha_ji)) - delta_im <= 0, / kappa
+        a = alpha.T  # (n_a, n_s)
+        cap = delta - self.delta_max * (1 - a)  # (n_a, n_s)
+        for j in range(self.n_s):
+            others = np.delete(delta, j, axis=1)
+            if others.size:
+                viol.append(float(np.max(cap[:, [j]] - others / self.kappa)))
+        if self.has_cap:
+            viol.append(float(np.max(delta - self.matched_slack_cap - self.delta_max * (1 - a))))
+        col = alpha.sum(axis=0)
+        viol.append(float(np.max(np.abs(col - ctl.astype(float)))))
+        viol.append(float(np.max(alpha.sum(axis=1) - 1)))
+        if np.any(~self.available):
+            viol.append(float(np.max(alpha[~self.available])))
+        return max(viol)
+
+
+@dataclass
+class Solution:
+    """A backend's answer. ``status``: optimal, infeasible, timeout, error."""
+
+    status: str
+    u: np.ndarray | None = None
+    delta: np.ndarray | None = None
+    alpha: np.ndarray | None = None  # (n_s, n_a), rounded to 0/1
+    objective: float | None = None
+    solver_time_s: float = 0.0
+    message: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "optimal" and self.u is not None
+
+    def assignment(self) -> np.ndarray:
+        """(n_a,) 0-based USV index per UAV, -1 where a UAV has none."""
+        assert self.alpha is not None
+        out = np.full(self.alpha.shape[1], -1, dtype=int)
+        for i in range(self.alpha.shape[1]):
+            col = np.flatnonzero(self.alpha[:, i] > 0.5)
+            if col.size:
+                out[i] = int(col[0])
+        return out
+
+
+class BackendUnavailable(RuntimeError):
+    """The backend cannot be used here (not installed, licence refuses the model size)."""
+
+
+def assignment_to_alpha(assign: np.ndarray, n_s: int) -> np.ndarray:
+    """(n_s, n_a) 0/1 alpha from a 0-based USV index per UAV (-1: none)."""
+    alpha = np.zeros((n_s, len(assign)))
+    for i, j in enumerate(assign):
+        if j >= 0:
+            alpha[j, i] = 1.0
+    return alpha
