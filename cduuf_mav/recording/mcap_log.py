@@ -1,0 +1,417 @@
+"""The ground station's inputs and decisions as MCAP with JSON-schema channels.
+
+Channels (message encoding ``json``, schema encoding ``jsonschema``; see ``docs/recording.md``):
+
+- ``/cduuf/gcs/snapshot``: the :class:`~cduuf_mav.fleet.FleetSnapshot` given to each tick,
+  lossless (floats written shortest-round-trip; non-finite values as ``null``).
+- ``/cduuf/gcs/tick``: the :class:`~cduuf_mav.fleet.TickResult` of that tick (assignment,
+  accelerations ENU m/s^2, diagnostics); ``tick`` pairs it with its snapshot.
+- ``/cduuf/uav/<id>/setpoint``: the acceleration commanded to each controlled UAV (ENU and NED).
+- ``/cduuf/usv/<id>/state``: each USV sample received (the Zenoh payload, as received).
+- ``/cduuf/note``: free text (recorder warnings, operator notes).
+
+MCAP Metadata ``cduuf.recording`` / ``cduuf.config`` / ``cduuf.versions`` hold the manifest
+fields, the controller configuration and package versions; the configuration is also attached as
+``config.toml`` (exact, infinities included). Log times are nanoseconds since the Unix epoch.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO, Mapping, Sequence
+
+import msgspec
+import numpy as np
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
+
+TOPIC_SNAPSHOT = "/cduuf/gcs/snapshot"
+TOPIC_TICK = "/cduuf/gcs/tick"
+TOPIC_NOTE = "/cduuf/note"
+SCHEMA_VERSION = 1
+
+
+def topic_setpoint(uav_id: int) -> str:
+    return f"/cduuf/uav/{int(uav_id)}/setpoint"
+
+
+def topic_usv(usv_id: int) -> str:
+    return f"/cduuf/usv/{int(usv_id)}/state"
+
+
+_NUM = {"type": ["number", "null"]}
+_VEC3 = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
+_MAT3 = {"type": "array", "items": _VEC3}
+_MATF = {"type": "array", "items": {"type": "array", "items": _NUM}}
+_XYZ = {"type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}, "required": ["x", "y", "z"]}
+_IDS = {"type": "array", "items": {"type": "integer"}}
+_BOOLS = {"type": "array", "items": {"type": "boolean"}}
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "cduuf.FleetSnapshot": {
+        "title": "cduuf.FleetSnapshot",
+        "description": "Input of one control tick. ENU world frame (m, m/s, m/s^2), ids 1-based; "
+        "row k of a UAV array belongs to uav_ids[k]; feature columns in the recording's feature order. "
+        "null stands for a non-finite number.",
+        "type": "object",
+        "properties": {
+            "v": {"type": "integer", "const": SCHEMA_VERSION},
+            "tick": {"type": "integer", "description": "tick index from 0, pairs with /cduuf/gcs/tick"},
+            "t_s": {"type": "number", "description": "measurement time of the snapshot (s, ground-station clock)"},
+            "uav_ids": _IDS,
+            "uav_position_enu_m": _MAT3,
+            "uav_velocity_enu_mps": _MAT3,
+            "uav_features": _MATF,
+            "uav_accel_limit_mps2": {"type": "array", "items": _NUM},
+            "usv_ids": _IDS,
+            "usv_position_enu_m": _MAT3,
+            "usv_velocity_enu_mps": _MAT3,
+            "usv_accel_enu_mps2": _MAT3,
+            "usv_features": _MATF,
+            "usv_available": _BOOLS,
+            "uav_controlled": _BOOLS,
+        },
+        "required": ["tick", "t_s", "uav_ids", "uav_position_enu_m", "uav_velocity_enu_mps", "uav_features",
+                     "uav_accel_limit_mps2", "usv_ids", "usv_position_enu_m", "usv_velocity_enu_mps",
+                     "usv_accel_enu_mps2", "usv_features", "usv_available", "uav_controlled"],
+    },
+    "cduuf.TickResult": {
+        "title": "cduuf.TickResult",
+        "description": "Output of one control tick: acceleration per UAV (ENU m/s^2, rows as uav_ids), "
+        "assigned USV id per UAV (null: none) and solver diagnostics.",
+        "type": "object",
+        "properties": {
+            "v": {"type": "integer", "const": SCHEMA_VERSION},
+            "tick": {"type": "integer"},
+            "t_s": {"type": "number"},
+            "uav_ids": _IDS,
+            "assignment": {"type": "array", "items": {"type": ["integer", "null"]}},
+            "accel_enu_mps2": _MAT3,
+            "diagnostics": {
+                "type": "object",
+                "properties": {
+                    "status": {"type": "string", "enum": ["optimal", "infeasible", "timeout", "error", "invalid_input"]},
+                    "backend": {"type": "string"},
+                    "wall_time_s": _NUM,
+                    "solver_time_s": _NUM,
+                    "objective": _NUM,
+                    "fallback": {"type": "boolean"},
+                    "switched": {"type": "boolean"},
+                    "message": {"type": "string"},
+                },
+            },
+        },
+        "required": ["tick", "t_s", "assignment", "accel_enu_mps2", "diagnostics"],
+    },
+    "cduuf.Setpoint": {
+        "title": "cduuf.Setpoint",
+        "description": "Acceleration commanded to one UAV at one tick (m/s^2): ENU x east y north z up, and "
+        "NED as sent in SET_POSITION_TARGET_LOCAL_NED.",
+        "type": "object",
+        "properties": {
+            "tick": {"type": "integer"},
+            "t_s": {"type": "number"},
+            "uav_id": {"type": "integer"},
+            "assigned_usv": {"type": ["integer", "null"]},
+            "accel_enu_mps2": _XYZ,
+            "accel_ned_mps2": _XYZ,
+        },
+        "required": ["tick", "t_s", "uav_id", "accel_enu_mps2"],
+    },
+    "cduuf.UsvSample": {
+        "title": "cduuf.UsvSample",
+        "description": "One USV state sample as the ground station received it (payload: the decoded JSON "
+        "of cduuf/<fleet>/usv/<id>/state; raw: the payload text when it was not valid JSON).",
+        "type": "object",
+        "properties": {
+            "usv_id": {"type": "integer"},
+            "t_rx_unix_s": {"type": "number"},
+            "valid": {"type": "boolean"},
+            "payload": {},
+            "raw": {"type": ["string", "null"]},
+        },
+        "required": ["usv_id", "t_rx_unix_s", "valid"],
+    },
+    "cduuf.Note": {
+        "title": "cduuf.Note",
+        "type": "object",
+        "properties": {"level": {"type": "string"}, "text": {"type": "string"}},
+        "required": ["text"],
+    },
+}
+
+_enc = msgspec.json.Encoder()
+
+
+def _f(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _mat(a: np.ndarray) -> list[Any]:
+    """Nested lists of an array (non-finite entries become None via msgspec)."""
+    return np.asarray(a, dtype=float).tolist()
+
+
+def snapshot_to_dict(snap: FleetSnapshot, tick: int) -> dict[str, Any]:
+    """JSON-ready dict of a snapshot (lossless for finite floats)."""
+    return {
+        "v": SCHEMA_VERSION,
+        "tick": int(tick),
+        "t_s": float(snap.t_s),
+        "uav_ids": [int(i) for i in snap.uav_ids],
+        "uav_position_enu_m": _mat(snap.uav_position_enu_m),
+        "uav_velocity_enu_mps": _mat(snap.uav_velocity_enu_mps),
+        "uav_features": _mat(snap.uav_features),
+        "uav_accel_limit_mps2": _mat(snap.uav_accel_limit_mps2),
+        "usv_ids": [int(j) for j in snap.usv_ids],
+        "usv_position_enu_m": _mat(snap.usv_position_enu_m),
+        "usv_velocity_enu_mps": _mat(snap.usv_velocity_enu_mps),
+        "usv_accel_enu_mps2": _mat(snap.usv_accel_enu_mps2),
+        "usv_features": _mat(snap.usv_features),
+        "usv_available": [bool(b) for b in np.asarray(snap.usv_available)],
+        "uav_controlled": [bool(b) for b in np.asarray(snap.uav_controlled)],
+    }
+
+
+def _arr(x: Any, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.array([[np.nan if v is None else v for v in row] for row in x] if len(shape) == 2 else
+                 [np.nan if v is None else v for v in x], dtype=float)
+    return a.reshape(shape)
+
+
+def snapshot_from_dict(d: Mapping[str, Any]) -> FleetSnapshot:
+    """Inverse of :func:`snapshot_to_dict` (``null`` read back as NaN)."""
+    uav_ids = tuple(int(i) for i in d["uav_ids"])
+    usv_ids = tuple(int(j) for j in d["usv_ids"])
+    n_a, n_s = len(uav_ids), len(usv_ids)
+    n_f = len(d["uav_features"][0]) if n_a else (len(d["usv_features"][0]) if n_s else 0)
+    return FleetSnapshot(
+        t_s=float(d["t_s"]),
+        uav_ids=uav_ids,
+        uav_position_enu_m=_arr(d["uav_position_enu_m"], (n_a, 3)),
+        uav_velocity_enu_mps=_arr(d["uav_velocity_enu_mps"], (n_a, 3)),
+        uav_features=_arr(d["uav_features"], (n_a, n_f)),
+        uav_accel_limit_mps2=_arr(d["uav_accel_limit_mps2"], (n_a,)),
+        usv_ids=usv_ids,
+        usv_position_enu_m=_arr(d["usv_position_enu_m"], (n_s, 3)),
+        usv_velocity_enu_mps=_arr(d["usv_velocity_enu_mps"], (n_s, 3)),
+        usv_accel_enu_mps2=_arr(d["usv_accel_enu_mps2"], (n_s, 3)),
+        usv_features=_arr(d["usv_features"], (n_s, n_f)),
+        usv_available=np.array(d["usv_available"], dtype=bool),
+        uav_controlled=np.array(d["uav_controlled"], dtype=bool),
+    )
+
+
+def result_to_dict(result: TickResult, tick: int, t_s: float, uav_ids: Sequence[int]) -> dict[str, Any]:
+    dg = result.diagnostics
+    n_a = len(uav_ids)
+    return {
+        "v": SCHEMA_VERSION,
+        "tick": int(tick),
+        "t_s": float(t_s),
+        "uav_ids": [int(i) for i in uav_ids],
+        "assignment": [None if a is None else int(a) for a in result.assignment],
+        "accel_enu_mps2": np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3).tolist(),
+        "diagnostics": {
+            "status": str(dg.status),
+            "backend": str(dg.backend),
+            "wall_time_s": _f(dg.wall_time_s),
+            "solver_time_s": _f(dg.solver_time_s),
+            "objective": None if dg.objective is None else _f(dg.objective),
+            "fallback": bool(dg.fallback),
+            "switched": bool(dg.switched),
+            "message": str(dg.message),
+        },
+    }
+
+
+def result_from_dict(d: Mapping[str, Any]) -> TickResult:
+    dg = d.get("diagnostics") or {}
+    nan = float("nan")
+    diag = TickDiagnostics(
+        status=dg.get("status", "error"),
+        backend=dg.get("backend", "?"),
+        wall_time_s=nan if dg.get("wall_time_s") is None else float(dg["wall_time_s"]),
+        solver_time_s=nan if dg.get("solver_time_s") is None else float(dg["solver_time_s"]),
+        objective=None if dg.get("objective") is None else float(dg["objective"]),
+        fallback=bool(dg.get("fallback", False)),
+        switched=bool(dg.get("switched", False)),
+        message=str(dg.get("message", "")),
+    )
+    acc = d["accel_enu_mps2"]
+    return TickResult(
+        accel_enu_mps2=_arr(acc, (len(acc), 3)),
+        assignment=tuple(None if a is None else int(a) for a in d["assignment"]),
+        diagnostics=diag,
+    )
+
+
+def setpoint_dicts(snap: FleetSnapshot, result: TickResult, tick: int) -> list[tuple[int, dict[str, Any]]]:
+    """One ``cduuf.Setpoint`` per controlled UAV: (uav_id, message)."""
+    acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(snap.n_uav, 3)
+    out = []
+    for k, uid in enumerate(snap.uav_ids):
+        if not bool(np.asarray(snap.uav_controlled)[k]):
+            continue
+        e, n, u = (_f(v) for v in acc[k])
+        out.append((int(uid), {
+            "tick": int(tick),
+            "t_s": float(snap.t_s),
+            "uav_id": int(uid),
+            "assigned_usv": result.assignment[k] if k < len(result.assignment) else None,
+            "accel_enu_mps2": {"x": e, "y": n, "z": u},
+            "accel_ned_mps2": {"x": n, "y": e, "z": None if u is None else -u},
+        }))
+    return out
+
+
+# ---- writer ------------------------------------------------------------------------------
+
+
+class McapLogWriter:
+    """Writes the channels above. Not thread-safe on its own (the Recorder serialises calls)."""
+
+    def __init__(self, path: str | Path, chunk_size: int = 1 << 18, compression: str = "zstd") -> None:
+        self.path = Path(path)
+        self._f: BinaryIO = open(self.path, "wb")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=comp)
+        self._w.start(profile="", library="cduuf-mav recording")
+        self._schema_ids: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self.messages_written = 0
+        self._closed = False
+
+    def _channel(self, topic: str, schema_name: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schema_ids.get(schema_name)
+            if sid is None:
+                sid = self._w.register_schema(schema_name, "jsonschema", _enc.encode(SCHEMAS[schema_name]))
+                self._schema_ids[schema_name] = sid
+            cid = self._w.register_channel(topic, "json", sid)
+            self._channels[topic] = cid
+        return cid
+
+    def write(self, topic: str, schema_name: str, data: bytes | Mapping[str, Any], log_time_ns: int) -> None:
+        """One message; ``data`` is JSON bytes or a dict to encode."""
+        cid = self._channel(topic, schema_name)
+        payload = data if isinstance(data, (bytes, bytearray)) else _enc.encode(data)
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        self._w.add_message(cid, log_time=int(log_time_ns), data=bytes(payload), publish_time=int(log_time_ns), sequence=seq)
+        self.messages_written += 1
+
+    def metadata(self, name: str, values: Mapping[str, Any]) -> None:
+        """MCAP Metadata record (values stringified; dicts/lists as JSON)."""
+        md = {str(k): (v if isinstance(v, str) else _enc.encode(v).decode()) for k, v in values.items()}
+        self._w.add_metadata(name, md)
+
+    def attach(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> None:
+        self._w.add_attachment(int(log_time_ns), int(log_time_ns), name, media_type, bytes(data))
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self._w.finish()
+            finally:
+                self._f.close()
+
+
+# ---- reader ------------------------------------------------------------------------------
+
+
+@dataclass
+class RecordedTick:
+    """One recorded tick: what the controller was given and what it answered."""
+
+    tick: int
+    log_time_ns: int
+    snapshot: FleetSnapshot
+    result: TickResult | None
+
+
+@dataclass
+class McapReadResult:
+    """What :func:`read_mcap` could read, in file order, and what went wrong."""
+
+    path: str
+    ticks: list[RecordedTick] = field(default_factory=list)
+    usv_samples: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    notes: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    topics: dict[str, int] = field(default_factory=dict)
+    messages: int = 0
+    bad_messages: int = 0
+    error: str | None = None
+
+    @property
+    def truncated(self) -> bool:
+        return self.error is not None
+
+
+def read_mcap(path: str | Path, *, with_usv: bool = True) -> McapReadResult:
+    """Read a recording's MCAP sequentially (no index needed), tolerating a file cut short or
+    corrupt: everything before the damage is returned and ``error`` says what happened.
+    Ticks come back in tick order; a snapshot without its tick result has ``result`` None."""
+    p = Path(path)
+    res = McapReadResult(path=str(p))
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        res.error = f"{p}: cannot read: {exc.strerror or exc}"
+        return res
+    channels: dict[int, str] = {}
+    snaps: dict[int, tuple[int, FleetSnapshot]] = {}
+    results: dict[int, TickResult] = {}
+    dec = msgspec.json.Decoder()
+    saw_footer = False
+    try:
+        reader = StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=False, validate_crcs=True)
+        for rec in reader.records:
+            if isinstance(rec, Channel):
+                channels[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                topic = channels.get(rec.channel_id, "?")
+                res.messages += 1
+                res.topics[topic] = res.topics.get(topic, 0) + 1
+                try:
+                    if topic == TOPIC_SNAPSHOT:
+                        d = dec.decode(rec.data)
+                        snaps[int(d["tick"])] = (rec.log_time, snapshot_from_dict(d))
+                    elif topic == TOPIC_TICK:
+                        d = dec.decode(rec.data)
+                        results[int(d["tick"])] = result_from_dict(d)
+                    elif with_usv and topic.startswith("/cduuf/usv/"):
+                        res.usv_samples.append((rec.log_time, dec.decode(rec.data)))
+                    elif topic == TOPIC_NOTE:
+                        res.notes.append((rec.log_time, dec.decode(rec.data)))
+                except (msgspec.DecodeError, KeyError, TypeError, ValueError, IndexError):
+                    res.bad_messages += 1
+            elif isinstance(rec, Metadata):
+                res.metadata[rec.name] = dict(rec.metadata)
+            elif isinstance(rec, Attachment):
+                res.attachments[rec.name] = bytes(rec.data)
+            elif type(rec).__name__ == "Footer":
+                saw_footer = True
+    except Exception as exc:  # noqa: BLE001 - the mcap library raises many kinds on damage
+        res.error = f"{p}: MCAP cut short or corrupt after {res.messages} messages ({type(exc).__name__}: {exc})"
+    if res.error is None and not saw_footer:
+        res.error = f"{p}: MCAP has no footer (recording not closed); {res.messages} messages read"
+    for k in sorted(snaps):
+        t, s = snaps[k]
+        res.ticks.append(RecordedTick(k, t, s, results.get(k)))
+    return res
