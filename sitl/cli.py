@@ -1,0 +1,185 @@
+"""``cduuf sitl``: run N emulated PX4-flavoured UAV autopilots in one process.
+
+Instance i (0-based, from ``--instance``) has system id 1+i and PX4 SITL's ports: API link from
+``--api-local-base``+i (14580) to ``--api-remote-base``+i (14540), GCS link from
+``--gcs-local-base``+i (18570) to ``--gcs-port`` (14550; 0 disables it). With a ``--scenario`` the
+UAVs take its landing features, acceleration limits and (seeded) start states; a UAV starting
+above the surface is armed and holding position.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from sitl.host import (
+    DEFAULT_API_LOCAL_BASE,
+    DEFAULT_API_REMOTE_BASE,
+    DEFAULT_DATUM,
+    DEFAULT_GCS_LOCAL_BASE,
+    DEFAULT_GCS_PORT,
+    Host,
+    UavConfig,
+)
+from sitl.vehicle import Disturbance
+
+log = logging.getLogger("sitl")
+
+
+def _kv(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a number") from None
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    try:
+        parts = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z numbers, got {text!r}") from None
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
+    return parts  # type: ignore[return-value]
+
+
+def _port(text: str) -> int:
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range: {p}")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="cduuf sitl", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--count", type=int, default=None, help="number of UAVs (default: all of the scenario's, else 1)")
+    ap.add_argument("--instance", type=int, default=0, help="first instance index i (system id 1+i)")
+    ap.add_argument("--scenario", default=None, help="scenario name or .toml path (features, limits, starts)")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the scenario's random starts")
+    ap.add_argument("--start-on-ground", action="store_true", help="put every UAV on the surface (z = 0), disarmed")
+    ap.add_argument("--api-remote-base", type=_port, default=DEFAULT_API_REMOTE_BASE)
+    ap.add_argument("--api-local-base", type=_port, default=DEFAULT_API_LOCAL_BASE)
+    ap.add_argument("--gcs-local-base", type=_port, default=DEFAULT_GCS_LOCAL_BASE)
+    ap.add_argument("--gcs-port", type=_port, default=None, help=f"GCS remote port (default {DEFAULT_GCS_PORT}; 0 = off)")
+    ap.add_argument("--bind", default="127.0.0.1", help="local address to bind (default 127.0.0.1)")
+    ap.add_argument("--remote-host", default="127.0.0.1", help="address of the API/GCS peers")
+    ap.add_argument("--physics-hz", type=float, default=100.0, help="integration rate (Hz)")
+    ap.add_argument("--rate", type=_kv, action="append", default=[], metavar="MSG=HZ",
+                    help="API-link telemetry rate override, e.g. ATTITUDE=50 (0 = off)")
+    ap.add_argument("--gcs-rate", type=_kv, action="append", default=[], metavar="MSG=HZ")
+    ap.add_argument("--param", type=_kv, action="append", default=[], metavar="NAME=VALUE",
+                    help="parameter override for every UAV, e.g. COM_OF_LOSS_T=0.5")
+    ap.add_argument("--accel-limit", type=float, default=None, help="override xi (m/s^2) for every UAV")
+    ap.add_argument("--wind", type=_vec3, default=(0.0, 0.0, 0.0), metavar="E,N,U",
+                    help="constant wind disturbance acceleration (m/s^2, ENU)")
+    ap.add_argument("--gust", type=float, default=0.0, help="gust (Gauss-Markov) sigma, m/s^2")
+    ap.add_argument("--noise-pos", type=float, default=0.0, help="position sensor noise sigma, m")
+    ap.add_argument("--noise-vel", type=float, default=0.0, help="velocity sensor noise sigma, m/s")
+    ap.add_argument("--disturbance-seed", type=int, default=0)
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--log-level", default="INFO")
+    return ap
+
+
+def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
+    """The UavConfigs the options describe; raises ValueError with a clear message."""
+    features: list[dict[str, float]] = []
+    limits: list[float] = []
+    starts: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
+    datum = DEFAULT_DATUM
+    if args.scenario is not None:
+        from cduuf_mav.scenario import load_scenario
+
+        sc = load_scenario(args.scenario)
+        datum = tuple(sc.datum)  # type: ignore[assignment]
+        pos, vel = sc.uav_initial_states(args.seed)
+        for k, u in enumerate(sc.uavs):
+            features.append(dict(u.features))
+            limits.append(u.accel_limit_mps2)
+            starts.append((tuple(pos[k]), tuple(vel[k])))
+        count = args.count if args.count is not None else len(sc.uavs) - args.instance
+        if args.instance < 0 or args.instance + count > len(sc.uavs):
+            raise ValueError(f"scenario {sc.name} has {len(sc.uavs)} UAVs; instances "
+                             f"{args.instance}..{args.instance + count - 1} do not exist")
+    else:
+        count = args.count if args.count is not None else 1
+    if count < 1 or args.instance < 0 or args.instance + count > 254:
+        raise ValueError("need count >= 1 and instances within 0..253 (system ids 1..254)")
+    if args.noise_pos < 0 or args.noise_vel < 0 or args.gust < 0:
+        raise ValueError("noise and gust sigmas must be >= 0")
+    gcs_port = DEFAULT_GCS_PORT if args.gcs_port is None else args.gcs_port
+    api_ports = {args.api_remote_base + i for i in range(args.instance, args.instance + count)}
+    if gcs_port and gcs_port in api_ports:
+        if args.gcs_port is None:
+            log.warning("instance %d's API port %d is the GCS port: GCS link disabled (pass --gcs-port)",
+                        gcs_port - args.api_remote_base, gcs_port)
+            gcs_port = 0
+        else:
+            raise ValueError(f"--gcs-port {gcs_port} collides with an API remote port")
+    params = dict(args.param)
+    out = []
+    for i in range(args.instance, args.instance + count):
+        if features:
+            f, lim = features[i], limits[i]
+            p0, v0 = starts[i]
+        else:
+            f, lim = {"size_m": 0.3, "energy_wh": 70.0}, 10.0
+            p0, v0 = (5.0 * i, 0.0, 0.0), (0.0, 0.0, 0.0)
+        if args.start_on_ground:
+            p0, v0 = (p0[0], p0[1], 0.0), (0.0, 0.0, 0.0)
+        if args.accel_limit is not None:
+            lim = args.accel_limit
+        out.append(UavConfig(
+            instance=i, position_enu_m=p0, velocity_enu_mps=v0, features=f, accel_limit_mps2=lim,  # type: ignore[arg-type]
+            api_remote_base=args.api_remote_base, api_local_base=args.api_local_base,
+            gcs_local_base=args.gcs_local_base, gcs_port=gcs_port, bind_host=args.bind,
+            remote_host=args.remote_host, api_rates_hz=dict(args.rate), gcs_rates_hz=dict(args.gcs_rate),
+            params=params, datum=datum,
+            disturbance=Disturbance(wind_acc_mps2=args.wind, gust_sigma_mps2=args.gust, noise_pos_m=args.noise_pos,
+                                    noise_vel_mps=args.noise_vel, seed=args.disturbance_seed + i)))
+    return out
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``cduuf sitl``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        configs = configs_from_args(args)
+        host = Host(args.physics_hz)
+    except (ValueError, OSError) as exc:
+        print(f"cduuf sitl: {exc}", file=sys.stderr)
+        return 2
+    try:
+        for cfg in configs:
+            host.add_uav(cfg)
+    except (ValueError, OSError) as exc:
+        print(f"cduuf sitl: {exc}", file=sys.stderr)
+        host.stop()
+        return 2
+    for cfg in configs:
+        lk = cfg.links()
+        log.info("UAV instance %d sysid %d: api %s:%d -> %s:%d%s", cfg.instance, 1 + cfg.instance,
+                 *lk[0].local, *lk[0].remote,
+                 f", gcs {lk[1].local[1]} -> {lk[1].remote[0]}:{lk[1].remote[1]}" if len(lk) > 1 else "")
+    signal.signal(signal.SIGTERM, lambda *_: host.request_stop())
+    try:
+        host.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for n in host.nodes:
+            if n.rejects:
+                log.info("sysid %d rejected %d inputs: %s", n.sysid, n.rejects, n.counters)
+        host.stop()
+    return 0

@@ -1,0 +1,648 @@
+"""The MAVLink face of one emulated vehicle: its UDP links, telemetry scheduler, and the command,
+parameter and offboard protocols (PX4 conventions, MAVLink 2).
+
+A node owns one or more links (a non-blocking UDP socket bound to a local port that sends to a
+fixed remote address, as PX4 SITL does) and the vehicle behind it. It never blocks and never
+raises on input: the host calls ``on_datagram`` for each datagram received and ``send_due`` on
+each scheduler pass. Frames are NED on the wire, ENU in the vehicle (``cduuf_mav.frames``).
+
+Every datagram is framed and decoded on its own (no parser state carries over between UDP
+datagrams, so a truncated one cannot corrupt the next). Rejects are counted by kind in
+``counters``, logged at most every ``LOG_EVERY_S``, reported in SYS_STATUS.errors_comm, and
+announced in a STATUSTEXT (at most every 5 s) when they grow.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import socket
+import struct
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as ml  # noqa: E402
+
+from cduuf_mav.frames import LocalTangentPlane  # noqa: E402
+from sitl.params import INT32, ParamError, ParamStore  # noqa: E402
+from sitl.px4_modes import FlightMode, mode_from_do_set_mode  # noqa: E402
+from sitl.vehicle import (  # noqa: E402
+    ACCEPTED,
+    DENIED,
+    GRAVITY,
+    LANDED_ON_GROUND,
+    TEMPORARILY_REJECTED,
+    UNSUPPORTED,
+    SetpointError,
+    setpoint_from_ned,
+)
+
+log = logging.getLogger("sitl")
+
+LOG_EVERY_S = 10.0
+STATUSTEXT_EVERY_S = 5.0
+DUPLICATE_WINDOW_S = 2.5  # a command repeated within this window gets the first answer again
+MAX_PEERS = 4
+
+# PX4 "onboard" defaults on the API link and "normal" defaults on the GCS link (Hz; PX4
+# mavlink_main.cpp). HEARTBEAT is 1 Hz everywhere.
+API_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "ATTITUDE": 100.0,
+    "BATTERY_STATUS": 0.5,
+    "HOME_POSITION": 0.5,
+}
+GCS_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "ATTITUDE": 15.0,
+    "BATTERY_STATUS": 0.5,
+    "HOME_POSITION": 0.5,
+}
+BOAT_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "LOCAL_POSITION_NED": 10.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "BATTERY_STATUS": 1.0,
+}
+
+_SENSORS = (
+    ml.MAV_SYS_STATUS_SENSOR_3D_GYRO | ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL | ml.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | ml.MAV_SYS_STATUS_SENSOR_GPS
+    | ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | ml.MAV_SYS_STATUS_SENSOR_YAW_POSITION | ml.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | ml.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | ml.MAV_SYS_STATUS_SENSOR_BATTERY | ml.MAV_SYS_STATUS_AHRS | ml.MAV_SYS_STATUS_PREARM_CHECK
+)
+_CAPABILITIES = (
+    ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | ml.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | ml.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | ml.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
+PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release, as PX4 packs it
+UID_PREFIX = 0x4344_5546_0000_0000  # "CDUF": uid = prefix | (instance << 16) | sysid
+
+REJECT_KINDS = ("garbage", "truncated", "bad_crc", "unknown_msg", "bad_setpoint", "bad_command",
+                "bad_param", "unsupported_cmd")
+
+
+def _f2i_bytes(v: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", v))[0]
+
+
+def _i2f_bytes(v: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", int(v)))[0]
+
+
+class VehicleLike(Protocol):
+    """What the node needs from a vehicle (``sitl.vehicle.Vehicle`` or ``sitl.boat.Boat``)."""
+
+    params: ParamStore
+    pos: list[float]
+    vel: list[float]
+    acc: list[float]
+    yaw_enu_rad: float
+    armed: bool
+    mode: Any
+    landed_state: int
+    failsafe: bool
+    home: tuple[float, float, float]
+    events: list[tuple[int, str]]
+
+
+@dataclass
+class LinkSpec:
+    """One UDP link: bind ``local`` and send to ``remote`` (host, port); ``rates_hz`` per message."""
+
+    name: str
+    local: tuple[str, int]
+    remote: tuple[str, int]
+    rates_hz: dict[str, float] = field(default_factory=dict)
+
+
+class Link:
+    """A bound UDP socket with its remote, its own MAVLink sequence and stream schedule."""
+
+    def __init__(self, spec: LinkSpec, sysid: int, compid: int, now: float) -> None:
+        self.spec = spec
+        self.remote = spec.remote
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(spec.local)
+        except OSError as exc:
+            self.sock.close()
+            raise OSError(f"{spec.name} link: cannot bind UDP {spec.local[0]}:{spec.local[1]}: {exc}") from exc
+        self.sock.setblocking(False)
+        self.mav = ml.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.peers: dict[tuple[str, int], float] = {}  # extra GCS peers heard, -> last heartbeat t
+        # [next_due_s, interval_s, message name]; interval 0 = off
+        self.streams: dict[str, list[float]] = {}
+        for name, hz in spec.rates_hz.items():
+            self.set_rate(name, hz, now)
+        self.tx = 0
+        self.tx_errors = 0
+
+    def set_rate(self, name: str, hz: float, now: float) -> None:
+        if hz > 0 and math.isfinite(hz):
+            interval = 1.0 / hz
+            old = self.streams.get(name)
+            due = now if old is None or old[1] == 0 else min(old[0], now + interval)
+            self.streams[name] = [due, interval]
+        else:
+            self.streams[name] = [math.inf, 0.0]
+
+    def send(self, msg: Any, to: tuple[str, int] | None = None) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        targets = [to] if to is not None else [self.remote, *self.peers]
+        for addr in targets:
+            try:
+                self.sock.sendto(buf, addr)
+                self.tx += 1
+            except OSError:
+                self.tx_errors += 1
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class MavlinkNode:
+    """One vehicle's MAVLink endpoint (see the module docstring).
+
+    ``profile`` is ``"uav"`` (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4) or ``"boat"``
+    (MAV_TYPE_SURFACE_BOAT; ``boat_autopilot`` ``"ardupilot"`` (Rover heartbeat, AUTO mode) or
+    ``"px4"``). ``clock`` is the host's monotonic clock in s.
+    """
+
+    def __init__(self, vehicle: VehicleLike, sysid: int, links: list[LinkSpec], datum: tuple[float, float, float],
+                 clock: Callable[[], float] = time.monotonic, instance: int = 0, profile: str = "uav",
+                 boat_autopilot: str = "ardupilot", noise: Callable[[], tuple[float, float]] | None = None) -> None:
+        if not 1 <= sysid <= 254:
+            raise ValueError(f"system id must be in 1..254, got {sysid}")
+        self.vehicle = vehicle
+        self.sysid = sysid
+        self.compid = 1
+        self.instance = instance
+        self.profile = profile
+        self.boat_autopilot = boat_autopilot
+        self.clock = clock
+        self.t_boot = clock()
+        self.datum = datum
+        self.ltp = LocalTangentPlane(datum)
+        self.uid = UID_PREFIX | ((instance & 0xFFFF) << 16) | sysid
+        self.links: list[Link] = []
+        try:
+            for spec in links:
+                self.links.append(Link(spec, sysid, self.compid, self.t_boot))
+        except OSError:
+            self.close()
+            raise
+        self.decoder = ml.MAVLink(None, srcSystem=sysid, srcComponent=self.compid)
+        self.decoder.robust_parsing = True
+        self.counters: dict[str, int] = {k: 0 for k in REJECT_KINDS}
+        self.counters.update(rx_datagrams=0, rx_frames=0, other_target=0, setpoints=0, commands=0)
+        self._cmd_cache: dict[tuple, tuple[int, float]] = {}
+        self._last_log_t = -math.inf
+        self._last_text_t = -math.inf
+        self._rejects_announced = 0
+        self._noise = noise
+        self.last_setpoint_rx_t = -math.inf
+        # instrumentation for latency benchmarks: (time the setpoint arrived, time it first
+        # influenced a LOCAL_POSITION_NED sent) -- set by the host
+        self.on_setpoint_hook: Callable[[float], None] | None = None
+
+    # ---- bookkeeping ----------------------------------------------------------------------
+    @property
+    def rejects(self) -> int:
+        """Total rejected inputs (all kinds in REJECT_KINDS)."""
+        c = self.counters
+        return sum(c[k] for k in REJECT_KINDS)
+
+    def sockets(self) -> list[socket.socket]:
+        return [lk.sock for lk in self.links]
+
+    def close(self) -> None:
+        for lk in self.links:
+            lk.close()
+
+    def time_boot_ms(self, now: float) -> int:
+        return int((now - self.t_boot) * 1000.0) & 0xFFFFFFFF
+
+    def _reject(self, kind: str, now: float) -> None:
+        self.counters[kind] += 1
+        if now - self._last_log_t >= LOG_EVERY_S:
+            self._last_log_t = now
+            log.warning("sysid %d: rejected input so far: %s", self.sysid,
+                        {k: v for k, v in self.counters.items() if k in REJECT_KINDS and v})
+
+    # ---- input ----------------------------------------------------------------------------
+    def on_datagram(self, link: Link, data: bytes, addr: tuple[str, int], now: float) -> None:
+        """Frame, decode and handle one UDP datagram. Never raises."""
+        self.counters["rx_datagrams"] += 1
+        n = len(data)
+        i = 0
+        skipped = False
+        while i < n:
+            b = data[i]
+            if b == 0xFD:
+                if n - i < 12:
+                    self._reject("truncated", now)
+                    return
+                flen = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            elif b == 0xFE:
+                if n - i < 8:
+                    self._reject("truncated", now)
+                    return
+                flen = 8 + data[i + 1]
+            else:
+                if not skipped:
+                    skipped = True
+                    self._reject("garbage", now)
+                i += 1
+                continue
+            if i + flen > n:
+                self._reject("truncated", now)
+                return
+            frame = data[i:i + flen]
+            try:
+                msg = self.decoder.decode(bytearray(frame))
+            except ml.MAVError as exc:
+                self._reject("unknown_msg" if "unknown MAVLink message" in str(exc) else "bad_crc", now)
+                i += 1  # resynchronise on the next magic byte
+                continue
+            except Exception:  # noqa: BLE001 - decoder failure on hostile input
+                self._reject("bad_crc", now)
+                i += 1
+                continue
+            i += flen
+            self.counters["rx_frames"] += 1
+            try:
+                self._handle(link, msg, addr, now)
+            except Exception:  # noqa: BLE001 - a handler bug must not stop the vehicle
+                log.exception("sysid %d: error handling %s", self.sysid, msg.get_type())
+                self._reject("bad_command", now)
+
+    def _for_me(self, msg: Any) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.sysid) or tc not in (0, self.compid):
+            self.counters["other_target"] += 1
+            return False
+        return True
+
+    def _handle(self, link: Link, msg: Any, addr: tuple[str, int], now: float) -> None:
+        mid = msg.get_msgId()
+        src = msg.get_srcSystem()
+        if src == self.sysid and msg.get_srcComponent() == self.compid:
+            return  # our own echo
+        if mid == ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            if msg.target_system != self.sysid:  # PX4 wants the exact system id here
+                self.counters["other_target"] += 1
+                return
+            self._on_setpoint(msg, now)
+        elif mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
+            if msg.type == ml.MAV_TYPE_GCS and addr != link.remote:
+                if addr in link.peers or len(link.peers) < MAX_PEERS:
+                    link.peers[addr] = now
+        elif mid in (ml.MAVLINK_MSG_ID_COMMAND_LONG, ml.MAVLINK_MSG_ID_COMMAND_INT):
+            if self._for_me(msg):
+                self._on_command(link, msg, addr, now)
+        elif mid == ml.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            if self._for_me(msg):
+                self._send_all_params(link, addr)
+        elif mid == ml.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
+            if self._for_me(msg):
+                self._on_param_read(link, msg, addr, now)
+        elif mid == ml.MAVLINK_MSG_ID_PARAM_SET:
+            if self._for_me(msg):
+                self._on_param_set(link, msg, addr, now)
+        elif mid == ml.MAVLINK_MSG_ID_PING:
+            if msg.target_system == 0 and msg.target_component == 0:
+                link.send(link.mav.ping_encode(msg.time_usec, msg.seq, src, msg.get_srcComponent()), addr)
+        elif mid == ml.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.tc1 == 0:
+                link.send(link.mav.timesync_encode(int(now * 1e9), msg.ts1), addr)
+        # everything else decoded fine but is not for us to act on (e.g. SYSTEM_TIME)
+
+    # ---- offboard -------------------------------------------------------------------------
+    def _on_setpoint(self, msg: Any, now: float) -> None:
+        v = self.vehicle
+        if self.profile != "uav":
+            self._reject("bad_setpoint", now)
+            return
+        frame = msg.coordinate_frame
+        try:
+            if frame == ml.MAV_FRAME_LOCAL_NED:
+                sp = setpoint_from_ned(msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
+                                       (msg.afx, msg.afy, msg.afz), msg.yaw)
+            elif frame == ml.MAV_FRAME_BODY_NED and msg.type_mask & 0b111 == 0b111:
+                # body velocity/acceleration (MAVSDK set_velocity_body): rotate by the heading
+                yaw_ned = math.pi / 2.0 - v.yaw_enu_rad
+                c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+                sp = setpoint_from_ned(msg.type_mask, (0.0, 0.0, 0.0),
+                                       (c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy, msg.vz),
+                                       (c * msg.afx - s * msg.afy, s * msg.afx + c * msg.afy, msg.afz), math.nan)
+            else:
+                raise SetpointError(f"coordinate_frame {frame} not supported")
+        except SetpointError:
+            v.rejected_setpoints += 1
+            self._reject("bad_setpoint", now)
+            return
+        self.counters["setpoints"] += 1
+        v.on_setpoint(sp, now - self.t_boot)
+        self.last_setpoint_rx_t = now
+        if self.on_setpoint_hook is not None:
+            self.on_setpoint_hook(now)
+
+    # ---- commands -------------------------------------------------------------------------
+    def _on_command(self, link: Link, msg: Any, addr: tuple[str, int], now: float) -> None:
+        self.counters["commands"] += 1
+        cmd = msg.command
+        if msg.get_msgId() == ml.MAVLINK_MSG_ID_COMMAND_INT:
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        else:
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        key = (src, cmd, tuple(repr(x) for x in p))
+        hit = self._cmd_cache.get(key)
+        if hit is not None and now - hit[1] < DUPLICATE_WINDOW_S and cmd not in (511, 512, 520):
+            result = hit[0]  # a retry of a command already executed: same answer, not re-executed
+        else:
+            result, after = self._execute(link, cmd, p, addr, now)
+            if len(self._cmd_cache) > 64:
+                self._cmd_cache = {k: h for k, h in self._cmd_cache.items() if now - h[1] < DUPLICATE_WINDOW_S}
+            self._cmd_cache[key] = (result, now)
+            link.send(link.mav.command_ack_encode(cmd, result, 0, 0, src[0], src[1]), addr)
+            if after is not None:
+                after()
+            return
+        link.send(link.mav.command_ack_encode(cmd, result, 0, 0, src[0], src[1]), addr)
+
+    def _execute(self, link: Link, cmd: int, p: tuple, addr: tuple[str, int],
+                 now: float) -> tuple[int, Callable[[], None] | None]:
+        """Run one command; returns (MAV_RESULT, what to send after the ACK or None)."""
+        v = self.vehicle
+        t = now - self.t_boot
+        if cmd == ml.MAV_CMD_REQUEST_MESSAGE:
+            mid = p[0]
+            if not (mid == mid and 0 <= mid < 65536):
+                self._reject("bad_command", now)
+                return ml.MAV_RESULT_DENIED, None
+            sender = self._sender(int(mid))
+            if sender is None:
+                return UNSUPPORTED, None
+            return ACCEPTED, lambda: link.send(sender(link, now), addr)
+        if cmd == ml.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return ACCEPTED, lambda: link.send(self._autopilot_version(link, now), addr)
+        if cmd == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid, us = p[0], p[1]
+            if not (mid == mid and us == us and 0 <= mid < 65536):
+                self._reject("bad_command", now)
+                return DENIED, None
+            name = _MSG_NAMES.get(int(mid))
+            if name is None:
+                return UNSUPPORTED, None
+            if us < 0:
+                link.set_rate(name, 0.0, now)
+            elif us == 0:
+                link.set_rate(name, link.spec.rates_hz.get(name, 0.0), now)
+            else:
+                link.set_rate(name, min(1e6 / us, 500.0), now)
+            return ACCEPTED, None
+        if self.profile != "uav":
+            if cmd in (ml.MAV_CMD_COMPONENT_ARM_DISARM, ml.MAV_CMD_DO_SET_MODE):
+                return ACCEPTED, None
+            self._reject("unsupported_cmd", now)
+            return UNSUPPORTED, None
+        if cmd == ml.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                self._reject("bad_command", now)
+                return DENIED, None
+            return v.arm(p[0] == 1.0, p[1] == 21196.0, t), None
+        if cmd == ml.MAV_CMD_DO_SET_MODE:
+            mode = mode_from_do_set_mode(p[0], p[1], p[2])
+            if mode is None:
+                self._reject("bad_command", now)
+                return DENIED, None
+            return v.set_mode(mode, t), None
+        if cmd == ml.MAV_CMD_NAV_TAKEOFF:
+            if v.mode is FlightMode.TAKEOFF:
+                return ACCEPTED, None
+            return v.takeoff(p[6], t), None
+        if cmd == ml.MAV_CMD_NAV_LAND:
+            return v.land(t), None
+        if cmd == ml.MAV_CMD_NAV_LOITER_UNLIM:
+            return v.set_mode(FlightMode.HOLD, t), None
+        self._reject("unsupported_cmd", now)
+        return UNSUPPORTED, None
+
+    # ---- parameters -----------------------------------------------------------------------
+    def _param_msg(self, link: Link, name: str) -> Any:
+        params = self.vehicle.params
+        value, typ, idx = params.entry(name)
+        wire = _i2f_bytes(int(value)) if typ == INT32 else value
+        return link.mav.param_value_encode(name.encode(), wire, typ, len(params), idx)
+
+    def _send_all_params(self, link: Link, addr: tuple[str, int]) -> None:
+        for name in self.vehicle.params:
+            link.send(self._param_msg(link, name), addr)
+
+    def _on_param_read(self, link: Link, msg: Any, addr: tuple[str, int], now: float) -> None:
+        params = self.vehicle.params
+        name = params.name_at(msg.param_index) if msg.param_index >= 0 else msg.param_id
+        if not isinstance(name, str) or name not in params:
+            self._reject("bad_param", now)
+            return
+        link.send(self._param_msg(link, name), addr)
+
+    def _on_param_set(self, link: Link, msg: Any, addr: tuple[str, int], now: float) -> None:
+        params = self.vehicle.params
+        name = msg.param_id
+        if not isinstance(name, str) or name not in params:
+            self._reject("bad_param", now)
+            return
+        _, typ, _ = params.entry(name)
+        value = float(_f2i_bytes(msg.param_value)) if typ == INT32 else float(msg.param_value)
+        try:
+            changed = params.set(name, value)
+        except ParamError as exc:
+            self._reject("bad_param", now)
+            self.vehicle.events.append((4, f"Param {name} rejected: {exc}"[:50]))
+            changed = [name]
+        refresh = getattr(self.vehicle, "refresh_params", None)
+        if refresh is not None:
+            refresh()
+        for n in changed:
+            link.send(self._param_msg(link, n), addr)
+
+    # ---- telemetry ------------------------------------------------------------------------
+    def send_due(self, now: float) -> None:
+        """Send every stream whose time has come, and queued STATUSTEXTs."""
+        v = self.vehicle
+        if v.events:
+            events, v.events[:] = list(v.events), []
+            for sev, text in events:
+                log.info("sysid %d: %s", self.sysid, text)
+                for lk in self.links:
+                    lk.send(lk.mav.statustext_encode(sev, text.encode()[:50]))
+        rej = self.rejects
+        if rej > self._rejects_announced and now - self._last_text_t >= STATUSTEXT_EVERY_S:
+            self._last_text_t = now
+            self._rejects_announced = rej
+            c = self.counters
+            text = f"rx rejects {rej}: crc {c['bad_crc']} trunc {c['truncated']} junk {c['garbage']}"
+            for lk in self.links:
+                lk.send(lk.mav.statustext_encode(ml.MAV_SEVERITY_NOTICE, text.encode()[:50]))
+        for lk in self.links:
+            if lk.peers:
+                for addr in [a for a, t in lk.peers.items() if now - t > 5.0]:
+                    del lk.peers[addr]
+            for name, st in lk.streams.items():
+                if st[0] <= now:
+                    interval = st[1]
+                    # keep the cadence, but never burst to catch up after a stall
+                    st[0] = st[0] + interval if st[0] + interval > now else now + interval
+                    sender = _SENDERS[name]
+                    lk.send(sender(self, lk, now))
+
+    def next_due(self) -> float:
+        return min((st[0] for lk in self.links for st in lk.streams.values()), default=math.inf)
+
+    def _sender(self, mid: int) -> Callable[[Link, float], Any] | None:
+        if mid == ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self._autopilot_version
+        name = _MSG_NAMES.get(mid)
+        if name is None:
+            return None
+        fn = _SENDERS[name]
+        return lambda link, now: fn(self, link, now)
+
+    def _heartbeat(self, link: Link, now: float) -> Any:
+        v = self.vehicle
+        base = ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if v.armed:
+            base |= ml.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.profile == "uav":
+            base |= ml.MAV_MODE_FLAG_STABILIZE_ENABLED | ml.MAV_MODE_FLAG_GUIDED_ENABLED
+            status = ml.MAV_STATE_CRITICAL if v.failsafe else (
+                ml.MAV_STATE_ACTIVE if v.armed else ml.MAV_STATE_STANDBY)
+            return link.mav.heartbeat_encode(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_PX4, base,
+                                             v.mode.custom_mode, status)
+        status = ml.MAV_STATE_ACTIVE
+        if self.boat_autopilot == "px4":
+            return link.mav.heartbeat_encode(ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_PX4,
+                                             base | ml.MAV_MODE_FLAG_AUTO_ENABLED, (4 << 16) | (4 << 24), status)
+        # ArduPilot Rover: custom_mode is the mode number, AUTO = 10
+        return link.mav.heartbeat_encode(ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                         base | ml.MAV_MODE_FLAG_AUTO_ENABLED, 10, status)
+
+    def _sys_status(self, link: Link, now: float) -> Any:
+        b = getattr(self.vehicle, "battery", None)
+        volt = int(b.voltage_v * 1000) if b else 16000
+        cur = int(b.power_w / b.voltage_v * 100) if b else -1
+        rem = int(round(b.fraction * 100)) if b else -1
+        return link.mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, volt, cur, rem, 0,
+                                          min(self.rejects, 65535), 0, 0, 0, 0)
+
+    def _extended_sys_state(self, link: Link, now: float) -> Any:
+        return link.mav.extended_sys_state_encode(ml.MAV_VTOL_STATE_UNDEFINED, self.vehicle.landed_state)
+
+    def _measured(self) -> tuple[list[float], list[float]]:
+        v = self.vehicle
+        if self._noise is None:
+            return v.pos, v.vel
+        return self._noise()  # type: ignore[return-value]
+
+    def _local_position_ned(self, link: Link, now: float) -> Any:
+        p, vel = self._measured()
+        return link.mav.local_position_ned_encode(self.time_boot_ms(now), p[1], p[0], -p[2], vel[1], vel[0], -vel[2])
+
+    def _global_position_int(self, link: Link, now: float) -> Any:
+        p, vel = self._measured()
+        lat, lon, alt = self.ltp.to_geodetic(p[0], p[1], p[2])
+        hdg = int(round(math.degrees(math.pi / 2.0 - self.vehicle.yaw_enu_rad) * 100)) % 36000
+        rel = p[2] - self.vehicle.home[2]
+        return link.mav.global_position_int_encode(
+            self.time_boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            int(round(rel * 1000)), _cms(vel[1]), _cms(vel[0]), _cms(-vel[2]), hdg)
+
+    def _attitude(self, link: Link, now: float) -> Any:
+        v = self.vehicle
+        yaw_ned = math.pi / 2.0 - v.yaw_enu_rad
+        yaw_ned = math.atan2(math.sin(yaw_ned), math.cos(yaw_ned))
+        a = v.acc
+        # a multirotor tilts its thrust along the commanded acceleration (body x forward, y right)
+        c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+        an, ae = a[1], a[0]
+        fwd, right = c * an + s * ae, -s * an + c * ae
+        up = GRAVITY + a[2]
+        up = up if up > 0.5 else 0.5
+        pitch, roll = -math.atan2(fwd, up), math.atan2(right, up)
+        if not v.armed or v.landed_state == LANDED_ON_GROUND:
+            pitch = roll = 0.0
+        return link.mav.attitude_encode(self.time_boot_ms(now), roll, pitch, yaw_ned, 0.0, 0.0, 0.0)
+
+    def _battery_status(self, link: Link, now: float) -> Any:
+        b = getattr(self.vehicle, "battery", None)
+        cells = [65535] * 10
+        if b is None:
+            return link.mav.battery_status_encode(0, 0, ml.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, -1)
+        cell_mv = int(b.voltage_v / b.cells * 1000)
+        for k in range(b.cells):
+            cells[k] = cell_mv
+        used_wh = b.rated_wh - b.remaining_wh
+        cur_ca = int(b.power_w / b.voltage_v * 100)
+        mah = int(used_wh / (b.cells * 3.7) * 1000)
+        return link.mav.battery_status_encode(0, ml.MAV_BATTERY_FUNCTION_ALL, ml.MAV_BATTERY_TYPE_LIPO, 32767, cells,
+                                              cur_ca, mah, int(used_wh * 36.0), int(round(b.fraction * 100)))
+
+    def _home_position(self, link: Link, now: float) -> Any:
+        h = self.vehicle.home
+        lat, lon, alt = self.ltp.to_geodetic(h[0], h[1], h[2])
+        return link.mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                                             h[1], h[0], -h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+
+    def _autopilot_version(self, link: Link, now: float) -> Any:
+        uid2 = list(self.uid.to_bytes(8, "little")) + [0] * 10
+        return link.mav.autopilot_version_encode(_CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0x26AC, 0x11, self.uid, uid2)
+
+
+def _cms(v_mps: float) -> int:
+    c = int(round(v_mps * 100.0))
+    return -32768 if c < -32768 else (32767 if c > 32767 else c)
+
+
+_SENDERS: dict[str, Callable[[MavlinkNode, Link, float], Any]] = {
+    "HEARTBEAT": MavlinkNode._heartbeat,
+    "SYS_STATUS": MavlinkNode._sys_status,
+    "EXTENDED_SYS_STATE": MavlinkNode._extended_sys_state,
+    "LOCAL_POSITION_NED": MavlinkNode._local_position_ned,
+    "GLOBAL_POSITION_INT": MavlinkNode._global_position_int,
+    "ATTITUDE": MavlinkNode._attitude,
+    "BATTERY_STATUS": MavlinkNode._battery_status,
+    "HOME_POSITION": MavlinkNode._home_position,
+}
+_MSG_NAMES: dict[int, str] = {getattr(ml, f"MAVLINK_MSG_ID_{n}"): n for n in _SENDERS}
+
+
+def rates_with(defaults: Mapping[str, float], overrides: Mapping[str, float] | None) -> dict[str, float]:
+    """``defaults`` updated with ``overrides`` (message name -> Hz, 0 = off); unknown names raise."""
+    out = dict(defaults)
+    for name, hz in (overrides or {}).items():
+        if name not in _SENDERS:
+            raise ValueError(f"unknown telemetry message {name!r}; known: {sorted(_SENDERS)}")
+        out[name] = float(hz)
+    return out
