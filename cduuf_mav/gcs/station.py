@@ -1,0 +1,443 @@
+"""The ground station: every UAV over a vehicle link, every USV over the Zenoh fleet view, the
+controller's tick at a fixed rate in between.
+
+Sequence (:meth:`GroundStation.setup` then :meth:`GroundStation.run`):
+
+1. open Zenoh, subscribe to the fleet view, declare the assignment / diagnostics publishers;
+2. connect every UAV link (in parallel), read its landing features ``LF_<NAME>`` and limit
+   ``CDUUF_ACC_MAX`` (scenario values where a vehicle does not answer; the source of every value
+   is reported);
+3. build the controller and warm it up once (first solves build the model);
+4. per UAV: stream the hold setpoint for ``hold_stream_s``, arm, switch to offboard (PX4 order);
+5. report ``ready``; wait until USVs are heard (mission clock = the USVs' ``t_s``);
+6. loop at ``rate_hz``: snapshot (newest samples, aligned, stale rules) -> ``Controller.tick`` ->
+   one acceleration setpoint per controlled UAV -> publish, record, touchdown detection;
+7. the mission ends when every UAV is down (or lost) for ``linger_s``, at the time limit, or on
+   stop; every UAV still linked is then commanded to land (and disarmed once on the surface).
+
+Events go to ``on_event(dict)`` (the ``cduuf gcs`` command prints them; ``cduuf up`` reads them).
+Frames: ENU everywhere here; NED only inside the vehicle links.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cduuf_mav.config import ControllerConfig
+from cduuf_mav.fleet import FleetSnapshot
+from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, mission_epoch_unix_s
+from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules
+from cduuf_mav.results import TrajectoryRecorder
+from cduuf_mav.scenario import Scenario
+from cduuf_mav.usv_schema import DEFAULT_FLEET
+from cduuf_mav.vehicle_link.base import LinkError, VehicleLink
+from cduuf_mav.zenoh_config import ZenohOptions
+
+log = logging.getLogger(__name__)
+
+EventSink = Callable[[dict[str, Any]], None]
+LINKS = ("pymavlink", "mavsdk")
+
+
+class GcsError(RuntimeError):
+    """The ground station cannot start (a vehicle not heard, a port busy, a bad option)."""
+
+
+@dataclass(frozen=True)
+class GcsSettings:
+    """Options of a ground-station run. Rates in Hz, times in s (mission clock for
+    ``time_limit_s``; None = the scenario's ``duration_s``)."""
+
+    link: str = "pymavlink"
+    rate_hz: float = 25.0
+    host: str = "127.0.0.1"
+    api_port_base: int = 14540
+    fleet: str = DEFAULT_FLEET
+    zenoh: ZenohOptions | None = None
+    time_limit_s: float | None = None
+    linger_s: float = 1.0
+    usv_stale_s: float = 0.5
+    stale: StaleRules = field(default_factory=StaleRules)
+    touchdown: TouchdownRules = field(default_factory=TouchdownRules)
+    connect_timeout_s: float = 20.0
+    usv_wait_s: float = 20.0
+    hold_stream_s: float = 1.0
+    progress_period_s: float = 0.5
+    recording_dir: Path | None = None
+
+
+@dataclass
+class TickTiming:
+    """perf_counter stamps (s) of one tick, for the benchmark: scheduled start, actual start,
+    arrival of the newest UAV sample used, snapshot built, controller returned, last send."""
+
+    scheduled: float
+    start: float
+    newest_arrival: float
+    built: float
+    solved: float
+    sent: float
+    solver_s: float
+
+
+@dataclass
+class RunOutcome:
+    """What a run did: why it ended, the touchdowns, the trajectory recorder, the timings."""
+
+    reason: str
+    touchdowns: dict[int, Touchdown]
+    recorder: TrajectoryRecorder
+    timings: list[TickTiming]
+    min_distance_m: float
+    param_sources: dict[int, dict[str, tuple[float, str]]]
+    fallback_counts: dict[str, int]
+    lost_uavs: list[int]
+    ticks: int
+
+
+def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
+              frame_hook: Any = None) -> VehicleLink:
+    """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
+    ``host:port``."""
+    if kind == "pymavlink":
+        from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
+
+        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook)
+    if kind == "mavsdk":
+        from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
+
+        return MavsdkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2)
+    raise GcsError(f"unknown link {kind!r}: use one of {LINKS}")
+
+
+def _min_pair_distance(q: np.ndarray) -> float:
+    n = len(q)
+    if n < 2:
+        return math.inf
+    d = q[:, None, :] - q[None, :, :]
+    dist = np.sqrt((d * d).sum(-1))
+    dist[np.diag_indices(n)] = np.inf
+    return float(dist.min())
+
+
+class GroundStation:
+    """One ground-station run of ``scenario`` (see the module docstring)."""
+
+    def __init__(self, scenario: Scenario, config: ControllerConfig, settings: GcsSettings,
+                 on_event: EventSink | None = None, recorder: Any = None) -> None:
+        if settings.link not in LINKS:
+            raise GcsError(f"unknown link {settings.link!r}: use one of {LINKS}")
+        if not 1.0 <= settings.rate_hz <= 500.0:
+            raise GcsError(f"rate must be within 1..500 Hz, got {settings.rate_hz}")
+        self.scenario = scenario
+        self.config = config
+        self.settings = settings
+        self.on_event = on_event or (lambda e: None)
+        self.recorder = recorder  # cduuf_mav.recording Recorder (frames, USV samples, ticks) or None
+        self.n_uav, self.n_usv = len(scenario.uavs), len(scenario.usvs)
+        self.uav_ids = tuple(range(1, self.n_uav + 1))
+        self.usv_ids = tuple(range(1, self.n_usv + 1))
+        self.links: list[VehicleLink] = []
+        self.session: Any = None
+        self.fleet_view: Any = None
+        self.publisher: Any = None
+        self.controller: Any = None
+        self.uav_features = scenario.uav_feature_matrix()
+        self.uav_limits = np.array([u.accel_limit_mps2 for u in scenario.uavs], dtype=float)
+        self.param_sources: dict[int, dict[str, tuple[float, str]]] = {}
+        self.stop_event = threading.Event()
+        self._closed = False
+
+    # ---- events -------------------------------------------------------------------------------
+    def _emit(self, event: str, **fields: Any) -> None:
+        try:
+            self.on_event({"event": event, **fields})
+        except Exception:  # noqa: BLE001 - a broken sink never stops the station
+            pass
+
+    # ---- setup --------------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Steps 1-4 of the module docstring. Raises GcsError (the caller then calls close)."""
+        from cduuf_mav.controller import Controller
+        from cduuf_mav.fleet_view import FleetView
+        from cduuf_mav.gcs.publish import GcsPublisher
+        from cduuf_mav.zenoh_config import ZenohConfigError, open_session
+
+        s = self.settings
+        try:
+            self.session = open_session(s.zenoh)
+        except ZenohConfigError as exc:
+            raise GcsError(str(exc)) from exc
+        self.fleet_view = FleetView(
+            self.session, s.fleet, usv_ids=self.usv_ids, feature_names=self.scenario.feature_names,
+            stale_after_s=s.usv_stale_s,
+        )
+        if self.recorder is not None and hasattr(self.recorder, "usv_sample"):
+            self.fleet_view.add_listener(self.recorder.usv_sample)
+        self.publisher = GcsPublisher(self.session, s.fleet)
+        hook = getattr(self.recorder, "mavlink_frame", None)
+        self.links = [
+            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook)
+            for uid in self.uav_ids
+        ]
+        self._emit("connecting", link=s.link, ports=[s.api_port_base + k for k in range(self.n_uav)])
+        self._parallel("connect", lambda ln: ln.connect(s.connect_timeout_s))
+        self._read_params()
+        self.controller = Controller(self.config, self.scenario.feature_rules, self.n_uav, self.n_usv)
+        self._warm_up()
+        for ln in self.links:
+            ln.start_hold_stream()
+        time.sleep(s.hold_stream_s)
+        self._parallel("arm", lambda ln: ln.arm(5.0))
+        self._parallel("offboard", lambda ln: ln.start_offboard(5.0))
+        self._emit("ready", backend=str(getattr(self.controller, "backend_name", "?")), params=self._param_report())
+
+    def _parallel(self, what: str, fn: Callable[[VehicleLink], None]) -> None:
+        with ThreadPoolExecutor(max_workers=max(1, len(self.links))) as ex:
+            futs = [(ln, ex.submit(fn, ln)) for ln in self.links]
+            errors = []
+            for ln, f in futs:
+                try:
+                    f.result()
+                except LinkError as exc:
+                    errors.append(str(exc))
+                except Exception as exc:  # noqa: BLE001
+                    errors.append(f"UAV {ln.uav_id}: {what}: {type(exc).__name__}: {exc}")
+        if errors:
+            raise GcsError(f"{what} failed: " + "; ".join(errors))
+
+    def _read_params(self) -> None:
+        names = {f"LF_{n.upper()}": k for k, n in enumerate(self.scenario.feature_names)}
+        wanted = list(names) + ["CDUUF_ACC_MAX"]
+        got: dict[int, dict[str, float]] = {}
+
+        def read(ln: VehicleLink) -> None:
+            got[ln.uav_id] = ln.read_params(wanted, 3.0)
+
+        self._parallel("read parameters", read)
+        for ln in self.links:
+            i = ln.uav_id - 1
+            vals = got.get(ln.uav_id, {})
+            src: dict[str, tuple[float, str]] = {}
+            for pname, k in names.items():
+                if pname in vals and math.isfinite(vals[pname]):
+                    self.uav_features[i, k] = vals[pname]
+                    src[pname] = (vals[pname], "vehicle")
+                else:
+                    src[pname] = (float(self.uav_features[i, k]), "scenario")
+            acc = vals.get("CDUUF_ACC_MAX")
+            if acc is not None and math.isfinite(acc) and acc > 0:
+                self.uav_limits[i] = acc
+                src["CDUUF_ACC_MAX"] = (acc, "vehicle")
+            else:
+                src["CDUUF_ACC_MAX"] = (float(self.uav_limits[i]), "scenario")
+            ln.accel_limit_mps2 = float(self.uav_limits[i])
+            self.param_sources[ln.uav_id] = src
+
+    def _param_report(self) -> dict[str, dict[str, list[Any]]]:
+        return {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in self.param_sources.items()}
+
+    def _warm_up(self) -> None:
+        """One tick on the scenario's USV states at t = 0 and the UAVs' current states, so the
+        first real tick does not pay for building the model. Its result is discarded."""
+        q = np.zeros((self.n_uav, 3))
+        for k, ln in enumerate(self.links):
+            smp = ln.latest_sample()
+            if smp is not None:
+                q[k] = smp.position_enu_m
+        eta, nu, tau = self.scenario.usv_states(0.0)
+        snap = FleetSnapshot(
+            t_s=0.0, uav_ids=self.uav_ids, uav_position_enu_m=q, uav_velocity_enu_mps=np.zeros((self.n_uav, 3)),
+            uav_features=self.uav_features, uav_accel_limit_mps2=self.uav_limits, usv_ids=self.usv_ids,
+            usv_position_enu_m=eta, usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau,
+            usv_features=self.scenario.usv_feature_matrix(0.0),
+        )
+        self.controller.tick(snap)
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def _wait_usvs(self) -> float:
+        """Wait until every USV is heard (or ``usv_wait_s``, then at least one); returns the
+        mission epoch (wall-clock s of mission time 0)."""
+        deadline = time.monotonic() + self.settings.usv_wait_s
+        while not self.stop_event.is_set():
+            heard = [self.fleet_view.latest(j) for j in self.usv_ids]
+            got = [h[0] for h in heard if h is not None]
+            if len(got) == self.n_usv or (got and time.monotonic() > deadline):
+                epoch = mission_epoch_unix_s([g.stamp_unix_s for g in got], [g.t_s for g in got])
+                assert epoch is not None
+                return epoch
+            if time.monotonic() > deadline + 10.0:
+                raise GcsError(f"no USV heard on Zenoh fleet {self.settings.fleet!r} within {self.settings.usv_wait_s:.0f} s")
+            time.sleep(0.02)
+        raise GcsError("stopped before any USV was heard")
+
+    def run(self) -> RunOutcome:
+        """Steps 5-7 of the module docstring; returns the outcome (also when stopped)."""
+        s = self.settings
+        epoch = self._wait_usvs()
+        period = 1.0 / s.rate_hz
+        limit = s.time_limit_s if s.time_limit_s is not None else self.scenario.duration_s
+        recorder = TrajectoryRecorder(self.uav_ids, self.usv_ids, self.scenario.feature_names,
+                                      self.uav_features.copy(), self.scenario.feature_rules)
+        detector = TouchdownDetector(s.touchdown)
+        timings: list[TickTiming] = []
+        fallback_counts: dict[str, int] = {}
+        last_accel = np.zeros((self.n_uav, 3))
+        min_dist = math.inf
+        lost_ever: set[int] = set()
+        all_down_since: float | None = None
+        next_progress = 0.0
+        reason = "time limit"
+        self._emit("started", epoch_unix_s=epoch, rate_hz=s.rate_hz, time_limit_s=limit)
+        t_start = time.perf_counter()
+        k = 0
+        while True:
+            scheduled = t_start + k * period
+            delay = scheduled - time.perf_counter()
+            if delay < -period:  # overran by more than a period: skip the missed slots
+                k = int((time.perf_counter() - t_start) / period) + 1
+                continue
+            if delay > 0.001 and self.stop_event.wait(delay - 0.0005):
+                reason = "stopped"
+                break
+            while time.perf_counter() < scheduled:  # spin the last half millisecond
+                pass
+            if self.stop_event.is_set():
+                reason = "stopped"
+                break
+            t0 = time.perf_counter()
+            now_unix = time.time()
+            t_mission = now_unix - epoch
+            # ---- snapshot ----
+            inputs = []
+            newest = -math.inf
+            for i, ln in enumerate(self.links):
+                smp = ln.latest_sample()
+                st = ln.status()
+                if smp is None:
+                    raise GcsError(f"UAV {ln.uav_id}: no state sample ever received")
+                newest = max(newest, smp.t_recv_mono_s)
+                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], float(self.uav_limits[i]), st.offboard))
+            fv = self.fleet_view.snapshot(now_unix)
+            snap, _ages = build_snapshot(t_mission, now_unix, self.uav_ids, inputs, self.uav_features,
+                                         self.uav_limits, fv, s.stale)
+            t1 = time.perf_counter()
+            # ---- solve ----
+            result = self.controller.tick(snap)
+            t2 = time.perf_counter()
+            # ---- send ----
+            acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(self.n_uav, 3)
+            t3 = t2
+            for i, ln in enumerate(self.links):
+                if snap.uav_controlled[i]:
+                    a = np.clip(np.nan_to_num(acc[i]), -self.uav_limits[i], self.uav_limits[i])
+                    t3 = ln.send_accel_enu(a)
+                    last_accel[i] = a
+                else:
+                    last_accel[i] = 0.0
+            d = result.diagnostics
+            timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s)))
+            # ---- bookkeeping (after the sends: not on the latency path) ----
+            if d.fallback:
+                fallback_counts[d.status] = fallback_counts.get(d.status, 0) + 1
+            lost = [u for u, c in zip(self.uav_ids, snap.uav_controlled) if not c]
+            lost_ever.update(lost)
+            stale = [j for j, a in zip(fv.usv_ids, fv.available) if not a]
+            self.publisher.publish(k, t_mission, now_unix, self.uav_ids, result, fallback_counts, stale, lost,
+                                   {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
+                                   t3 - t0)
+            recorder.record_tick(snap, result)
+            if self.recorder is not None and hasattr(self.recorder, "tick"):
+                try:
+                    self.recorder.tick(snap, result)
+                except Exception:  # noqa: BLE001
+                    pass
+            min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
+            for td in detector.update(snap, result.assignment):
+                self._emit("touchdown", uav=td.uav_id, usv=td.usv_id, t_s=td.t_s, error_m=td.error_m, speed_mps=td.speed_mps)
+            done = all(u in detector.down or u in lost for u in self.uav_ids)
+            if done:
+                all_down_since = t_mission if all_down_since is None else all_down_since
+            else:
+                all_down_since = None
+            if t0 >= next_progress:
+                next_progress = t0 + s.progress_period_s
+                self._emit("progress", t_s=round(t_mission, 3), assignment=[None if a is None else int(a) for a in result.assignment],
+                           landed=len(detector.down), min_distance_m=round(min_dist, 4), lost=lost, stale=stale,
+                           status=d.status, fallbacks=int(sum(fallback_counts.values())))
+            k += 1
+            if all_down_since is not None and t_mission - all_down_since >= s.linger_s:
+                reason = "all down"
+                break
+            if t_mission >= limit:
+                reason = "time limit"
+                break
+        self._end_mission()
+        self._emit("end", reason=reason, landed=len(detector.down), ticks=k, min_distance_m=min_dist,
+                   touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
+        return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
+                          fallback_counts, sorted(lost_ever), k)
+
+    def _end_mission(self) -> None:
+        """Land every UAV still linked; disarm those already on the surface."""
+        def finish(ln: VehicleLink) -> None:
+            if not ln.link_alive():
+                return
+            ln.land(1.5)
+            if ln.status().landed_state == 1:
+                ln.disarm(1.0)
+
+        with ThreadPoolExecutor(max_workers=max(1, len(self.links))) as ex:
+            list(ex.map(lambda ln: _quiet(finish, ln), self.links))
+
+    # ---- teardown -----------------------------------------------------------------------------
+    def close(self) -> None:
+        """Close links, publishers, the fleet view and the session. Idempotent, never raises."""
+        if self._closed:
+            return
+        self._closed = True
+        for ln in self.links:
+            _quiet(ln.close)
+        for obj in (self.publisher, self.fleet_view):
+            if obj is not None:
+                _quiet(obj.close)
+        if self.session is not None:
+            _quiet(self.session.close)
+
+
+def _quiet(fn: Callable[..., Any], *args: Any) -> None:
+    try:
+        fn(*args)
+    except Exception as exc:  # noqa: BLE001
+        log.debug("ignored during teardown: %s", exc)
+
+
+def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence[int]) -> dict[str, Any]:
+    """The ground-station facts added to summary.json beside :func:`cduuf_mav.results.summarize`."""
+    tds = outcome.touchdowns
+    return {
+        "gcs": {
+            "link": settings.link,
+            "rate_hz": settings.rate_hz,
+            "end_reason": outcome.reason,
+            "ticks": outcome.ticks,
+            "touchdowns": {str(u): {"usv": tds[u].usv_id, "t_s": tds[u].t_s, "error_m": tds[u].error_m} for u in sorted(tds)},
+            "landed": len(tds),
+            "all_landed": all(u in tds for u in uav_ids),
+            "lost_uavs": outcome.lost_uavs,
+            "fallback_counts": outcome.fallback_counts,
+            "param_sources": {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in outcome.param_sources.items()},
+            "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
+                                "hold_s": settings.touchdown.hold_s},
+        }
+    }

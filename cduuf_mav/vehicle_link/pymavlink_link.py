@@ -1,0 +1,421 @@
+"""The default vehicle link: pymavlink's MAVLink 2 codec over one plain UDP socket per UAV.
+
+The ground station listens on ``127.0.0.1:<listen_port>`` (14540 + instance, as MAVSDK does);
+the autopilot speaks first (PX4 style) and we answer to the address it spoke from. The socket is
+bound without SO_REUSEADDR, so a port already taken is an error rather than silently shared
+(pymavlink's own ``udpin`` sets SO_REUSEADDR, see ../shared/notes/mavsdk-px4-interop.md).
+
+Threads per link: one receiver (parses, keeps the newest LOCAL_POSITION_NED by measurement time,
+heartbeat, extended state, parameters, command acks) and one streamer (GCS heartbeat at 1 Hz,
+keep-alive of the setpoint at 20 Hz). Measurement time: LOCAL_POSITION_NED's ``time_boot_ms``
+mapped onto the wall clock by the smallest (arrival - boot time) offset seen so far (a one-way
+clock alignment: exact up to the smallest transport delay, < 1 ms on loopback); it is reset when
+the boot clock goes backwards (autopilot reboot).
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from pymavlink.dialects.v20 import common as ml
+
+from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
+from cduuf_mav.vehicle_link.base import (
+    DEFAULT_STREAM_PERIOD_S,
+    CommandDenied,
+    FrameHook,
+    LinkError,
+    LinkTimeout,
+    UavSample,
+    VehicleLink,
+    VehicleStatus,
+    hold_accel_enu,
+)
+
+ACCEL_TYPE_MASK = 3135
+"""SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, velocity, yaw, yaw rate (MAVSDK's)."""
+PX4_MAIN_OFFBOARD = 6
+HOLD_AFTER_SILENCE_S = 0.3
+"""The keep-alive repeats the caller's last acceleration for this long, then falls back to hold."""
+_MAIN_NAMES = {1: "manual", 2: "altctl", 3: "posctl", 4: "auto", 5: "acro", 6: "offboard", 7: "stabilized"}
+_AUTO_SUB = {1: "ready", 2: "takeoff", 3: "hold", 4: "mission", 5: "rtl", 6: "land"}
+
+
+def check_udp_port_free(host: str, port: int) -> None:
+    """Raise LinkError if ``host:port`` (UDP) is already bound by anyone."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, port))
+    except OSError as exc:
+        raise LinkError(f"UDP {host}:{port} is already in use ({exc.strerror})") from None
+    finally:
+        probe.close()
+
+
+def mode_name(custom_mode: int) -> str:
+    """PX4 custom_mode (main << 16 | sub << 24) -> a short mode name."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    if main == 4:
+        return _AUTO_SUB.get(sub, f"auto.{sub}")
+    return _MAIN_NAMES.get(main, f"mode.{main}")
+
+
+class _Writer:
+    """File-like sink for pymavlink's MAVLink.send: one datagram per frame to the vehicle."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.addr: tuple[str, int] | None = None
+
+    def write(self, buf: bytes) -> None:
+        if self.addr is not None:
+            try:
+                self.sock.sendto(buf, self.addr)
+            except OSError:
+                pass
+
+
+class PymavlinkLink(VehicleLink):
+    """One UAV over pymavlink. ``listen_port``: the local UDP port the autopilot sends to;
+    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out."""
+
+    name = "pymavlink"
+
+    def __init__(
+        self,
+        uav_id: int,
+        listen_port: int,
+        host: str = "127.0.0.1",
+        sysid: int | None = None,
+        accel_limit_mps2: float = 10.0,
+        frame_hook: FrameHook | None = None,
+        source_system: int = 245,
+        source_component: int = 190,
+        telemetry_rate_hz: float = 50.0,
+    ) -> None:
+        super().__init__(uav_id, accel_limit_mps2)
+        self.host, self.listen_port = host, int(listen_port)
+        self.sysid = int(sysid if sysid is not None else uav_id)
+        self.compid = 1
+        self.frame_hook = frame_hook
+        self.telemetry_rate_hz = float(telemetry_rate_hz)
+        self._src = (source_system, source_component)
+        self._sock: socket.socket | None = None
+        self._writer: _Writer | None = None
+        self._mav: ml.MAVLink | None = None
+        self._send_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._status = VehicleStatus()
+        self._params: dict[str, float] = {}
+        self._acks: dict[int, int] = {}
+        self._offset_s = math.inf
+        self._last_boot_ms = -1
+        self._setpoint: np.ndarray | None = None  # caller's last accel (ENU); None = hold
+        self._setpoint_mono_s = -math.inf
+        self._last_send_mono_s = -math.inf
+        self._streaming = False
+        self.frames_in = 0
+        self.frames_out = 0
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def connect(self, timeout_s: float = 10.0) -> None:
+        if self._sock is None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((self.host, self.listen_port))
+            except OSError as exc:
+                sock.close()
+                raise LinkError(f"UAV {self.uav_id}: cannot listen on UDP {self.host}:{self.listen_port} ({exc.strerror})") from None
+            sock.settimeout(0.2)
+            self._sock = sock
+            self._writer = _Writer(sock)
+            self._mav = ml.MAVLink(self._writer, srcSystem=self._src[0], srcComponent=self._src[1])
+            self._mav.robust_parsing = True
+            for target, name in ((self._rx_loop, "rx"), (self._stream_loop, "stream")):
+                th = threading.Thread(target=target, name=f"uav{self.uav_id}-{name}", daemon=True)
+                th.start()
+                self._threads.append(th)
+        deadline = time.perf_counter() + timeout_s
+        assert self._writer is not None
+        with self._cond:
+            while self._writer.addr is None or not math.isfinite(self._status.last_heard_mono_s):
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    raise LinkTimeout(
+                        f"UAV {self.uav_id}: no heartbeat from system {self.sysid} on UDP {self.host}:{self.listen_port} within {timeout_s:.1f} s"
+                    )
+                self._cond.wait(min(left, 0.1))
+        if self.telemetry_rate_hz > 0:
+            self._command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.telemetry_rate_hz)
+
+    def close(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            if th is not threading.current_thread():
+                th.join(timeout=1.0)
+        self._threads.clear()
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            except OSError:
+                pass
+
+    # ---- receiving ---------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        assert self._sock is not None and self._mav is not None
+        sock, mav = self._sock, self._mav
+        while not self._stop.is_set():
+            try:
+                data, addr = sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                time.sleep(0.01)
+                continue
+            t_mono = time.perf_counter()
+            t_unix = time.time()
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
+                continue
+            for msg in msgs:
+                try:
+                    self._handle(msg, addr, t_mono, t_unix)
+                except Exception:  # noqa: BLE001
+                    continue
+
+    def _handle(self, msg: object, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        if msg.get_srcSystem() != self.sysid:  # type: ignore[attr-defined]
+            return
+        self.frames_in += 1
+        if self.frame_hook is not None:
+            try:
+                self.frame_hook("in", self.uav_id, msg, t_unix)
+            except Exception:  # noqa: BLE001
+                pass
+        mid = msg.get_msgId()  # type: ignore[attr-defined]
+        if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            boot_ms = int(msg.time_boot_ms)  # type: ignore[attr-defined]
+            if boot_ms < self._last_boot_ms:
+                self._offset_s = math.inf  # autopilot rebooted
+            self._last_boot_ms = boot_ms
+            self._offset_s = min(self._offset_s, t_unix - boot_ms / 1000.0)
+            x, y, z = ned_to_enu_scalar(msg.x, msg.y, msg.z)  # type: ignore[attr-defined]
+            vx, vy, vz = ned_to_enu_scalar(msg.vx, msg.vy, msg.vz)  # type: ignore[attr-defined]
+            self._offer_sample(
+                UavSample(self.uav_id, boot_ms / 1000.0 + self._offset_s, t_mono, np.array((x, y, z)), np.array((vx, vy, vz)))
+            )
+            self._touch(t_mono)
+            return
+        if msg.get_srcComponent() != self.compid:  # type: ignore[attr-defined]
+            return
+        if mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
+            with self._cond:
+                if self._writer is not None and self._writer.addr is None:
+                    self._writer.addr = addr
+                s = self._status
+                cm = int(msg.custom_mode)  # type: ignore[attr-defined]
+                self._status = VehicleStatus(
+                    armed=bool(msg.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED),  # type: ignore[attr-defined]
+                    offboard=((cm >> 16) & 0xFF) == PX4_MAIN_OFFBOARD,
+                    mode=mode_name(cm),
+                    landed_state=s.landed_state,
+                    last_heard_mono_s=t_mono,
+                )
+                self._cond.notify_all()
+        elif mid == ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            s = self._status
+            self._status = VehicleStatus(s.armed, s.offboard, s.mode, int(msg.landed_state), max(s.last_heard_mono_s, t_mono))  # type: ignore[attr-defined]
+        elif mid == ml.MAVLINK_MSG_ID_PARAM_VALUE:
+            pid = msg.param_id  # type: ignore[attr-defined]
+            if isinstance(pid, bytes):
+                pid = pid.decode("ascii", "replace")
+            with self._cond:
+                self._params[pid.rstrip("\x00")] = float(msg.param_value)  # type: ignore[attr-defined]
+                self._cond.notify_all()
+        elif mid == ml.MAVLINK_MSG_ID_COMMAND_ACK:
+            with self._cond:
+                self._acks[int(msg.command)] = int(msg.result)  # type: ignore[attr-defined]
+                self._cond.notify_all()
+
+    def _touch(self, t_mono: float) -> None:
+        s = self._status
+        if t_mono > s.last_heard_mono_s and math.isfinite(s.last_heard_mono_s):
+            self._status = VehicleStatus(s.armed, s.offboard, s.mode, s.landed_state, t_mono)
+
+    def status(self) -> VehicleStatus:
+        return self._status
+
+    @property
+    def clock_offset_s(self) -> float:
+        """Wall clock minus the autopilot's boot clock (s), as estimated so far."""
+        return self._offset_s
+
+    # ---- sending -------------------------------------------------------------------------------
+    def _send(self, msg: object) -> None:
+        if self._mav is None:
+            return
+        with self._send_lock:
+            try:
+                self._mav.send(msg)  # type: ignore[arg-type]
+            except Exception:  # noqa: BLE001 - a send failure is not fatal to the loop
+                return
+            self.frames_out += 1
+        if self.frame_hook is not None:
+            try:
+                self.frame_hook("out", self.uav_id, msg, time.time())
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _send_accel_frame(self, a_enu: np.ndarray) -> None:
+        n, e, d = enu_to_ned_scalar(float(a_enu[0]), float(a_enu[1]), float(a_enu[2]))
+        boot_ms = int((time.monotonic() * 1000.0)) & 0xFFFFFFFF
+        msg = ml.MAVLink_set_position_target_local_ned_message(
+            boot_ms, self.sysid, self.compid, ml.MAV_FRAME_LOCAL_NED, ACCEL_TYPE_MASK,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, e, d, 0.0, 0.0,
+        )
+        self._send(msg)
+        self._last_send_mono_s = time.perf_counter()
+
+    def _stream_loop(self) -> None:
+        next_hb = 0.0
+        while not self._stop.wait(DEFAULT_STREAM_PERIOD_S / 2):
+            now = time.perf_counter()
+            if now >= next_hb and self._writer is not None and self._writer.addr is not None:
+                self._send(ml.MAVLink_heartbeat_message(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, ml.MAV_STATE_ACTIVE, 3))
+                next_hb = now + 1.0
+            if not self._streaming or now - self._last_send_mono_s < DEFAULT_STREAM_PERIOD_S:
+                continue
+            sp = self._setpoint
+            if sp is None or now - self._setpoint_mono_s > HOLD_AFTER_SILENCE_S:
+                smp = self._sample
+                sp = hold_accel_enu(None if smp is None else smp.velocity_enu_mps, self.accel_limit_mps2)
+            self._send_accel_frame(sp)
+
+    def _command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self._send(ml.MAVLink_command_long_message(self.sysid, self.compid, command, 0, *p[:7]))
+
+    def _command_wait(self, command: int, params: Sequence[float], timeout_s: float, what: str) -> int:
+        """Send COMMAND_LONG, re-sent every 0.5 s (confirmation counting up) until an ack or
+        ``timeout_s``; returns MAV_RESULT. Raises LinkTimeout."""
+        deadline = time.perf_counter() + timeout_s
+        with self._cond:
+            self._acks.pop(command, None)
+        confirmation = 0
+        while True:
+            p = list(params) + [0.0] * (7 - len(params))
+            self._send(ml.MAVLink_command_long_message(self.sysid, self.compid, command, confirmation, *p[:7]))
+            resend_at = min(deadline, time.perf_counter() + 0.5)
+            with self._cond:
+                while command not in self._acks:
+                    left = resend_at - time.perf_counter()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                if command in self._acks:
+                    result = self._acks.pop(command)
+                    if result != ml.MAV_RESULT_IN_PROGRESS:
+                        return result
+            if time.perf_counter() >= deadline:
+                raise LinkTimeout(f"UAV {self.uav_id}: no answer to {what} within {timeout_s:.1f} s")
+            confirmation = min(confirmation + 1, 255)
+
+    # ---- parameters ----------------------------------------------------------------------------
+    def read_params(self, names: Sequence[str], timeout_s: float = 5.0) -> dict[str, float]:
+        wanted = list(dict.fromkeys(names))
+        deadline = time.perf_counter() + timeout_s
+        with self._cond:
+            for n in wanted:
+                self._params.pop(n, None)
+        while True:
+            with self._cond:
+                missing = [n for n in wanted if n not in self._params]
+            if not missing:
+                break
+            for n in missing:
+                self._send(ml.MAVLink_param_request_read_message(self.sysid, self.compid, n.encode("ascii"), -1))
+            resend_at = min(deadline, time.perf_counter() + 0.5)
+            with self._cond:
+                while any(n not in self._params for n in missing):
+                    left = resend_at - time.perf_counter()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+            if time.perf_counter() >= deadline:
+                break
+        with self._cond:
+            return {n: self._params[n] for n in wanted if n in self._params}
+
+    # ---- commands ----------------------------------------------------------------------------
+    def start_hold_stream(self) -> None:
+        self._setpoint = None
+        self._streaming = True
+
+    def arm(self, timeout_s: float = 5.0) -> None:
+        r = self._command_wait(ml.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s, "arm")
+        if r != ml.MAV_RESULT_ACCEPTED:
+            raise CommandDenied(f"UAV {self.uav_id}: arm denied (MAV_RESULT {r})")
+        self._wait_status(lambda s: s.armed, timeout_s, "armed state in the heartbeat")
+
+    def start_offboard(self, timeout_s: float = 5.0) -> None:
+        if not self._streaming:
+            self.start_hold_stream()
+        deadline = time.perf_counter() + timeout_s
+        while True:
+            r = self._command_wait(
+                ml.MAV_CMD_DO_SET_MODE,
+                (float(ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ml.MAV_MODE_FLAG_SAFETY_ARMED), float(PX4_MAIN_OFFBOARD)),
+                max(0.5, deadline - time.perf_counter()), "offboard mode change",
+            )
+            if r == ml.MAV_RESULT_ACCEPTED:
+                break
+            if r == ml.MAV_RESULT_TEMPORARILY_REJECTED and time.perf_counter() + 0.3 < deadline:
+                time.sleep(0.3)  # PX4 wants a setpoint stream first: keep streaming and retry
+                continue
+            raise CommandDenied(f"UAV {self.uav_id}: offboard denied (MAV_RESULT {r})")
+        self._wait_status(lambda s: s.offboard, max(0.5, deadline - time.perf_counter()), "offboard mode in the heartbeat")
+
+    def _wait_status(self, pred, timeout_s: float, what: str) -> None:  # type: ignore[no-untyped-def]
+        deadline = time.perf_counter() + timeout_s
+        with self._cond:
+            while not pred(self._status):
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    raise LinkTimeout(f"UAV {self.uav_id}: no {what} within {timeout_s:.1f} s")
+                self._cond.wait(min(left, 0.1))
+
+    def send_accel_enu(self, accel_enu_mps2: np.ndarray) -> float:
+        a = np.asarray(accel_enu_mps2, dtype=float).reshape(3)
+        self._setpoint = a
+        self._setpoint_mono_s = time.perf_counter()
+        self._streaming = True
+        self._send_accel_frame(a)
+        return self._last_send_mono_s
+
+    def land(self, timeout_s: float = 2.0) -> bool:
+        self._streaming = False
+        nan = math.nan
+        try:
+            r = self._command_wait(ml.MAV_CMD_NAV_LAND, (nan, nan, nan, nan, nan, nan, nan), timeout_s, "land")
+        except LinkTimeout:
+            return False
+        return r == ml.MAV_RESULT_ACCEPTED
+
+    def disarm(self, timeout_s: float = 2.0) -> bool:
+        self._streaming = False
+        try:
+            r = self._command_wait(ml.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), timeout_s, "disarm")
+        except LinkTimeout:
+            return False
+        return r == ml.MAV_RESULT_ACCEPTED
