@@ -1,0 +1,151 @@
+"""The paper's scenarios in the in-process closed loop, checked against paper/NOTES.md's
+invariants from trajectory.csv-level data (the CSV each run writes, read back), not from the
+summary.
+
+Each (scenario, seed) is flown once, in parallel worker processes, by a module-scoped fixture;
+every assertion below reuses those runs.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cduuf_mav.features import compatibility
+from cduuf_mav.results import read_trajectory_csv, write_trajectory_csv
+from cduuf_mav.scenario import load_scenario
+
+pytestmark = pytest.mark.timeout(600)
+
+SEEDS = (0, 1, 2, 3, 4)
+LANDED = ("paper-circles", "paper-sinusoid")
+NOCBF = "paper-sinusoid-nocbf"
+FINAL_WINDOW_S = 2.0  # the landing error is the max over the final 2 s (NOTES: not the last tick)
+LANDING_TOL_M = 0.1
+FAILURE_T_S = 3.0  # USV-6's charging failure in paper-sinusoid
+D_MIN_M = 1.0
+
+
+def _fly(job: tuple[str, int, str]) -> tuple[str, int, str, float]:
+    """Worker: fly one (scenario, seed), write its trajectory.csv, return the path and wall time."""
+    from cduuf_mav.sim import simulate
+
+    name, seed, folder = job
+    t0 = time.perf_counter()
+    res = simulate(load_scenario(name), seed=seed, progress=False)
+    wall = time.perf_counter() - t0
+    path = Path(folder) / f"{name}-seed{seed}.csv"
+    write_trajectory_csv(path, res.trajectory)
+    return name, seed, str(path), wall
+
+
+class _Runs(dict):
+    """The runs by (scenario, seed), with a short repr (failure reports stay readable)."""
+
+    def __repr__(self) -> str:
+        return f"<{len(self)} paper-scenario runs>"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """{(scenario, seed): (Trajectory read back from its CSV, wall time s)}."""
+    folder = tmp_path_factory.mktemp("paper_runs")
+    jobs = [(n, s, str(folder)) for n in (*LANDED, NOCBF) for s in SEEDS]
+    workers = max(1, min(2, os.cpu_count() or 1))
+    out = _Runs()
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for name, seed, path, wall in pool.map(_fly, jobs):
+            out[(name, seed)] = (read_trajectory_csv(path), wall)
+    for (name, seed), (tr, wall) in sorted(out.items()):
+        print(f"{name} seed {seed}: {tr.n_ticks} ticks, {wall:.1f} s wall")
+    return out
+
+
+CASES = [(n, s) for n in LANDED for s in SEEDS]
+
+
+def _final_window_errors(tr) -> np.ndarray:
+    """(n_a,) max over the final window of |q_i - eta_j| to the USV assigned at each tick."""
+    win = tr.t_s >= tr.t_s[-1] - FINAL_WINDOW_S
+    errs = []
+    for i in range(len(tr.uav_ids)):
+        js = tr.assignment[win, i]
+        assert np.all(js > 0), f"UAV{tr.uav_ids[i]} unassigned in the final window"
+        eta = tr.usv_position_enu_m[win][np.arange(win.sum()), js - 1]
+        errs.append(np.linalg.norm(tr.uav_position_enu_m[win, i] - eta, axis=1).max())
+    return np.array(errs)
+
+
+def _min_pair_distance(tr) -> tuple[float, float, tuple[int, int]]:
+    best = (np.inf, np.nan, (0, 0))
+    for a, b in itertools.combinations(range(len(tr.uav_ids)), 2):
+        d = np.linalg.norm(tr.uav_position_enu_m[:, a] - tr.uav_position_enu_m[:, b], axis=1)
+        k = int(np.argmin(d))
+        if d[k] < best[0]:
+            best = (float(d[k]), float(tr.t_s[k]), (tr.uav_ids[a], tr.uav_ids[b]))
+    return best
+
+
+@pytest.mark.parametrize("name, seed", CASES)
+def test_every_uav_ends_on_a_compatible_usv(runs, name, seed):
+    tr, _ = runs[(name, seed)]
+    sc = load_scenario(name)
+    m = compatibility(sc.uav_feature_matrix(), tr.usv_features[-1], sc.feature_rules)
+    final = tr.assignment[-1]
+    assert np.all(final > 0), f"unassigned at the end: {final}"
+    assert all(m[j - 1, i] for i, j in enumerate(final)), f"final {final.tolist()} incompatible, M =\n{m}"
+
+
+@pytest.mark.parametrize("name, seed", CASES)
+def test_at_most_one_uav_per_usv_at_every_tick(runs, name, seed):
+    tr, _ = runs[(name, seed)]
+    for k, row in enumerate(tr.assignment):
+        used = row[row > 0]
+        assert len(used) == len(set(used.tolist())), f"t = {tr.t_s[k]}: assignment {row.tolist()}"
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_no_uav_on_usv6_after_its_failure(runs, seed):
+    tr, _ = runs[("paper-sinusoid", seed)]
+    after = tr.t_s >= FAILURE_T_S
+    assert np.all(tr.usv_features[after, 5, 1] == 0.0)  # the event is in the data
+    assert not np.any(tr.assignment[after] == 6)
+
+
+@pytest.mark.parametrize("name, seed", CASES)
+def test_final_window_landing_error_below_tolerance(runs, name, seed):
+    tr, _ = runs[(name, seed)]
+    err = _final_window_errors(tr)
+    assert np.all(err < LANDING_TOL_M), f"final-window max landing errors (m): {np.round(err, 4).tolist()}"
+
+
+@pytest.mark.parametrize("name, seed", CASES)
+def test_no_inter_uav_distance_below_d_min(runs, name, seed):
+    tr, _ = runs[(name, seed)]
+    d, t, pair = _min_pair_distance(tr)
+    assert d >= D_MIN_M, f"UAV {pair[0]}-{pair[1]} at {d:.3f} m, t = {t:.2f} s"
+
+
+def test_nocbf_report_close_approach(runs):
+    """Without (17c) the paper sees UAV-4/UAV-5 collide at t = 5.1 s. Report, per seed, the
+    first time any pair comes closer than D_min; the CBF runs of the same seeds never do (above),
+    so the difference is the CBF's doing. Asserted: at least one seed loses separation."""
+    report = []
+    for seed in SEEDS:
+        tr, _ = runs[(NOCBF, seed)]
+        d, t, pair = _min_pair_distance(tr)
+        first = None
+        for a, b in itertools.combinations(range(len(tr.uav_ids)), 2):
+            dist = np.linalg.norm(tr.uav_position_enu_m[:, a] - tr.uav_position_enu_m[:, b], axis=1)
+            below = np.flatnonzero(dist < D_MIN_M)
+            if len(below) and (first is None or tr.t_s[below[0]] < first[0]):
+                first = (float(tr.t_s[below[0]]), (tr.uav_ids[a], tr.uav_ids[b]))
+        report.append((seed, d, t, pair, first))
+        print(f"nocbf seed {seed}: min {d:.3f} m at t = {t:.2f} s (UAV {pair}); first below D_min: {first}")
+    assert any(r[4] is not None for r in report), report
