@@ -28,7 +28,7 @@ import numpy as np
 
 Profile = Literal["literal", "default"]
 Backend = Literal["auto", "gurobi", "scip", "cvxpy"]
-W3Form = Literal["linear", "saturating"]
+W3Form = Literal["linear", "blended"]
 FallbackRule = Literal["brake", "zero"]
 FallbackAssignment = Literal["keep", "drop"]
 
@@ -50,9 +50,10 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
 
     Paper parameters: ``c_assign`` = C, ``l_slack`` = l, ``eps`` = epsilon in gamma(h) = eps h^3,
     ``kappa``, ``delta_max``, ``d_min_m`` = D_min. CLF matrix P = [[p1, p2], [p2^T, p3]]
-    (3x3 blocks, ENU). W3(z) = ``w3_rate`` * V (``linear``) or
-    ``w3_rate`` * V / sqrt(1 + V / ``w3_sat_v``) (``saturating``: linear near the USV, growing
-    like sqrt(V) far away so the matched CLF stays feasible with |u| <= xi).
+    (3x3 blocks, ENU). W3(z) = ``w3_rate`` * V (``linear``) or, ``blended``,
+    W3 = r_far V + (``w3_rate`` - r_far) V / (1 + V / ``w3_sat_v``) with r_far = ``w3_rate_far``:
+    rate ``w3_rate`` near the USV (V << w3_sat_v, fast final convergence) and the literal rate
+    ``w3_rate_far`` far away (same feasibility and same assignment metric as the paper there).
     """
 
     profile: Profile = "default"
@@ -64,14 +65,16 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     delta_max: float = 1e4
     d_min_m: float = 1.0
     # --- open choices of the CLF ---------------------------------------------------------
-    p1: Matrix3 = _diag(0.5)
+    p1: Matrix3 = _diag(0.6)
     p2: Matrix3 = _I
-    p3: Matrix3 = _diag(3.0)
-    w3_form: W3Form = "linear"
-    w3_rate: float = 0.5
-    w3_sat_v: float = 10.0
+    p3: Matrix3 = _diag(1.8)
+    w3_form: W3Form = "blended"
+    w3_rate: float = 1.0
+    w3_rate_far: float = 0.5
+    w3_sat_v: float = 5.0
     # --- refinements beside the literal model (inf / 0 / False = literal) ----------------
-    matched_slack_cap: float = 1e-6
+    matched_slack_cap: float = float("inf")
+    matched_slack_weight: float = 1e5
     scale_17d: bool = True
     cbf_rhs_clip: bool = True
     hysteresis_rel: float = 0.0
@@ -100,13 +103,13 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     def validate(self) -> ControllerConfig:
         """Cross-field checks; raises ConfigError naming the field. Returns self."""
         positive = ("c_assign", "l_slack", "eps", "kappa", "delta_max", "d_min_m", "dt_s",
-                    "time_limit_s", "w3_rate", "w3_sat_v", "feasibility_tol", "integrality_tol",
+                    "time_limit_s", "w3_rate", "w3_rate_far", "w3_sat_v", "feasibility_tol", "integrality_tol",
                     "optimality_tol", "solution_check_tol")
         for name in positive:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s"):
+        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -126,6 +129,9 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             m = np.asarray(getattr(self, name), dtype=float)
             if not np.allclose(m, m.T):
                 raise ConfigError(f"{name} must be symmetric")
+        for name in ("p1", "p3"):
+            if np.min(np.linalg.eigvalsh(np.asarray(getattr(self, name), dtype=float))) <= 0:
+                raise ConfigError(f"{name} must be positive definite")
         p2 = np.asarray(self.p2, dtype=float)
         if np.min(np.linalg.eigvalsh(0.5 * (p2 + p2.T))) <= 0:
             raise ConfigError("p2 must be positive definite (paper, eq. 12)")
@@ -136,9 +142,12 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
 
 
 _LITERAL: dict[str, Any] = {
+    "p1": _diag(0.5),
+    "p3": _diag(3.0),
     "w3_form": "linear",
     "w3_rate": 0.5,
     "matched_slack_cap": float("inf"),
+    "matched_slack_weight": 0.0,
     "scale_17d": False,
     "cbf_rhs_clip": False,
     "hysteresis_rel": 0.0,

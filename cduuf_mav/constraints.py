@@ -56,13 +56,14 @@ def clf_value(e: np.ndarray, edot: np.ndarray, p1: np.ndarray, p2: np.ndarray, p
     )
 
 
-def w3_value(v: np.ndarray, form: W3Form, rate: float, sat_v: float) -> np.ndarray:
-    """W3 as a function of V: ``linear`` rate*V, ``saturating`` rate*V/sqrt(1 + V/sat_v)."""
+def w3_value(v: np.ndarray, form: W3Form, rate: float, sat_v: float, rate_far: float = 0.5) -> np.ndarray:
+    """W3 as a function of V: ``linear`` rate*V; ``blended``
+    rate_far*V + (rate - rate_far)*V/(1 + V/sat_v) (rate near V = 0, rate_far for V >> sat_v)."""
     v = np.asarray(v, dtype=float)
     if form == "linear":
         return rate * v
-    if form == "saturating":
-        return rate * v / np.sqrt(1.0 + np.maximum(v, 0.0) / sat_v)
+    if form == "blended":
+        return rate_far * v + (rate - rate_far) * v / (1.0 + np.maximum(v, 0.0) / sat_v)
     raise ValueError(f"unknown W3 form {form!r}")
 
 
@@ -78,6 +79,7 @@ def clf_rows(
     w3_form: W3Form,
     w3_rate: float,
     w3_sat_v: float,
+    w3_rate_far: float = 0.5,
 ) -> ClfRows:
     """(17b) in linear form for every UAV-USV pair (arrays (n_a, 3) and (n_s, 3), ENU)."""
     e = uav_pos[:, None, :] - usv_pos[None, :, :]
@@ -86,7 +88,7 @@ def clf_rows(
     drift = np.einsum("ija,ab,ijb->ij", e, p1, edot) + np.einsum("ija,ba,ijb->ij", edot, p2, edot)
     drift = drift - np.einsum("ija,ja->ij", b, usv_acc)
     v = clf_value(e, edot, p1, p2, p3)
-    w3 = w3_value(v, w3_form, w3_rate, w3_sat_v)
+    w3 = w3_value(v, w3_form, w3_rate, w3_sat_v, w3_rate_far)
     return ClfRows(b=b, rhs=-drift - w3, v=v, w3=w3)
 
 

@@ -144,7 +144,8 @@ class Controller:
         m = compatibility(np.nan_to_num(snap.uav_features, nan=np.inf), np.nan_to_num(snap.usv_features, nan=-np.inf),
                           self.rules)
         m = m * avail[:, None]  # an unavailable USV leaves the problem: no slack cost, alpha = 0
-        clf = clf_rows(qa, pa, qs, vs, ts, self._p1, self._p2, self._p3, cfg.w3_form, cfg.w3_rate, cfg.w3_sat_v)
+        clf = clf_rows(qa, pa, qs, vs, ts, self._p1, self._p2, self._p3, cfg.w3_form, cfg.w3_rate, cfg.w3_sat_v,
+                       cfg.w3_rate_far)
         b = clf.b.copy()
         rhs = clf.rhs.copy()
         off = ~ctl[:, None] | ~avail[None, :]  # rows switched off: -delta <= 0
@@ -163,6 +164,7 @@ class Controller:
             m=m, clf_b=b, clf_rhs=rhs, cbf_pairs=cbf.pairs, cbf_g=g, cbf_rhs=crhs, xi=xi, controlled=ctl,
             available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
             matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
+            w_match=cfg.matched_slack_weight,
         )
 
     # ---- the tick --------------------------------------------------------------------------------
@@ -207,6 +209,10 @@ class Controller:
                         elif alt.objective <= sol.objective + self.config.hysteresis_rel * abs(sol.objective) + 1e-9 * scale:
                             self.counters["switch_held"] += 1
                             sol, new = alt, prev
+                        else:
+                            message = f"switch: previous assignment costs {alt.objective:.6g} > {sol.objective:.6g}"
+                    else:
+                        message = f"switch: previous assignment's QP {alt.status}"
                 switched = not np.array_equal(new, prev)
                 if switched:
                     self.counters["switches"] += 1

@@ -103,6 +103,13 @@ class GurobiBackend:
             for i in range(n_a):
                 for j in range(n_s):
                     m.addLConstr(self.d[i][j] + dm * self.al[j][i], GRB.LESS_EQUAL, prob.matched_slack_cap + dm)
+        # (17d'') priced matched slack s_i
+        self.s = []
+        if prob.has_soft_cap:
+            self.s = [m.addVar(lb=0.0, ub=dm, name=f"s[{i}]") for i in range(n_a)]
+            for i in range(n_a):
+                for j in range(n_s):
+                    m.addLConstr(self.d[i][j] - self.s[i] + dm * self.al[j][i], GRB.LESS_EQUAL, dm)
         # (17e), (17f)
         self.assign_rows = [m.addLConstr(gp.quicksum(self.al[j][i] for j in range(n_s)), GRB.EQUAL, 1.0)
                             for i in range(n_a)]
@@ -117,7 +124,7 @@ class GurobiBackend:
     @staticmethod
     def _shape_key(prob: TickProblem) -> tuple:
         return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-                prob.kappa, prob.delta_max)
+                prob.kappa, prob.delta_max, prob.has_soft_cap)
 
     # ---- per-tick update -----------------------------------------------------------------
     def _update(self, prob: TickProblem) -> None:
@@ -149,7 +156,7 @@ class GurobiBackend:
         self._alpha_ub = np.repeat(prob.available.astype(float), n_a)  # (j, i) order
         m.setAttr("LB", self.al_flat, [0.0] * len(self.al_flat))
         m.setAttr("UB", self.al_flat, self._alpha_ub.tolist())
-        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack]).tobytes()
+        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
         if key != self._m_key:
             obj = gp.QuadExpr()
             for i in range(n_a):
@@ -159,6 +166,8 @@ class GurobiBackend:
                         obj.addTerms(prob.l_slack, self.d[i][j], self.d[i][j])
                     else:
                         obj.addTerms(prob.c_assign, self.al[j][i])
+                if self.s:
+                    obj.addTerms(prob.w_match, self.s[i], self.s[i])
             m.setObjective(obj, GRB.MINIMIZE)
             self._m_key = key
 

@@ -14,6 +14,9 @@ Rows:
   (17d) delta[i, m] >= kappa (delta[i, j] - delta_max (1 - alpha[j, i])), m != j;
         stored scaled by 1/kappa when ``scale_17d`` (same feasible set, coefficients <= delta_max)
   (17d') delta[i, j] <= cap + delta_max (1 - alpha[j, i])  (refinement; absent when cap = inf)
+  (17d'') delta[i, j] <= s_i + delta_max (1 - alpha[j, i]), 0 <= s_i <= delta_max, with
+        ``w_match`` s_i^2 added to (17a) (refinement: the matched slack priced for every UAV;
+        absent, and no s variables, when w_match = 0)
   (17e) sum_j alpha[j, i] = 1 for a controlled UAV (0 for an uncontrolled one)
   (17f) sum_i alpha[j, i] <= 1; alpha[j, :] = 0 for an unavailable USV
 """
@@ -45,6 +48,7 @@ class TickProblem:
     matched_slack_cap: float = float("inf")
     scale_17d: bool = False
     cbf_enabled: bool = True
+    w_match: float = 0.0
 
     @property
     def n_a(self) -> int:
@@ -66,9 +70,18 @@ class TickProblem:
     def has_cap(self) -> bool:
         return bool(np.isfinite(self.matched_slack_cap))
 
+    @property
+    def has_soft_cap(self) -> bool:
+        return self.w_match > 0
+
     def n_variables(self) -> int:
-        """3 n_a + 2 n_a n_s, as counted by the size-limited gurobipy licence."""
-        return 3 * self.n_a + 2 * self.n_a * self.n_s
+        """3 n_a + 2 n_a n_s (+ n_a with the priced matched slack), as counted by the
+        size-limited gurobipy licence."""
+        return 3 * self.n_a + 2 * self.n_a * self.n_s + (self.n_a if self.has_soft_cap else 0)
+
+    def matched_slack(self, delta: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        """(n_a,) the matched slack s_i = max_j alpha[j, i] delta[i, j] (0 if unassigned)."""
+        return np.max(np.where(alpha.T > 0.5, delta, 0.0), axis=1) if delta.size else np.zeros(self.n_a)
 
     # ---- pure evaluation of a candidate point ------------------------------------------
     def objective(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
@@ -76,6 +89,8 @@ class TickProblem:
         assign = float(self.c_assign * np.sum(self.pi * alpha))
         effort = float(np.sum(u**2))
         slack = float(self.l_slack * np.sum(self.m.T * delta**2))
+        if self.has_soft_cap:
+            slack += float(self.w_match * np.sum(self.matched_slack(delta, alpha) ** 2))
         return assign + effort + slack
 
     def max_violation(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
