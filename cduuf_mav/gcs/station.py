@@ -39,7 +39,7 @@ from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, mission
 from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules
 from cduuf_mav.results import TrajectoryRecorder
 from cduuf_mav.scenario import Scenario
-from cduuf_mav.usv_schema import DEFAULT_FLEET
+from cduuf_mav.usv_schema import DEFAULT_FLEET, usv_id_from_key
 from cduuf_mav.vehicle_link.base import LinkError, VehicleLink
 from cduuf_mav.zenoh_config import ZenohOptions
 
@@ -182,10 +182,15 @@ class GroundStation:
             self.session, s.fleet, usv_ids=self.usv_ids, feature_names=self.scenario.feature_names,
             stale_after_s=s.usv_stale_s,
         )
-        if self.recorder is not None and hasattr(self.recorder, "usv_sample"):
-            self.fleet_view.add_listener(self.recorder.usv_sample)
+        hook = None
+        if self.recorder is not None:
+            rec = self.recorder
+            self.fleet_view.add_listener(
+                lambda key, payload, t, _state, _reason: rec.usv_sample(usv_id_from_key(key) or 0, payload, t))
+
+            def hook(direction: str, data: bytes, sysid: int, t: float) -> None:
+                (rec.mavlink_in if direction == "in" else rec.mavlink_out)(data, sysid, t)
         self.publisher = GcsPublisher(self.session, s.fleet)
-        hook = getattr(self.recorder, "mavlink_frame", None)
         self.links = [
             make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook)
             for uid in self.uav_ids
@@ -357,11 +362,8 @@ class GroundStation:
                                    {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
                                    t3 - t0)
             recorder.record_tick(snap, result)
-            if self.recorder is not None and hasattr(self.recorder, "tick"):
-                try:
-                    self.recorder.tick(snap, result)
-                except Exception:  # noqa: BLE001
-                    pass
+            if self.recorder is not None:
+                self.recorder.decision(snap, result, now_unix)
             min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
             for td in detector.update(snap, result.assignment):
                 self._emit("touchdown", uav=td.uav_id, usv=td.usv_id, t_s=td.t_s, error_m=td.error_m, speed_mps=td.speed_mps)

@@ -73,10 +73,10 @@ class VehicleStatus:
     last_heard_mono_s: float = -math.inf
 
 
-FrameHook = Callable[[str, int, object, float], None]
-"""``hook(direction, uav_id, message, t_unix_s)``: called for every MAVLink frame in
-(``direction="in"``) and out (``"out"``); ``message`` is the pymavlink message object. Used by the
-ground station's recorder. Must be cheap and must not raise (exceptions are swallowed)."""
+FrameHook = Callable[[str, bytes, int, float], None]
+"""``hook(direction, datagram, sysid, t_unix_s)``: called for every MAVLink datagram received
+from the vehicle (``direction="in"``) and sent to it (``"out"``), raw bytes as on the wire. Used by
+the ground station's recorder. Must be cheap and must not raise (exceptions are swallowed)."""
 
 
 def hold_accel_enu(velocity_enu_mps: np.ndarray | None, limit_mps2: float) -> np.ndarray:

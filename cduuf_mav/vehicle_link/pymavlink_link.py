@@ -69,15 +69,23 @@ def mode_name(custom_mode: int) -> str:
 class _Writer:
     """File-like sink for pymavlink's MAVLink.send: one datagram per frame to the vehicle."""
 
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket, sysid: int, hook: FrameHook | None) -> None:
         self.sock = sock
+        self.sysid = sysid
+        self.hook = hook
         self.addr: tuple[str, int] | None = None
 
     def write(self, buf: bytes) -> None:
-        if self.addr is not None:
+        if self.addr is None:
+            return
+        try:
+            self.sock.sendto(buf, self.addr)
+        except OSError:
+            return
+        if self.hook is not None:
             try:
-                self.sock.sendto(buf, self.addr)
-            except OSError:
+                self.hook("out", buf, self.sysid, time.time())
+            except Exception:  # noqa: BLE001
                 pass
 
 
@@ -136,7 +144,7 @@ class PymavlinkLink(VehicleLink):
                 raise LinkError(f"UAV {self.uav_id}: cannot listen on UDP {self.host}:{self.listen_port} ({exc.strerror})") from None
             sock.settimeout(0.2)
             self._sock = sock
-            self._writer = _Writer(sock)
+            self._writer = _Writer(sock, self.sysid, self.frame_hook)
             self._mav = ml.MAVLink(self._writer, srcSystem=self._src[0], srcComponent=self._src[1])
             self._mav.robust_parsing = True
             for target, name in ((self._rx_loop, "rx"), (self._stream_loop, "stream")):
@@ -184,6 +192,11 @@ class PymavlinkLink(VehicleLink):
                 continue
             t_mono = time.perf_counter()
             t_unix = time.time()
+            if self.frame_hook is not None and self._from_vehicle(addr):
+                try:
+                    self.frame_hook("in", data, self.sysid, t_unix)
+                except Exception:  # noqa: BLE001
+                    pass
             try:
                 msgs = mav.parse_buffer(data) or []
             except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
@@ -194,15 +207,14 @@ class PymavlinkLink(VehicleLink):
                 except Exception:  # noqa: BLE001
                     continue
 
+    def _from_vehicle(self, addr: tuple[str, int]) -> bool:
+        w = self._writer
+        return w is not None and (w.addr is None or w.addr == addr)
+
     def _handle(self, msg: object, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
         if msg.get_srcSystem() != self.sysid:  # type: ignore[attr-defined]
             return
         self.frames_in += 1
-        if self.frame_hook is not None:
-            try:
-                self.frame_hook("in", self.uav_id, msg, t_unix)
-            except Exception:  # noqa: BLE001
-                pass
         mid = msg.get_msgId()  # type: ignore[attr-defined]
         if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             boot_ms = int(msg.time_boot_ms)  # type: ignore[attr-defined]
@@ -271,11 +283,6 @@ class PymavlinkLink(VehicleLink):
             except Exception:  # noqa: BLE001 - a send failure is not fatal to the loop
                 return
             self.frames_out += 1
-        if self.frame_hook is not None:
-            try:
-                self.frame_hook("out", self.uav_id, msg, time.time())
-            except Exception:  # noqa: BLE001
-                pass
 
     def _send_accel_frame(self, a_enu: np.ndarray) -> None:
         n, e, d = enu_to_ned_scalar(float(a_enu[0]), float(a_enu[1]), float(a_enu[2]))

@@ -1,0 +1,227 @@
+"""``cduuf gcs``: the ground station, flying a scenario's fleet over MAVLink and Zenoh.
+
+UAV i (1-based) is reached on UDP ``--host``:``--api-port-base`` + i - 1 (14540 + i - 1, where a
+PX4 SITL instance or ``cduuf sitl`` sends its API link); the USVs are read from Zenoh fleet
+``--fleet``. The controller configuration is the default profile, then ``--config FILE``, then
+the scenario's [controller] table, then every ``--set key=value``. Events (connecting, ready,
+started, progress, touchdown, end) are printed as text on stderr, or as JSON lines on stdout with
+``--events json`` (what ``cduuf up`` reads). With ``--out DIR`` the run folder gets
+trajectory.csv / ticks.csv / summary.json / figures from what was measured over the wire, and
+the recording (manifest.json, mavlink.tlog, fleet.mcap) unless ``--no-record``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+DEFAULT_RATE_HZ = 25.0
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``["key=value", ...]`` -> overrides; values are TOML (a bare word is a string)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item!r}: expected key=value")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def _port(text: str) -> int:
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range: {p}")
+    return p
+
+
+def add_link_arguments(ap: argparse.ArgumentParser) -> None:
+    """Options shared by ``cduuf gcs`` and ``cduuf up``."""
+    ap.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                    help="vehicle-link implementation (default pymavlink)")
+    ap.add_argument("--rate-hz", type=_positive, default=DEFAULT_RATE_HZ, help=f"control rate (default {DEFAULT_RATE_HZ:g} Hz)")
+    ap.add_argument("--config", type=Path, default=None, metavar="FILE", help="controller configuration TOML")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one controller configuration key (repeatable)")
+    ap.add_argument("--time-limit", type=_positive, default=None, metavar="S",
+                    help="end the mission at this mission time (default: the scenario's duration_s)")
+    ap.add_argument("--fleet", default="default", help="Zenoh fleet name (default: default)")
+    ap.add_argument("--no-record", action="store_true", help="do not write the recording (tlog + MCAP)")
+    ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cduuf_mav.zenoh_config import add_zenoh_arguments
+
+    ap = argparse.ArgumentParser(prog="cduuf gcs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", required=True, metavar="NAME|FILE", help="packaged scenario name or .toml file")
+    ap.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="run folder (default: runs/gcs-<scenario>-<UTC time>)")
+    add_link_arguments(ap)
+    g = ap.add_argument_group("vehicles")
+    g.add_argument("--host", default="127.0.0.1", help="local address to listen on for the UAVs (default 127.0.0.1)")
+    g.add_argument("--api-port-base", type=_port, default=14540, help="UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
+    g.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S", help="wait for every UAV this long (default 20 s)")
+    g.add_argument("--usv-wait", type=_positive, default=20.0, metavar="S", help="wait for every USV this long (default 20 s)")
+    r = ap.add_argument_group("rules (docs/gcs.md)")
+    r.add_argument("--usv-stale", type=_positive, default=0.5, metavar="S", help="a USV sample older than this is stale (default 0.5 s)")
+    r.add_argument("--uav-lost", type=_positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
+    r.add_argument("--touchdown-error", type=_positive, default=0.3, metavar="M", help="touchdown: landing error under (default 0.3 m)")
+    r.add_argument("--touchdown-speed", type=_positive, default=0.5, metavar="MPS", help="touchdown: relative speed under (default 0.5 m/s)")
+    r.add_argument("--touchdown-hold", type=float, default=0.5, metavar="S", help="touchdown: for this long (default 0.5 s)")
+    r.add_argument("--linger", type=float, default=1.0, metavar="S", help="keep tracking this long once all are down (default 1 s)")
+    ap.add_argument("--events", choices=("text", "json"), default="text",
+                    help="text lines on stderr (default) or JSON lines on stdout")
+    add_zenoh_arguments(ap)
+    return ap
+
+
+class _Printer:
+    """Prints station events as text (stderr) or JSON lines (stdout)."""
+
+    def __init__(self, mode: str) -> None:
+        self.mode = mode
+        self.lock = threading.Lock()
+
+    def __call__(self, ev: dict[str, Any]) -> None:
+        with self.lock:
+            if self.mode == "json":
+                sys.stdout.write(json.dumps(ev, default=str) + "\n")
+                sys.stdout.flush()
+                return
+            kind = ev.get("event")
+            if kind == "progress":
+                a = ",".join("-" if x is None else str(x) for x in ev["assignment"])
+                line = (f"t {ev['t_s']:6.2f} s  assignment {{{a}}}  landed {ev['landed']}  "
+                        f"min dist {ev['min_distance_m']:.2f} m")
+                if ev.get("lost"):
+                    line += f"  lost UAVs {ev['lost']}"
+                if ev.get("stale"):
+                    line += f"  stale USVs {ev['stale']}"
+                print(line, file=sys.stderr, flush=True)
+            elif kind == "ready":
+                print(f"gcs: ready (backend {ev.get('backend')})", file=sys.stderr)
+                for uav, params in ev.get("params", {}).items():
+                    txt = ", ".join(f"{k}={v[0]:g} ({v[1]})" for k, v in params.items())
+                    print(f"gcs: UAV {uav}: {txt}", file=sys.stderr)
+            else:
+                rest = {k: v for k, v in ev.items() if k != "event"}
+                print(f"gcs: {kind} {json.dumps(rest, default=str)}", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``cduuf gcs``; returns the exit status (2 on bad input, 1 on a failure)."""
+    args = build_parser().parse_args(argv)
+    from cduuf_mav.config import ConfigError, load_config
+    from cduuf_mav.gcs.snapshot import StaleRules
+    from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, summary_extras
+    from cduuf_mav.gcs.touchdown import TouchdownRules
+    from cduuf_mav.results import format_summary, summarize, write_run
+    from cduuf_mav.scenario import ScenarioError, load_scenario
+    from cduuf_mav.usv_schema import check_fleet
+    from cduuf_mav.zenoh_config import ZenohConfigError, options_from_args
+
+    try:
+        scenario = load_scenario(args.scenario)
+        config = load_config(args.config, {**scenario.controller, **parse_set(args.sets)})
+        check_fleet(args.fleet)
+        zopts = options_from_args(args)
+        if args.touchdown_hold < 0 or args.linger < 0:
+            raise ValueError("--touchdown-hold and --linger must be >= 0")
+        if args.api_port_base + len(scenario.uavs) - 1 > 65535:
+            raise ValueError("--api-port-base too high for the fleet")
+    except (ScenarioError, ConfigError, ZenohConfigError, ValueError) as exc:
+        print(f"cduuf gcs: {exc}", file=sys.stderr)
+        return 2
+    out = args.out if args.out is not None else Path("runs") / f"gcs-{scenario.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+    settings = GcsSettings(
+        link=args.link, rate_hz=args.rate_hz, host=args.host, api_port_base=args.api_port_base, fleet=args.fleet,
+        zenoh=zopts, time_limit_s=args.time_limit, linger_s=args.linger, usv_stale_s=args.usv_stale,
+        stale=StaleRules(uav_lost_after_s=args.uav_lost),
+        touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
+        connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
+    )
+    printer = _Printer(args.events)
+    recorder = None
+    if not args.no_record:
+        from cduuf_mav.recording import Recorder, RecordingError
+
+        try:
+            recorder = Recorder(out / "recording", scenario.name, config, feature_rules=scenario.feature_rules,
+                                source="gcs", extra={"link": args.link, "rate_hz": args.rate_hz,
+                                                     "api_port_base": args.api_port_base, "fleet": args.fleet})
+        except RecordingError as exc:
+            print(f"cduuf gcs: {exc}", file=sys.stderr)
+            return 2
+    try:
+        station = GroundStation(scenario, config, settings, on_event=printer, recorder=recorder)
+    except GcsError as exc:
+        print(f"cduuf gcs: {exc}", file=sys.stderr)
+        return 2
+
+    def _term(signum: int, frame: object) -> None:
+        if station.stop_event.is_set():
+            raise KeyboardInterrupt  # second signal: stop waiting
+        station.stop_event.set()
+
+    prev_term = signal.signal(signal.SIGTERM, _term)
+    prev_int = signal.signal(signal.SIGINT, _term)
+    outcome = None
+    status = 0
+    try:
+        station.setup()
+        outcome = station.run()
+    except GcsError as exc:
+        print(f"cduuf gcs: {exc}", file=sys.stderr)
+        status = 1
+    except KeyboardInterrupt:
+        print("cduuf gcs: interrupted", file=sys.stderr)
+        status = 130
+    finally:
+        signal.signal(signal.SIGTERM, prev_term)
+        signal.signal(signal.SIGINT, prev_int)
+        station.close()
+        if recorder is not None:
+            recorder.close()
+    if outcome is None:
+        return status or 1
+    traj = outcome.recorder.trajectory()
+    summary = {"scenario": scenario.name, "profile": config.profile, "cbf_enabled": config.cbf_enabled,
+               **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids)}
+    paths = write_run(out, traj, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
+                      title=f"{scenario.name} over {args.link}")
+    text = format_summary(summary)
+    tds = outcome.touchdowns
+    td_line = "touchdowns: " + ("  ".join(f"UAV{u}->USV{tds[u].usv_id} at {tds[u].t_s:.2f} s" for u in sorted(tds)) or "none")
+    if args.events == "json":
+        printer({"event": "summary", "out": str(out), "summary_json": str(paths["summary"]), "text": text + "\n" + td_line})
+    else:
+        print(f"scenario {scenario.name}  link {args.link}  rate {args.rate_hz:g} Hz  end: {outcome.reason}")
+        print(text)
+        print(td_line)
+        print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
+    return status
