@@ -170,13 +170,22 @@ def test_rendezvous_convention_any_start_order_and_holder_exit() -> None:
                 s.close()
 
 
+def _port_open(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
 @pytest.mark.integration
 def test_usv_command_publishes_and_stops_on_sigterm() -> None:
     port, fleet = 21221, "emu-cli"
     cmd = [sys.executable, "-m", "cduuf_mav.cli", "usv", "--scenario", "paper-sinusoid", "--fleet", fleet,
            "--rate-hz", "20"] + options_to_argv(ZenohOptions.rendezvous(port))
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(0.5)  # the publisher first (the rendezvous test above covers consumer-first)
+    # the publisher first, holding the port (the rendezvous test above covers consumer-first)
+    assert _wait(lambda: _port_open(port), 15.0), "cduuf usv never listened"
     view_s = open_session(ZenohOptions.rendezvous(port))
     view = FleetView(view_s, fleet, usv_ids=range(1, 7))
     try:
