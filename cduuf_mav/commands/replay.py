@@ -1,0 +1,178 @@
+"""``cduuf replay``: replay a recording through the controller (or re-emit its MAVLink live)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+DESCRIPTION = """Replay a recording through a fresh controller and compare with what was commanded.
+
+RECORDING is a recording folder (manifest.json, mavlink.tlog, fleet.mcap) written by the
+ground station, `cduuf up` or `cduuf sim --record`: its recorded snapshots are fed to the
+controller in recorded order, with the recording's own configuration unless --config is given
+(a what-if); --set key=value overrides single keys (TOML values). With --mapping FILE, RECORDING
+may be any .tlog (another ground station's, PX4 or ArduPilot vehicles): snapshots are rebuilt
+from LOCAL_POSITION_NED / GLOBAL_POSITION_INT at --tick-hz. --live re-emits the recorded MAVLink
+frames over UDP at recorded pace instead (for QGroundControl / MAVProxy on --udp).
+
+Exit status: 0 replayed; 1 with --check and decisions differ; 2 bad input; 3 the recording was
+damaged (truncated / corrupt) and only the readable part was replayed."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="cduuf replay", description=DESCRIPTION,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("recording", metavar="RECORDING", help="recording folder, or a .tlog file with --mapping")
+    ap.add_argument("--config", type=Path, default=None, metavar="FILE",
+                    help="controller configuration TOML (default: the recording's own)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one controller configuration key (repeatable)")
+    pace = ap.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=None, metavar="X",
+                      help="pace at X times recorded time (default: as fast as possible; with --live: 1)")
+    pace.add_argument("--as-fast-as-possible", action="store_true", help="no pacing (the default without --live)")
+    ap.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="results folder (default: runs/replay-<recording name>)")
+    ap.add_argument("--mapping", type=Path, default=None, metavar="FILE",
+                    help="mapping TOML: system id -> UAV/USV member, features, datum (third-party .tlog)")
+    ap.add_argument("--tick-hz", type=float, default=None, metavar="HZ",
+                    help="with --mapping: snapshot rate (default: the mapping's tick_hz, else 1/dt_s)")
+    ap.add_argument("--tol", type=float, default=1e-6, metavar="MPS2",
+                    help="setpoints within this (m/s^2, max abs per axis) are equal (default 1e-6)")
+    ap.add_argument("--check", action="store_true", help="exit 1 unless every decision is reproduced")
+    ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
+    ap.add_argument("--live", action="store_true", help="re-emit the recorded MAVLink frames over UDP instead")
+    ap.add_argument("--udp", default="127.0.0.1:14550", metavar="HOST:PORT",
+                    help="with --live: where to send (default 127.0.0.1:14550)")
+    return ap
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected key=value")
+        try:
+            out[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = value
+    return out
+
+
+def _live(args: argparse.Namespace) -> int:
+    from cduuf_mav.recording.manifest import MANIFEST, TLOG, read_manifest
+    from cduuf_mav.recording.tlog import read_tlog
+    from cduuf_mav.replay.live import emit_live, parse_hostport
+
+    try:
+        host, port = parse_hostport(args.udp)
+    except ValueError as exc:
+        print(f"cduuf replay: {exc}", file=sys.stderr)
+        return 2
+    p = Path(args.recording)
+    tlog = p
+    if p.is_dir():
+        tlog = read_manifest(p).tlog_path if (p / MANIFEST).exists() else p / TLOG
+    if not tlog.is_file():
+        print(f"cduuf replay: {tlog}: no such .tlog", file=sys.stderr)
+        return 2
+    tl = read_tlog(tlog)
+    damaged = tl.truncated or tl.corrupt
+    if tl.issues:
+        print(f"cduuf replay: {'warning: ' if not damaged else ''}{tl.summary()}", file=sys.stderr)
+    speed = 0.0 if args.as_fast_as_possible else (1.0 if args.speed is None else args.speed)
+    stop = threading.Event()
+
+    def _term(signum: int, frame: object) -> None:
+        stop.set()
+
+    prev = {s: signal.signal(s, _term) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
+              f"at {'max' if speed <= 0 else f'{speed:g}x'} pace", flush=True)
+        st = emit_live(tl, host, port, speed=speed, stop=stop)
+    finally:
+        for s, h in prev.items():
+            signal.signal(s, h)
+    print(f"sent {st.frames_sent} frames ({st.bytes_sent} bytes) in {st.wall_time_s:.1f} s"
+          f"{', interrupted' if st.interrupted else ''}; send errors {st.send_errors}, max lag {st.max_lag_s * 1e3:.1f} ms")
+    if st.interrupted:
+        return 130
+    return 3 if damaged else 0
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``cduuf replay``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    if args.speed is not None and not args.speed > 0:
+        print(f"cduuf replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
+        return 2
+    if args.live:
+        return _live(args)
+    from cduuf_mav.config import ConfigError
+    from cduuf_mav.recording.manifest import RecordingError
+    from cduuf_mav.replay.run import run_replay, write_outputs
+    from cduuf_mav.replay.tlog_source import MappingError
+
+    speed = None if args.as_fast_as_possible else args.speed
+    interrupted = threading.Event()
+
+    def _term(signum: int, frame: object) -> None:
+        interrupted.set()
+
+    prev = {s: signal.signal(s, _term) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        overrides = _parse_set(args.sets)
+        run = run_replay(args.recording, config_path=args.config, overrides=overrides, mapping_path=args.mapping,
+                         tick_hz=args.tick_hz, speed=speed, setpoint_tol_mps2=args.tol, stop=interrupted.is_set)
+    except ConfigError as exc:
+        hint = "" if args.config else " (the recording's configuration does not load in this version: pass --config FILE)"
+        print(f"cduuf replay: {exc}{hint}", file=sys.stderr)
+        return 2
+    except (RecordingError, MappingError, ValueError, OSError) as exc:
+        print(f"cduuf replay: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for s, h in prev.items():
+            signal.signal(s, h)
+    for issue in run.issues:
+        print(f"cduuf replay: {'error' if run.damaged else 'warning'}: {issue}", file=sys.stderr)
+    s = run.summary()
+    out = args.out if args.out is not None else Path("runs") / f"replay-{Path(args.recording).resolve().name}"
+    paths = write_outputs(run, out, figures=not args.no_figures)
+    sp = s["setpoint_diff_mps2"]
+    print(f"replayed {s['ticks']} ticks ({s['recorded_duration_s']:.1f} s recorded) of {run.source} on {s['backend']}"
+          f" in {s['wall_time_s']:.2f} s ({s['ticks_per_s'] or 0:.0f} ticks/s, {s['real_time_factor'] or 0:.1f}x real time)"
+          f"{'  INTERRUPTED' if s['interrupted'] else ''}")
+    if s["assignment_compared_ticks"]:
+        print(f"assignment: {s['assignment_mismatch_ticks']} of {s['assignment_compared_ticks']} ticks differ"
+              + (f" (first at t = {s['first_assignment_mismatch']['t_s']:.2f} s)" if s["first_assignment_mismatch"] else ""))
+    else:
+        print("assignment: nothing recorded to compare with")
+    if sp:
+        print(f"setpoints: {s['setpoint_mismatch_ticks']} of {s['setpoint_compared_ticks']} ticks differ by more than "
+              f"{s['setpoint_tol_mps2']:g} m/s^2 (diff median {sp['median']:.3g}, p95 {sp['p95']:.3g}, max {sp['max']:.3g})")
+    else:
+        print("setpoints: nothing recorded to compare with")
+    print(f"decisions {'IDENTICAL' if s['identical'] else 'differ'}; wrote {out}/: "
+          + ", ".join(sorted(p.name for p in paths.values())))
+    if s["interrupted"]:
+        return 130
+    if run.damaged:
+        return 3
+    if args.check and not s["identical"]:
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main(sys.argv[1:]))
+

@@ -1,0 +1,140 @@
+"""One replay, end to end: pick the source (a recording folder, or a ``.tlog`` with a mapping),
+build the configuration, replay, and write the same results as ``cduuf sim`` plus the
+comparison (``replay_ticks.csv``, the ``replay`` block of ``summary.json``)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cduuf_mav.fleet import FeatureRule
+from cduuf_mav.replay.engine import DEFAULT_SETPOINT_TOL_MPS2, ReplayReport, load_recording, recorded_config, replay_inputs
+
+REPLAY_TICKS_CSV = "replay_ticks.csv"
+
+
+@dataclass
+class ReplayRun:
+    """A finished replay and what it was run on."""
+
+    report: ReplayReport
+    source: str
+    kind: str  # "recording" | "tlog"
+    config: Any
+    feature_rules: tuple[FeatureRule, ...]
+    uav_features: np.ndarray | None
+    issues: list[str] = field(default_factory=list)
+    damaged: bool = False
+    scenario: str = ""
+
+    def summary(self) -> dict[str, Any]:
+        return {"source": self.source, "kind": self.kind, "scenario": self.scenario, "damaged": self.damaged,
+                **self.report.summary(), "issues": list(self.issues) + list(self.report.issues)}
+
+
+def run_replay(
+    recording: str | Path,
+    *,
+    config_path: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    mapping_path: str | Path | None = None,
+    tick_hz: float | None = None,
+    speed: float | None = None,
+    setpoint_tol_mps2: float = DEFAULT_SETPOINT_TOL_MPS2,
+    stop: Callable[[], bool] | None = None,
+) -> ReplayRun:
+    """Replay ``recording`` (a recording folder, or with ``mapping_path`` a ``.tlog`` file or a
+    folder whose ``.tlog`` is used). Raises RecordingError / MappingError / ConfigError on input
+    that cannot be replayed at all; damage that still leaves something to replay is reported in
+    ``issues`` with ``damaged`` set."""
+    from cduuf_mav.config import load_config
+    from cduuf_mav.recording.manifest import MANIFEST, TLOG, RecordingError
+
+    p = Path(recording)
+    if mapping_path is None:
+        if p.is_file() and p.suffix == ".tlog":
+            raise RecordingError(f"{p}: a bare .tlog needs --mapping FILE (system id -> fleet member, features)")
+        rec = load_recording(p)
+        cfg = recorded_config(rec.manifest, config_path, overrides)
+        rep = replay_inputs(rec.inputs, cfg, rec.feature_rules, rec.n_uav, rec.n_usv, speed=speed,
+                            setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+        rep.frames = rec.tlog_frames
+        damaged = any(("cut short" in i or "corrupt" in i or "no footer" in i or "truncated" in i or "bad_crc" in i)
+                      for i in rec.issues)
+        return ReplayRun(rep, str(p), "recording", cfg, rec.feature_rules, rec.inputs[0].snapshot.uav_features,
+                         rec.issues, damaged, rec.manifest.scenario)
+    from cduuf_mav.replay.tlog_source import inputs_from_tlog, load_mapping
+
+    mapping = load_mapping(mapping_path)
+    tlog = p
+    if p.is_dir():
+        tlog = p / TLOG
+        if (p / MANIFEST).exists():
+            from cduuf_mav.recording.manifest import read_manifest
+
+            tlog = read_manifest(p).tlog_path
+    if not tlog.is_file():
+        raise RecordingError(f"{tlog}: no such .tlog")
+    if config_path is not None:
+        cfg = load_config(config_path, overrides or {})
+    else:
+        cfg = load_config(None, overrides or {})
+    hz = tick_hz or mapping.tick_hz or (1.0 / cfg.dt_s)
+    ti = inputs_from_tlog(tlog, mapping, tick_hz=hz)
+    if not ti.inputs:
+        raise RecordingError(f"{tlog}: nothing to replay: " + "; ".join(ti.issues))
+    rep = replay_inputs(ti.inputs, cfg, ti.feature_rules, len(ti.uav_ids), len(ti.usv_ids), speed=speed,
+                        setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+    rep.frames = len(ti.tlog.frames)
+    return ReplayRun(rep, str(tlog), "tlog", cfg, ti.feature_rules, ti.inputs[0].snapshot.uav_features, ti.issues,
+                     ti.tlog.truncated or ti.tlog.corrupt, Path(mapping_path).stem)
+
+
+def _assign_text(a: tuple[int | None, ...] | None) -> str:
+    if a is None:
+        return ""
+    return " ".join("-" if x is None else str(x) for x in a)
+
+
+def write_replay_ticks_csv(path: str | Path, report: ReplayReport) -> Path:
+    """Per tick: t_s, recorded/replayed assignment (space-separated USV ids by UAV, ``-`` none),
+    same_assignment (1/0, empty when unknown), setpoint_diff_mps2, statuses, replayed solver ms."""
+    path = Path(path)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["tick", "t_s", "recorded_assignment", "replayed_assignment", "same_assignment",
+                    "setpoint_diff_mps2", "recorded_status", "replayed_status", "replayed_solver_ms"])
+        for c in report.comparisons:
+            w.writerow([c.tick, repr(c.t_s), _assign_text(c.recorded_assignment), _assign_text(c.replayed_assignment),
+                        "" if c.same_assignment is None else int(c.same_assignment),
+                        "" if not math.isfinite(c.setpoint_diff_mps2) else repr(c.setpoint_diff_mps2),
+                        c.recorded_status or "", c.replayed_status, f"{c.replayed_solver_time_s * 1e3:.3f}"])
+    return path
+
+
+def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict[str, Path]:
+    """The run folder of ``cduuf sim`` (trajectory.csv, ticks.csv, summary.json, figures) for the
+    replayed decisions on the recorded states, plus ``replay_ticks.csv``."""
+    from cduuf_mav.results import TrajectoryRecorder, summarize, write_run
+
+    rep = run.report
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    if rep.snapshots:
+        s0 = rep.snapshots[0]
+        tr = TrajectoryRecorder(s0.uav_ids, s0.usv_ids, [r.name for r in run.feature_rules], run.uav_features,
+                                run.feature_rules)
+        for s, r in zip(rep.snapshots, rep.results):
+            tr.record_tick(s, r)
+        traj = tr.trajectory()
+        d_min = float(getattr(run.config, "d_min_m", 1.0))
+        summary = {**summarize(traj, d_min_m=d_min), "replay": run.summary()}
+        paths.update(write_run(out, traj, summary, figures=figures, d_min_m=d_min, title=f"replay {Path(run.source).name}"))
+    paths["replay_ticks"] = write_replay_ticks_csv(out / REPLAY_TICKS_CSV, rep)
+    return paths
