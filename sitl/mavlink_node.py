@@ -45,7 +45,7 @@ log = logging.getLogger("sitl")
 
 LOG_EVERY_S = 10.0
 STATUSTEXT_EVERY_S = 5.0
-DUPLICATE_WINDOW_S = 2.5  # a command repeated within this window gets the first answer again
+DUPLICATE_WINDOW_S = 2.5  # an accepted command repeated within this window is acknowledged, not re-run
 MAX_PEERS = 4
 
 # PX4 "onboard" defaults on the API link and "normal" defaults on the GCS link (Hz; PX4
@@ -383,7 +383,8 @@ class MavlinkNode:
             result, after = self._execute(link, cmd, p, addr, now)
             if len(self._cmd_cache) > 64:
                 self._cmd_cache = {k: h for k, h in self._cmd_cache.items() if now - h[1] < DUPLICATE_WINDOW_S}
-            self._cmd_cache[key] = (result, now)
+            if result == ACCEPTED:  # only a success is replayed; a refusal is re-evaluated
+                self._cmd_cache[key] = (result, now)
             link.send(link.mav.command_ack_encode(cmd, result, 0, 0, src[0], src[1]), addr)
             if after is not None:
                 after()
