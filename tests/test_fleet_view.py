@@ -329,3 +329,28 @@ def test_fuzz_10000_malformed_no_good_sample_lost(zpair) -> None:
         for p in pubs.values():
             p.undeclare()
         view.close()
+
+
+@pytest.mark.integration
+def test_fleet_command_prints_the_view(capsys: pytest.CaptureFixture[str]) -> None:
+    from cduuf_mav.commands.fleet import format_table, main
+
+    port, fleet = 21105, "fv-cmd"
+    pub_s = open_session(ZenohOptions.loopback(port))
+    emu = UsvEmulator(load_scenario("paper-circles"), pub_s, fleet=fleet, rate_hz=20.0)
+    try:
+        emu.start()
+        assert main(["--fleet", fleet, "--count", "2", "--period", "0.7", "--json",
+                     "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--zenoh-listen", "tcp/127.0.0.1:0"]) == 0
+        lines = capsys.readouterr().out.strip().splitlines()
+        last = json.loads(lines[-1])
+        assert [u["usv_id"] for u in last["usvs"]] == [1, 2, 3, 4, 5]
+        assert all(u["available"] for u in last["usvs"])
+    finally:
+        emu.stop()
+        pub_s.close()
+    v = FleetView(None, "t", usv_ids=[1, 2])
+    v.ingest(us.usv_state_key("t", 1), us.encode(_state(1)))
+    text = format_table(v.snapshot())
+    assert "available" in text and "stale" in text and "1 accepted" in text
+    assert main(["--fleet", "bad/name"]) == 2
