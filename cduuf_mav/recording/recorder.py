@@ -63,6 +63,7 @@ def _resolve_rules(scenario_name: str, feature_rules: Sequence[FeatureRule] | No
 class Recorder:
     """Records one run into ``folder``. Thread-safe; hot-path methods never raise.
 
+    ``mcap_chunk_bytes``: MCAP chunk size (what a crash can lose at most, compressed).
     ``attachments``: more MCAP attachments, name -> (media type, bytes).
     ``config``: the controller configuration (a ``ControllerConfig`` or a mapping), stored in
     the manifest, as MCAP metadata and as a ``config.toml`` attachment. ``feature_rules``:
@@ -84,6 +85,7 @@ class Recorder:
         start_unix_s: float | None = None,
         flush_interval_s: float = 0.5,
         max_pending: int = 500_000,
+        mcap_chunk_bytes: int = 1 << 18,
         attachments: Mapping[str, tuple[str, bytes]] | None = None,
     ) -> None:
         self.folder = Path(folder)
@@ -104,7 +106,7 @@ class Recorder:
         try:
             write_manifest(self.manifest)
             self._tlog = TlogWriter(self.folder / TLOG)
-            self._mcap = mcap_log.McapLogWriter(self.folder / MCAP)
+            self._mcap = mcap_log.McapLogWriter(self.folder / MCAP, chunk_size=int(mcap_chunk_bytes))
             self._write_header(start, attachments or {})
             self._mcap.flush()
         except OSError as exc:

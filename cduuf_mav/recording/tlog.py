@@ -309,6 +309,7 @@ def read_tlog(
     recent_set: Counter[tuple[int, bytes]] = Counter()
     last_seen: dict[int, int] = {}
     last_seq: dict[tuple[int, int], int] = {}
+    lost: dict[tuple[int, int], int] = {}
     unknown_ids: set[int] = set()
     raw_frames: list[TlogFrame] = []
     reorder_us = int(reorder_window_s * 1e6)
@@ -397,12 +398,19 @@ def read_tlog(
         link = (hdr.sysid, hdr.compid)
         sq = last_seq.get(link)
         if sq is not None:
-            missing = (hdr.seq - sq - 1) % 256
-            if 0 < missing < 128:
-                issues.append(TlogIssue("lost", pos, t_raw, f"{missing} frames missing before seq {hdr.seq} of sysid {hdr.sysid} compid {hdr.compid}"))
-        last_seq[link] = hdr.seq
+            step = (hdr.seq - sq) % 256
+            if 0 < step < 128:
+                lost[link] = lost.get(link, 0) + step - 1
+                last_seq[link] = hdr.seq
+            elif step >= 128:  # a late frame that was counted missing
+                lost[link] = lost.get(link, 0) - 1
+        else:
+            last_seq[link] = hdr.seq
         raw_frames.append(TlogFrame(t_raw, t_mono, pos, bytes(frame), hdr, checked))
         pos += 8 + length
+    for (sysid, compid), k in sorted(lost.items()):
+        if k > 0:
+            issues.append(TlogIssue("lost", 0, None, f"{k} frames missing by sequence number from sysid {sysid} compid {compid}"))
     raw_frames.sort(key=lambda f: f.t_mono_us)  # stable: equal stamps keep file order
     res.frames = raw_frames
     if strict and (res.truncated or res.corrupt):
