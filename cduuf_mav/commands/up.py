@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _check_free(kind: int, port: int, what: str) -> None:
     s = socket.socket(socket.AF_INET, kind)
+    if kind == socket.SOCK_STREAM:  # ignore TIME_WAIT leftovers; a live listener still fails
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         s.bind(("127.0.0.1", port))
     except OSError:
