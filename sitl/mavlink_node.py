@@ -252,6 +252,9 @@ class MavlinkNode:
         """Frame, decode and handle one UDP datagram. Never raises."""
         self.counters["rx_datagrams"] += 1
         n = len(data)
+        if n == 0:
+            self._reject("garbage", now)
+            return
         i = 0
         skipped = False
         while i < n:
@@ -287,6 +290,12 @@ class MavlinkNode:
                 i += 1
                 continue
             i += flen
+            if isinstance(msg, ml.MAVLink_unknown):
+                self._reject("unknown_msg", now)
+                continue
+            if isinstance(msg, ml.MAVLink_bad_data):
+                self._reject("bad_crc", now)
+                continue
             self.counters["rx_frames"] += 1
             try:
                 self._handle(link, msg, addr, now)

@@ -1,0 +1,125 @@
+"""Hostile input: >= 10,000 malformed or hostile datagrams hit a flying vehicle's API port from
+another socket while a legitimate pymavlink client flies it in offboard. The vehicle keeps
+following the legitimate acceleration (same double-integrator check as the pymavlink test),
+every reject is counted by kind, and its state never holds a NaN."""
+
+import math
+import os
+import random
+import socket
+import threading
+import time
+
+import pytest
+from sitl_client import Client
+from test_sitl_pymavlink import check_double_integrator
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as ml  # noqa: E402
+
+from sitl.host import UavConfig, start_uavs  # noqa: E402
+from sitl.px4_modes import FlightMode  # noqa: E402
+
+pytestmark = pytest.mark.integration
+
+BASE = 20400  # this file's ports: 20400-20499
+NAN, INF = math.nan, math.inf
+
+
+def hostile_datagrams(rng: random.Random, sysid: int) -> list[tuple[str, bytes]]:
+    """(kind expected to be counted, datagram) for every hostile category."""
+    mav = ml.MAVLink(None, srcSystem=66, srcComponent=1)
+
+    def pk(msg) -> bytes:
+        return bytes(msg.pack(mav))
+
+    def sp(*acc, mask=3135, target=sysid, frame=ml.MAV_FRAME_LOCAL_NED):
+        return pk(mav.set_position_target_local_ned_encode(0, target, 1, frame, mask, 0, 0, 0, 0, 0, 0, *acc, 0, 0))
+
+    good = sp(0.0, 0.0, 0.0)
+    out: list[tuple[str, bytes]] = []
+    for _ in range(1500):  # random bytes without a magic byte
+        n = rng.randint(1, 300)
+        out.append(("garbage", bytes(b if b not in (0xFD, 0xFE) else 0 for b in rng.randbytes(n))))
+    out += [("garbage", b"")] * 100
+    for _ in range(1500):  # truncated frames
+        out.append(("truncated", good[: rng.randint(1, len(good) - 1)]))
+    for _ in range(1500):  # bad CRC
+        b = bytearray(good)
+        b[-1] ^= 0x5A
+        out.append(("bad_crc", bytes(b)))
+    for _ in range(1000):  # unknown message id 60000 (a well-formed v2 header)
+        payload = rng.randbytes(20)
+        hdr = bytes([0xFD, len(payload), 0, 0, 7, 66, 1, 0x60, 0xEA, 0x00])
+        out.append(("unknown_msg", hdr + payload + b"\x00\x00"))
+    for acc in ((NAN, 0.0, 0.0), (0.0, INF, 0.0), (0.0, 0.0, -INF), (1e9, 0.0, 0.0), (0.0, -3e38, 0.0)):
+        out += [("bad_setpoint", sp(*acc))] * 300
+    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, mask=3135 | 512))] * 200  # force bit
+    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, mask=0b111111111))] * 200  # nothing used
+    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, frame=ml.MAV_FRAME_GLOBAL))] * 200
+    out += [("other_target", sp(5.0, 5.0, 5.0, target=sysid + 7))] * 500  # valid, for another vehicle
+    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 400, 0, 5.0, 0, 0, 0, 0, 0, 0)))] * 300
+    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 176, 0, NAN, INF, 0, 0, 0, 0, 0)))] * 300
+    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 512, 0, NAN, 0, 0, 0, 0, 0, 0)))] * 300
+    out += [("unsupported_cmd", pk(mav.command_long_encode(sysid, 1, 31999, 0, 1, 2, 3, 4, 5, 6, 7)))] * 300
+    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"CDUUF_ACC_MAX", NAN, 9)))] * 300
+    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"COM_OF_LOSS_T", -5.0, 9)))] * 300
+    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"NO_SUCH_PARAM", 1.0, 9)))] * 300
+    out += [("bad_param", pk(mav.param_request_read_encode(sysid, 1, b"", 30000)))] * 300
+    rng.shuffle(out)
+    return out
+
+
+def test_vehicle_survives_10000_hostile_datagrams():
+    cfg = UavConfig(instance=0, api_remote_base=BASE + 40, api_local_base=BASE + 80, gcs_port=0,
+                    position_enu_m=(0.0, 0.0, 30.0))
+    host = start_uavs([cfg])
+    c = Client(BASE + 40, sysid=1)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        node = host.nodes[0]
+        c.expect("HEARTBEAT", 5.0)
+        c.setpoint = (0.0, 0.0, 0.0)
+        c.pump(0.3)
+        assert c.command(176, 129, 6) == 0
+        c.heartbeat_mode(FlightMode.OFFBOARD.custom_mode)
+        datagrams = hostile_datagrams(random.Random(42), 1)
+        assert len(datagrams) >= 10_000
+        sent: dict[str, int] = {}
+        for kind, _ in datagrams:
+            sent[kind] = sent.get(kind, 0) + 1
+
+        def attack() -> None:
+            for k, (_, d) in enumerate(datagrams):
+                attacker.sendto(d, ("127.0.0.1", BASE + 80))
+                if k % 50 == 49:
+                    time.sleep(0.005)  # ~3 s of barrage, below the loopback socket buffer
+
+        a_ned = (0.3, 0.4, -0.5)
+        c.setpoint = a_ned
+        first = c.expect("LOCAL_POSITION_NED", 2.0)
+        th = threading.Thread(target=attack)
+        th.start()
+        samples = []
+        deadline = time.monotonic() + 20.0
+        while th.is_alive() and time.monotonic() < deadline:
+            samples += c.pump(0.2)
+        th.join(5.0)
+        samples += c.pump(0.5)
+        assert check_double_integrator(samples, a_ned, first.time_boot_ms + 200) >= 30
+        # every category was counted at least as often as it was sent
+        for kind, n in sent.items():
+            assert node.counters[kind] >= n, (kind, node.counters[kind], n)
+        assert node.rejects >= 10_000 - sent["other_target"]
+        assert node.vehicle.mode is FlightMode.OFFBOARD and node.vehicle.armed
+        assert node.vehicle.params.get("CDUUF_ACC_MAX") == 10.0 and node.vehicle.params.get("COM_OF_LOSS_T") == 1.0
+        v = node.vehicle
+        assert all(math.isfinite(x) for x in v.pos + v.vel + v.acc)
+        # the rejects are reported on the wire too: SYS_STATUS.errors_comm and a STATUSTEXT
+        st = c.expect("SYS_STATUS", 2.0)
+        assert st.errors_comm == min(node.rejects, 65535)
+        c.expect("STATUSTEXT", 6.0, lambda m: m.text.startswith("rx rejects"))
+    finally:
+        attacker.close()
+        c.close()
+        host.stop()
