@@ -55,6 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--local-origin", type=lambda t: _floats(t, 3, "--local-origin"), default=None, metavar="E,N,U", help="ENU position (m) of the EKF origin, for LOCAL_POSITION_NED without a GNSS fix")
     p.add_argument("--max-rate-hz", type=float, default=50.0, help="publish at most this often (default: %(default)s)")
     p.add_argument("--epoch", type=float, default=None, metavar="UNIX_S", help="Unix time of mission time 0 (default: now)")
+    p.add_argument("--stream-hz", type=float, default=10.0, help="position message rate asked of the vehicle (default: %(default)s)")
     p.add_argument("--no-request-streams", action="store_true", help="do not send SET_MESSAGE_INTERVAL requests")
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p)
@@ -81,6 +82,8 @@ def main(argv: list[str]) -> int:
 
             datum = Scenario(name="default").datum
             logging.warning("no --datum or --scenario: using the default datum %s", datum)
+        if not 0 < args.stream_hz <= 1000 or not args.max_rate_hz > 0:
+            raise ValueError("--stream-hz must be in (0, 1000] and --max-rate-hz > 0")
         opts = options_from_args(args)
     except (ValueError, ZenohConfigError) as exc:
         print(f"cduuf bridge: {exc}", file=sys.stderr)
@@ -118,6 +121,7 @@ def main(argv: list[str]) -> int:
             max_rate_hz=args.max_rate_hz,
             epoch_unix_s=args.epoch,
             request_streams=not args.no_request_streams,
+            stream_hz=args.stream_hz,
         )
         print(f"cduuf bridge: {args.mavlink} -> {bridge.key} (datum {datum})", flush=True)
         th = threading.Thread(target=bridge.run, args=(stop,), kwargs={"status_every_s": 5.0 if args.verbose else 0.0}, daemon=True)

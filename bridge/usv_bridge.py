@@ -39,11 +39,8 @@ log = logging.getLogger(__name__)
 
 BOAT_TYPES = (mavlink.MAV_TYPE_SURFACE_BOAT,)
 ACCEPTED_TYPES = (mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_TYPE_GROUND_ROVER)
-STREAMS_HZ = {
-    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
-    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
-    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-}
+POSITION_STREAMS = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+BATTERY_STREAM_HZ = 1.0
 
 
 def feature_param_name(feature: str) -> str:
@@ -70,6 +67,8 @@ class UsvBridge:
     session (None: :meth:`handle` only returns states). ``datum``: the fleet's ENU origin
     (lat deg, lon deg, alt m). ``feature_names``: features to publish (the fleet's).
     ``sysid``: accept only this MAVLink system id (None: the first boat heard).
+    ``request_streams``: ask the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL) for the position
+    messages at ``stream_hz`` and BATTERY_STATUS at 1 Hz, and for GPS_GLOBAL_ORIGIN once.
     """
 
     def __init__(
@@ -89,6 +88,7 @@ class UsvBridge:
         max_rate_hz: float = 50.0,
         epoch_unix_s: float | None = None,
         request_streams: bool = True,
+        stream_hz: float = 10.0,
         clock: Callable[[], float] = time.time,
     ) -> None:
         self.conn = conn
@@ -108,6 +108,7 @@ class UsvBridge:
         self._clock = clock
         self.epoch_unix_s = clock() if epoch_unix_s is None else float(epoch_unix_s)
         self.request_streams = request_streams
+        self.stream_hz = float(stream_hz)
         self._local_vel: tuple[float, float, float] | None = None
         self._local_t = -math.inf
         self._local_pos_ned: tuple[float, float, float] | None = None
@@ -142,7 +143,9 @@ class UsvBridge:
             return
         mav = self.conn.mav  # type: ignore[attr-defined]
         if self.request_streams and not self._streams_requested:
-            for msg_id, hz in STREAMS_HZ.items():
+            streams = {m: self.stream_hz for m in POSITION_STREAMS}
+            streams[mavlink.MAVLINK_MSG_ID_BATTERY_STATUS] = BATTERY_STREAM_HZ
+            for msg_id, hz in streams.items():
                 mav.command_long_send(
                     self.sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0
                 )

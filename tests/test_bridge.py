@@ -203,6 +203,60 @@ def test_boat_to_bridge_to_fleet_view_positions_match() -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("autopilot,ports", [("ardupilot", (21331, 21332, 21333)), ("px4", (21341, 21342, 21343))])
+def test_sitl_boat_to_bridge_to_fleet_view(autopilot: str, ports: tuple[int, int, int]) -> None:
+    """The UAV-emulator helper's surface-boat profile (sitl.host.start_boat) as the boat."""
+    from sitl.host import start_boat
+
+    boat_port, mav_port, z_port = ports
+    fleet = f"br-sitl-{autopilot}"
+    path = CirclePath(radius_m=16.25, omega_radps=0.1, phase_rad=0.3)
+    pub_s = open_session(ZenohOptions.loopback(z_port))
+    sub_s = open_session(ZenohOptions.loopback(z_port, listen=False))
+    conn = open_mavlink(f"udpin:127.0.0.1:{mav_port}")
+    stop = threading.Event()
+    bridge = UsvBridge(conn, 5, pub_s, datum=DATUM, fleet=fleet)
+    view = FleetView(sub_s, fleet, usv_ids=[5], stale_after_s=0.5)
+    th = threading.Thread(target=bridge.run, args=(stop,), daemon=True)
+    host = None
+    try:
+        th.start()
+        host = start_boat(path, 11, boat_port, mav_port, DATUM, {"size_m": 1.25, "energy_wh": 180.0}, autopilot)
+        boat = host.nodes[0].vehicle
+        assert _wait(lambda: view.counters()["accepted"] >= 10, 10.0), (view.counters(), bridge.counts)
+        ts = np.linspace(0.0, 2 * math.pi / 0.1, 200_000)  # the whole circle, 3 mm apart
+        curve = np.stack([16.25 * np.cos(0.1 * ts + 0.3), 16.25 * np.sin(0.1 * ts + 0.3)], axis=1)
+        worst_curve = worst_lag = 0.0
+        for _ in range(10):
+            s = view.snapshot()
+            p = s.position_enu_m[0, :2]
+            worst_curve = max(worst_curve, float(np.min(np.linalg.norm(curve - p, axis=1))))
+            worst_lag = max(worst_lag, float(np.linalg.norm(np.array(boat.pos[:2]) - p)))
+            time.sleep(0.05)
+        print(f"sitl boat ({autopilot}): off the path {worst_curve:.4f} m, behind the boat {worst_lag:.3f} m")
+        assert worst_curve <= POS_TOL_M, f"published position {worst_curve:.3f} m off the boat's path"
+        assert worst_lag <= POS_TOL_M + 16.25 * 0.1 * 0.3, f"published position {worst_lag:.3f} m behind the boat"
+        st, _ = view.latest(5)
+        assert st.features == {"size_m": pytest.approx(1.25), "energy_wh": pytest.approx(180.0)}
+        v_true = np.array(boat.vel[:2])
+        assert float(np.linalg.norm(np.array(st.velocity_enu_mps[:2]) - v_true)) <= 0.05
+        host.stop()
+        host = None
+        assert _wait(lambda: view.snapshot().stale.tolist() == [True], 3.0)
+        assert view.counters()["rejected"] == 0
+    finally:
+        if host is not None:
+            host.stop()
+        stop.set()
+        th.join(3)
+        view.close()
+        bridge.close()
+        conn.close()
+        sub_s.close()
+        pub_s.close()
+
+
+@pytest.mark.integration
 def test_bridge_command_publishes_and_stops_on_sigterm() -> None:
     mav_port, z_port, fleet = 21311, 21312, "br-cli"
     path = CirclePath(radius_m=5.0, omega_radps=0.2)
