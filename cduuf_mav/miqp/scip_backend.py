@@ -1,0 +1,167 @@
+"""PySCIPOpt backend: the MIQP (17) on SCIP (licence-free, exact MIQP), built once.
+
+Each tick the transformed problem is freed and coefficients, right-hand sides and bounds are
+changed in place (``chgCoefLinear``, ``chgRhs``, ``chgVarLb``/``chgVarUb``). SCIP takes a
+linear objective, so the quadratic part of (17a) is an epigraph: minimise the assignment term
+plus z subject to z >= sum |u_i|^2 + l sum M delta^2 (+ w s^2); that one constraint is
+replaced only when M changes. Feasibility and integrality tolerances are the configuration's
+(tight by default, so SCIP and gurobi agree; at SCIP's defaults the big-M rows (17d) were seen
+broken by up to 1e-2, paper/NOTES.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cduuf_mav.config import ControllerConfig
+from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
+
+try:  # pragma: no cover - depends on the installation
+    import pyscipopt as scip
+
+    _IMPORT_ERROR: str | None = None
+except Exception as exc:  # noqa: BLE001
+    scip = None  # type: ignore[assignment]
+    _IMPORT_ERROR = f"pyscipopt not importable: {exc}"
+
+
+class ScipBackend:
+    """MIQP (17) on SCIP through PySCIPOpt."""
+
+    name = "scip"
+
+    def __init__(self, config: ControllerConfig) -> None:
+        if scip is None:
+            raise BackendUnavailable(_IMPORT_ERROR or "pyscipopt missing")
+        self.cfg = config
+        self._shape: tuple | None = None
+        self._m_key: bytes | None = None
+        self.model = None
+        self.builds = 0
+
+    def _build(self, prob: TickProblem) -> None:
+        cfg = self.cfg
+        n_a, n_s, n_p = prob.n_a, prob.n_s, prob.n_pairs
+        m = scip.Model("cduuf_17")
+        m.hideOutput()
+        # SoPlex without GMP cannot go below ~1e-8 on these rows: clamp there
+        m.setParam("numerics/feastol", max(cfg.feasibility_tol, 1e-8))
+        m.setParam("numerics/dualfeastol", max(cfg.optimality_tol, 1e-8))
+        m.setParam("limits/gap", cfg.mip_gap)
+        m.setParam("limits/absgap", 1e-10)
+        m.setParam("limits/time", cfg.time_limit_s)
+        m.setParam("parallel/maxnthreads", cfg.threads)
+        m.setParam("randomization/randomseedshift", 0)
+        dm = prob.delta_max
+        self.u = [[m.addVar(lb=-1.0, ub=1.0, name=f"u_{i}_{a}") for a in range(3)] for i in range(n_a)]
+        self.d = [[m.addVar(lb=0.0, ub=dm, name=f"d_{i}_{j}") for j in range(n_s)] for i in range(n_a)]
+        self.al = [[m.addVar(vtype="B", name=f"a_{j}_{i}") for i in range(n_a)] for j in range(n_s)]
+        self.s = [m.addVar(lb=0.0, ub=dm, name=f"s_{i}") for i in range(n_a)] if prob.has_soft_cap else []
+        self.z = m.addVar(lb=0.0, ub=None, name="z")
+        self.clf = [[m.addCons(scip.quicksum(0.0 * v for v in self.u[i]) - self.d[i][j] <= 0.0, name=f"clf_{i}_{j}")
+                     for j in range(n_s)] for i in range(n_a)]
+        self.cbf = []
+        self.cbf_pairs = prob.cbf_pairs[:n_p].copy()
+        for p in range(n_p):
+            i, k = (int(x) for x in prob.cbf_pairs[p])
+            expr = scip.quicksum(0.0 * v for v in self.u[i]) + scip.quicksum(0.0 * v for v in self.u[k])
+            self.cbf.append(m.addCons(expr <= 0.0, name=f"cbf_{p}"))
+        kap = prob.kappa
+        for i in range(n_a):
+            for j in range(n_s):
+                for mm in range(n_s):
+                    if mm == j:
+                        continue
+                    if prob.scale_17d:
+                        m.addCons(self.d[i][j] - self.d[i][mm] / kap + dm * self.al[j][i] <= dm)
+                    else:
+                        m.addCons(kap * self.d[i][j] - self.d[i][mm] + kap * dm * self.al[j][i] <= kap * dm)
+                if prob.has_cap:
+                    m.addCons(self.d[i][j] + dm * self.al[j][i] <= prob.matched_slack_cap + dm)
+                if self.s:
+                    m.addCons(self.d[i][j] - self.s[i] + dm * self.al[j][i] <= dm)
+        self.assign_rows = [m.addCons(scip.quicksum(self.al[j][i] for j in range(n_s)) == 1.0) for i in range(n_a)]
+        for j in range(n_s):
+            m.addCons(scip.quicksum(self.al[j][i] for i in range(n_a)) <= 1.0)
+        self.model = m
+        self._epi = None
+        self._m_key = None
+        self._shape = self._shape_key(prob)
+        self.builds += 1
+
+    @staticmethod
+    def _shape_key(prob: TickProblem) -> tuple:
+        return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
+                prob.kappa, prob.delta_max, prob.has_soft_cap)
+
+    def _update(self, prob: TickProblem, fixed: np.ndarray | None) -> None:
+        m = self.model
+        m.freeTransform()
+        n_a, n_s = prob.n_a, prob.n_s
+        xi = np.where(prob.controlled, prob.xi, 0.0)
+        for i in range(n_a):
+            for a in range(3):
+                m.chgVarLb(self.u[i][a], -float(xi[i]))
+                m.chgVarUb(self.u[i][a], float(xi[i]))
+            for j in range(n_s):
+                c = self.clf[i][j]
+                for a in range(3):
+                    m.chgCoefLinear(c, self.u[i][a], float(prob.clf_b[i, j, a]))
+                m.chgRhs(c, float(prob.clf_rhs[i, j]))
+        for p, c in enumerate(self.cbf):
+            i, k = self.cbf_pairs[p]
+            for a in range(3):
+                m.chgCoefLinear(c, self.u[i][a], float(prob.cbf_g[p, a]))
+                m.chgCoefLinear(c, self.u[k][a], float(-prob.cbf_g[p, a]))
+            m.chgRhs(c, float(prob.cbf_rhs[p]))
+        for i, c in enumerate(self.assign_rows):
+            val = 1.0 if prob.controlled[i] else 0.0
+            m.chgLhs(c, val)
+            m.chgRhs(c, val)
+        for j in range(n_s):
+            for i in range(n_a):
+                if fixed is not None:
+                    v = 1.0 if fixed[i] == j else 0.0
+                    m.chgVarLb(self.al[j][i], v)
+                    m.chgVarUb(self.al[j][i], v)
+                else:
+                    m.chgVarLb(self.al[j][i], 0.0)
+                    m.chgVarUb(self.al[j][i], 1.0 if prob.available[j] else 0.0)
+        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
+        if key != self._m_key:
+            if self._epi is not None:
+                m.delCons(self._epi)
+            quad = scip.quicksum(v * v for row in self.u for v in row)
+            quad += scip.quicksum(prob.l_slack * self.d[i][j] * self.d[i][j]
+                                  for i in range(n_a) for j in range(n_s) if prob.m[j, i])
+            if self.s:
+                quad += scip.quicksum(prob.w_match * v * v for v in self.s)
+            self._epi = m.addCons(quad <= self.z, name="epigraph")
+            lin = scip.quicksum(prob.c_assign * self.al[j][i] for j in range(n_s) for i in range(n_a) if not prob.m[j, i])
+            m.setObjective(lin + self.z, "minimize")
+            self._m_key = key
+
+    def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
+        """Solve (17), or the fixed-assignment QP when ``fixed_assignment`` is given."""
+        if self._shape != self._shape_key(prob):
+            self._build(prob)
+        try:
+            self._update(prob, fixed_assignment)
+            self.model.optimize()
+        except Exception as exc:  # noqa: BLE001 - SCIP errors surface as generic exceptions
+            return Solution(status="error", message=f"scip: {exc}")
+        m = self.model
+        st = m.getStatus()
+        t = float(m.getSolvingTime())
+        if st in ("optimal", "gaplimit"):  # gaplimit: solved to the configured gap
+            sol = m.getBestSol()
+            u = np.array([[sol[v] for v in row] for row in self.u])
+            d = np.array([[sol[v] for v in row] for row in self.d])
+            al = np.array([[sol[v] for v in row] for row in self.al])
+            return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.getObjVal()),
+                            solver_time_s=t)
+        if st == "infeasible":
+            return Solution(status="infeasible", solver_time_s=t, message="scip: infeasible")
+        if st in ("timelimit", "userinterrupt", "nodelimit"):
+            return Solution(status="timeout", solver_time_s=t, message=f"scip: {st}")
+        return Solution(status="error", solver_time_s=t, message=f"scip status {st}")
