@@ -260,7 +260,7 @@ def inputs_from_tlog(tlog_path: str | Path, mapping: Mapping, *, tick_hz: float 
         t = t_start + k * dt
         if t > t_last + 1e-9:
             break
-        while i < n and frames[i].t_s <= t:
+        while i < n and frames[i].t_s <= t + 0.5e-6:  # timestamps are whole microseconds
             apply(frames[i])
             i += 1
             frames_since += 1

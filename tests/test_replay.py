@@ -1,0 +1,286 @@
+"""Replay: a recorded in-process run reproduces its decisions exactly; a third-party .tlog (written
+with pymavlink's own log writer, PX4-style system ids, UAVs and boats) replays through a mapping
+file; damaged recordings give a clear error and the readable part; --live re-emits over UDP."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import struct
+import threading
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as ml
+
+from cduuf_mav.commands import replay as replay_cmd
+from cduuf_mav.frames import LocalTangentPlane
+from cduuf_mav.recording import RecordingError
+from cduuf_mav.recording.tlog import read_tlog
+from cduuf_mav.replay import run_replay
+from cduuf_mav.replay.live import emit_live
+from cduuf_mav.replay.tlog_source import MappingError, inputs_from_tlog, load_mapping
+
+LIVE_PORT = 23010  # this module's UDP port (the recording helper's range is 23000-23999)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """paper-sinusoid for 3.6 s: the USV-6 failure at t = 3 s reassigns the fleet."""
+    from cduuf_mav.recording.sim_hook import record_simulation
+    from cduuf_mav.scenario import load_scenario
+
+    sc = msgspec.structs.replace(load_scenario("paper-sinusoid"), duration_s=3.6)
+    folder = tmp_path_factory.mktemp("rec") / "sinusoid"
+    record_simulation(sc, folder, seed=0, start_unix_s=1_797_000_000.0)
+    return folder
+
+
+def test_replay_reproduces_recorded_decisions(recording: Path, tmp_path: Path) -> None:
+    run = run_replay(recording)
+    rep = run.report
+    n = rep.n_ticks
+    assert n == 181 and not run.damaged and run.issues == []
+    assert rep.assignment_compared == n and rep.assignment_mismatches == 0
+    assert rep.max_setpoint_diff_mps2 is not None and rep.max_setpoint_diff_mps2 <= 1e-6
+    assert rep.identical
+    assigned = {c.replayed_assignment for c in rep.comparisons}
+    assert len(assigned) >= 2  # the run has a reassignment (USV-6 fails at t = 3 s), replayed too
+    assert all(6 not in c.replayed_assignment for c in rep.comparisons if c.t_s > 3.1)
+    # the command: --check passes, results written like `cduuf sim`
+    out = tmp_path / "out"
+    assert replay_cmd.main([str(recording), "--out", str(out), "--check", "--no-figures"]) == 0
+    for name in ("trajectory.csv", "ticks.csv", "summary.json", "replay_ticks.csv"):
+        assert (out / name).is_file(), name
+    summary = msgspec.json.decode((out / "summary.json").read_bytes())
+    assert summary["replay"]["identical"] is True and summary["replay"]["ticks"] == n
+    assert summary["n_ticks"] == n and summary["final_assignment"] is not None
+
+
+def test_what_if_with_another_configuration_differs(recording: Path, tmp_path: Path) -> None:
+    run = run_replay(recording, overrides={"w3_rate": 0.5, "d_min_m": 3.0})
+    assert run.report.setpoint_mismatches > 0 and not run.report.identical
+    rc = replay_cmd.main([str(recording), "--out", str(tmp_path / "o"), "--no-figures", "--check", "--set", "w3_rate=0.5"])
+    assert rc == 1
+    assert replay_cmd.main([str(recording), "--out", str(tmp_path / "o2"), "--set", "no_such_key=1"]) == 2
+
+
+def test_damaged_recording_gives_clear_error_and_partial_replay(recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "damaged"
+    shutil.copytree(recording, bad)
+    mc = bad / "fleet.mcap"
+    data = mc.read_bytes()
+    mc.write_bytes(data[: int(len(data) * 0.6)])
+    tl = bad / "mavlink.tlog"
+    tdata = bytearray(tl.read_bytes())
+    tdata[len(tdata) // 4] ^= 0xFF
+    tl.write_bytes(bytes(tdata[: len(tdata) // 2]))
+    run = run_replay(bad)
+    assert run.damaged
+    text = " ".join(run.issues)
+    assert "cut short" in text or "no footer" in text
+    assert "truncated" in text and ("bad_crc" in text or "corrupt" in text)
+    rep = run.report
+    assert 0 < rep.n_ticks < 181 and rep.identical  # the readable part still reproduces
+    capsys.readouterr()
+    rc = replay_cmd.main([str(bad), "--out", str(tmp_path / "o"), "--no-figures"])
+    err = capsys.readouterr().err
+    assert rc == 3 and "error:" in err and str(mc) in err
+    # nothing usable: a clear message, exit status 2
+    (bad / "manifest.json").write_text("{not json")
+    assert replay_cmd.main([str(bad), "--out", str(tmp_path / "o3")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    assert replay_cmd.main([str(tl), "--out", str(tmp_path / "o4")]) == 2
+    assert "needs --mapping" in capsys.readouterr().err
+    with pytest.raises(RecordingError, match="not a recording folder"):
+        run_replay(tmp_path / "nowhere")
+
+
+# ---- a third-party .tlog ------------------------------------------------------------------
+
+DATUM = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home
+HOMES = {1: (0.0, 0.0, 0.0), 2: (5.0, 0.0, 0.0), 3: (10.0, 0.0, 0.0), 4: (0.0, 30.0, 0.0), 5: (10.0, 30.0, 0.0), 6: (0.0, 0.0, 0.0)}
+T0_US = 1_797_100_000_000_000
+
+
+def _truth(sysid: int, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """ENU position (m) and velocity (m/s) of each fixture vehicle about DATUM."""
+    if sysid <= 3:  # UAVs descend toward the boats
+        p0 = np.array([2.0 * sysid, 5.0 * sysid, 25.0])
+        v = np.array([0.5, 1.0, -0.5])
+    else:  # boats sail east on the water
+        p0 = np.array([0.0, 30.0 + 8 * (sysid - 4), 0.0])
+        v = np.array([1.0, 0.0, 0.0])
+    return p0 + v * t, v
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.last = b""
+
+    def write(self, b: bytes) -> None:
+        self.last = bytes(b)
+
+
+def _third_party_tlog(path: Path) -> None:
+    """A MAVProxy-style log written with pymavlink's mavlogfile writer: PX4 UAVs (sysid 1-3),
+    PX4 boats (sysid 4-6; boat 5 goes silent at t = 2 s), a GCS (sysid 255) sending
+    acceleration setpoints; a duplicated frame, one out of order, and a clock jump at t = 3 s."""
+    ltp = LocalTangentPlane(DATUM)
+    w = mavutil.mavlogfile(str(path), write=True)
+    links = {s: ml.MAVLink(_Sink(), srcSystem=s, srcComponent=1) for s in range(1, 7)}
+    gcs = ml.MAVLink(_Sink(), srcSystem=255, srcComponent=190)
+    jump = 0
+
+    def put(t: float, buf: bytes) -> None:
+        w.write(struct.pack(">Q", T0_US + int(round(t * 1e6)) + jump) + buf)
+
+    late: tuple[float, bytes] | None = None
+    for k in range(41):  # 4 s at 10 Hz
+        t = k * 0.1
+        if k == 30:
+            jump = 3_600_000_000  # the logger's clock steps forward 1 h
+        for s in range(1, 7):
+            if s == 5 and t > 2.0:
+                continue
+            mav = links[s]
+            if k % 10 == 0:
+                mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR if s <= 3 else ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_PX4,
+                                   129, 6 << 16, ml.MAV_STATE_ACTIVE)
+                put(t, mav.file.last)
+            pos, vel = _truth(s, t)
+            e, n, u = pos - np.array(HOMES[s])  # PX4: LOCAL_POSITION_NED is about each vehicle's home
+            mav.local_position_ned_send(int(t * 1000), n, e, -u, vel[1], vel[0], -vel[2])
+            put(t, mav.file.last)
+            lat, lon, alt = ltp.to_geodetic(*pos)
+            mav.global_position_int_send(int(t * 1000), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                                         int(round(pos[2] * 1000)), int(vel[1] * 100), int(vel[0] * 100), int(-vel[2] * 100), 65535)
+            if s == 2 and k == 12:
+                late = (t, mav.file.last)  # logged after the next round: out of order
+                continue
+            put(t, mav.file.last)
+            if s == 1 and k == 5:
+                put(t, mav.file.last)  # logged twice (two links)
+        if late is not None and k == 13:
+            put(*late)
+            late = None
+        if k % 10 == 0:
+            gcs.heartbeat_send(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, ml.MAV_STATE_ACTIVE)
+            put(t, gcs.file.last)
+        for s in range(1, 4):
+            gcs.set_position_target_local_ned_send(int(t * 1000), s, 1, ml.MAV_FRAME_LOCAL_NED, 3135,
+                                                   0, 0, 0, 0, 0, 0, 1.0, 2.0, -0.5, 0, 0)
+            put(t, gcs.file.last)
+    w.close()
+
+
+MAPPING = """
+datum = [47.397742, 8.545594, 488.0]
+tick_hz = 10.0
+stale_s = 0.5
+
+[[uav]]
+sysid = 1
+features = { size_m = 0.3, energy_wh = 70 }
+[[uav]]
+sysid = 2
+features = { size_m = 0.3, energy_wh = 70 }
+[[uav]]
+sysid = 3
+features = { size_m = 0.55, energy_wh = 100 }
+[[uav]]
+sysid = 9            # mapped but absent from the log
+features = { size_m = 0.55, energy_wh = 100 }
+
+[[usv]]
+sysid = 4
+features = { size_m = 1.0, energy_wh = 200 }
+[[usv]]
+sysid = 5
+features = { size_m = 0.6, energy_wh = 180 }
+[[usv]]
+sysid = 6
+features = { size_m = 0.6, energy_wh = 180 }
+"""
+
+
+def test_third_party_tlog_through_a_mapping(tmp_path: Path) -> None:
+    tlog = tmp_path / "px4-fleet.tlog"
+    _third_party_tlog(tlog)
+    mp = tmp_path / "mapping.toml"
+    mp.write_text(MAPPING)
+    mapping = load_mapping(mp)
+    ti = inputs_from_tlog(tlog, mapping)
+    assert ti.uav_ids == (1, 2, 3) and ti.usv_ids == (1, 2, 3)
+    text = " ".join(ti.issues)
+    assert "missing: uav id 4 (sysid 9)" in text
+    counts = ti.tlog.counts()
+    assert counts.get("duplicate") == 1 and counts.get("clock_jump") == 1 and counts.get("out_of_order") == 1
+    assert counts.get("gap", 0) == 0  # boat 5 stops for good: no gap, it just goes stale
+    assert 38 <= len(ti.inputs) <= 41
+    for inp in ti.inputs:
+        s = inp.snapshot
+        if s.t_s > 2.9:
+            break
+        for k, sysid in enumerate((1, 2, 3)):
+            pos, vel = _truth(sysid, s.t_s)
+            assert np.allclose(s.uav_position_enu_m[k], pos, atol=0.03), (s.t_s, sysid)
+            assert np.allclose(s.uav_velocity_enu_mps[k], vel, atol=1e-5)
+        pos, _ = _truth(4, s.t_s)
+        assert np.allclose(s.usv_position_enu_m[0], pos, atol=0.03)
+        assert bool(s.usv_available[1]) == (s.t_s <= 2.0 + 0.5 + 1e-9)  # boat 5 silent after 2 s, stale after 0.5 s
+        assert np.allclose(inp.recorded_accel_enu_mps2, [[2.0, 1.0, 0.5]] * 3)  # NED (1, 2, -0.5) -> ENU
+    # the whole replay through the command
+    out = tmp_path / "out"
+    rc = replay_cmd.main([str(tlog), "--mapping", str(mp), "--out", str(out), "--no-figures"])
+    assert rc == 0
+    summary = msgspec.json.decode((out / "summary.json").read_bytes())
+    r = summary["replay"]
+    assert r["kind"] == "tlog" and r["ticks"] == len(ti.inputs) and r["setpoint_compared_ticks"] == len(ti.inputs)
+    assert r["assignment_compared_ticks"] == 0  # a third-party log has no assignment to compare with
+    assert r["frames"] == len(ti.tlog.frames)
+    assert summary["status_counts"].get("optimal", 0) >= 20  # 3 UAVs, 3 boats until boat 5 goes stale
+    # bad mapping files: clear errors
+    mp.write_text(MAPPING.replace("sysid = 3", "sysid = 2"))
+    with pytest.raises(MappingError, match="mapped more than once"):
+        load_mapping(mp)
+    mp.write_text(MAPPING.replace("energy_wh = 70 }", "energy = 70 }", 1))
+    with pytest.raises(MappingError, match="missing"):
+        load_mapping(mp)
+    mp.write_text("[[uav]]\nsysid = 1\nfeatures = {size_m = 1, energy_wh = 1}\nbogus = 1\n")
+    assert replay_cmd.main([str(tlog), "--mapping", str(mp)]) == 2
+
+
+def test_live_reemits_recorded_frames_over_udp(recording: Path) -> None:
+    tl = read_tlog(recording / "mavlink.tlog")
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", LIVE_PORT))
+    rx.settimeout(5.0)
+    got: list[bytes] = []
+
+    def recv() -> None:
+        try:
+            while len(got) < len(tl.frames):
+                got.append(rx.recv(2048))
+        except OSError:
+            pass
+
+    th = threading.Thread(target=recv, daemon=True)
+    th.start()
+    try:
+        st = emit_live(tl, "127.0.0.1", LIVE_PORT, speed=20.0)
+        th.join(timeout=10)
+    finally:
+        rx.close()
+    assert st.frames_sent == len(tl.frames) and not st.interrupted
+    assert st.wall_time_s >= tl.duration_s / 20.0 * 0.9  # paced, not dumped
+    assert len(got) >= 0.99 * len(tl.frames)  # loopback UDP: at most a rare drop under load
+    parser = ml.MAVLink(None)
+    msgs = [parser.decode(bytearray(b)) for b in got[:50]]
+    assert {m.get_type() for m in msgs} >= {"HEARTBEAT", "LOCAL_POSITION_NED"}
+    stop = threading.Event()
+    stop.set()
+    assert emit_live(tl, "127.0.0.1", LIVE_PORT, speed=1.0, stop=stop).interrupted
