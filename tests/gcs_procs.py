@@ -1,0 +1,82 @@
+"""Process helpers for the ground-station tests: start ``cduuf`` commands in their own process
+groups, stop them for sure, and find orphans. Ports: the ground-station helper's range
+22000-22999 only."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PY = [sys.executable, "-m", "cduuf_mav.cli"]
+
+
+class Proc:
+    """A ``cduuf`` child in its own process group, output to ``log``."""
+
+    def __init__(self, args: list[str], log: Path, stdout_pipe: bool = False) -> None:
+        self.args = args
+        self.log_path = log
+        self._log = open(log, "wb")  # noqa: SIM115
+        self.p = subprocess.Popen(PY + args, stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.PIPE if stdout_pipe else self._log, stderr=self._log,
+                                  start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        return self.p.pid
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        try:
+            os.killpg(self.p.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        if self.p.poll() is None:
+            self.kill(signal.SIGTERM)
+            try:
+                self.p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                pass
+        self.kill(signal.SIGKILL)
+        try:
+            self.p.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        self._log.close()
+
+    def text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+def processes_mentioning(token: str) -> list[int]:
+    """PIDs of live processes (other than this one) whose command line contains ``token``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if token in cmd and state != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def wait_gone(token: str, timeout_s: float = 5.0) -> list[int]:
+    """Wait until no process mentions ``token``; returns those left after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    left = processes_mentioning(token)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = processes_mentioning(token)
+    return left

@@ -1,0 +1,143 @@
+"""Ground-station rules, pure: snapshot building (alignment, stale USV, lost UAV), the mission
+clock, touchdown detection. No sockets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cduuf_mav.fleet_view import FleetView
+from cduuf_mav.gcs.snapshot import (
+    StaleRules,
+    UavInput,
+    braking_state,
+    build_snapshot,
+    mission_epoch_unix_s,
+)
+from cduuf_mav.gcs.touchdown import TouchdownDetector, TouchdownRules
+from cduuf_mav.usv_schema import UsvState, encode, usv_state_key
+from cduuf_mav.vehicle_link.base import UavSample, hold_accel_enu
+
+NOW = 1_800_000_000.0
+
+
+def _sample(uid: int, t: float, pos, vel=(0.0, 0.0, 0.0)) -> UavSample:
+    return UavSample(uid, t, 0.0, np.array(pos, dtype=float), np.array(vel, dtype=float))
+
+
+def _view(stale_after_s: float = 0.5) -> FleetView:
+    return FleetView(None, "t5rules", usv_ids=(1, 2), feature_names=("size_m", "energy_wh"),
+                     stale_after_s=stale_after_s, clock=lambda: NOW)
+
+
+def _usv(uid: int, stamp: float, t_s: float, pos, vel=(1.0, 0.0, 0.0), acc=None, energy=200.0) -> tuple[str, bytes]:
+    st = UsvState(usv_id=uid, t_s=t_s, stamp_unix_s=stamp, position_enu_m=tuple(pos), velocity_enu_mps=tuple(vel),
+                  features={"size_m": 1.0, "energy_wh": energy}, accel_enu_mps2=acc)
+    return usv_state_key("t5rules", uid), encode(st)
+
+
+def _build(inputs, fv, rules=StaleRules()):
+    return build_snapshot(5.0, NOW, (1, 2), inputs, np.array([[0.3, 70.0], [0.3, 70.0]]), np.array([10.0, 10.0]),
+                          fv.snapshot(NOW), rules)
+
+
+def test_fresh_samples_are_propagated_to_the_tick_time():
+    fv = _view()
+    fv.ingest(*_usv(1, NOW - 0.1, 4.9, (0.0, 0.0, 0.0), vel=(2.0, 0.0, 0.0), acc=(0.0, 1.0, 0.0)))
+    fv.ingest(*_usv(2, NOW - 0.05, 4.95, (10.0, 0.0, 0.0)))
+    ins = [UavInput(_sample(1, NOW - 0.02, (0, 0, 20), (1, 0, 0)), True, np.array([0.0, 0.0, -5.0]), 10.0),
+           UavInput(_sample(2, NOW - 0.0, (5, 5, 20)), True, np.zeros(3), 10.0)]
+    snap, ages = _build(ins, fv)
+    assert snap.uav_controlled.all() and snap.usv_available.all()
+    np.testing.assert_allclose(ages, [0.02, 0.0], atol=1e-6)
+    # UAV 1: q + v dt + a dt^2 / 2 with the commanded acceleration
+    np.testing.assert_allclose(snap.uav_position_enu_m[0], [0.02, 0.0, 20.0 - 0.5 * 5.0 * 0.02**2], atol=1e-6)
+    np.testing.assert_allclose(snap.uav_velocity_enu_mps[0], [1.0, 0.0, -0.1], atol=1e-6)
+    # USV 1: published acceleration used, 0.1 s of propagation
+    np.testing.assert_allclose(snap.usv_position_enu_m[0], [0.2, 0.005, 0.0], atol=1e-6)
+    np.testing.assert_allclose(snap.usv_velocity_enu_mps[0], [2.0, 0.1, 0.0], atol=1e-6)
+    np.testing.assert_allclose(snap.usv_accel_enu_mps2[1], [0.0, 0.0, 0.0])
+
+
+def test_stale_or_unheard_usv_leaves_the_candidate_set():
+    fv = _view(stale_after_s=0.5)
+    fv.ingest(*_usv(1, NOW - 0.8, 4.2, (0.0, 0.0, 0.0)))  # older than 0.5 s
+    ins = [UavInput(_sample(k, NOW, (k, 0, 20)), True, np.zeros(3), 10.0) for k in (1, 2)]
+    snap, _ = _build(ins, fv)
+    assert snap.usv_available.tolist() == [False, False]  # 1 stale, 2 never heard
+    assert np.isfinite(snap.usv_features).all()  # never-heard features are 0, not NaN
+    # propagation is capped, so a stale state does not run away
+    assert abs(snap.usv_position_enu_m[0, 0]) <= StaleRules().max_propagation_s * 1.0 + 1e-9
+
+
+def test_lost_uav_is_an_obstacle_braking_to_a_stop():
+    fv = _view()
+    fv.ingest(*_usv(1, NOW, 5.0, (0.0, 0.0, 0.0)))
+    fv.ingest(*_usv(2, NOW, 5.0, (9.0, 0.0, 0.0)))
+    ins = [UavInput(_sample(1, NOW - 2.0, (0, 0, 20), (4.0, 0.0, 0.0)), True, np.array([9.0, 0, 0]), 10.0),
+           UavInput(_sample(2, NOW, (5, 5, 20)), False, np.zeros(3), 10.0)]
+    snap, _ = _build(ins, fv)
+    assert snap.uav_controlled.tolist() == [False, False]  # stale sample; dead link
+    # UAV 1 brakes at 10 m/s^2 from 4 m/s: stops after 0.4 s and 0.8 m, then holds
+    np.testing.assert_allclose(snap.uav_position_enu_m[0], [0.8, 0.0, 20.0], atol=1e-9)
+    np.testing.assert_allclose(snap.uav_velocity_enu_mps[0], 0.0, atol=1e-12)
+
+
+def test_uav_not_in_offboard_is_uncontrolled_at_its_measured_state():
+    fv = _view()
+    ins = [UavInput(_sample(1, NOW, (1, 2, 3)), True, np.array([5.0, 5, 5]), 10.0, in_offboard=False),
+           UavInput(_sample(2, NOW, (5, 5, 20)), True, np.zeros(3), 10.0)]
+    snap, _ = _build(ins, fv)
+    assert snap.uav_controlled.tolist() == [False, True]
+    np.testing.assert_allclose(snap.uav_position_enu_m[0], [1, 2, 3])
+
+
+def test_braking_state_partial_and_zero_speed():
+    p, v = braking_state(np.zeros(3), np.array([0.0, 3.0, 4.0]), 10.0, 0.1)
+    np.testing.assert_allclose(v, [0.0, 2.4, 3.2])  # 5 m/s -> 4 m/s along the same direction
+    np.testing.assert_allclose(np.linalg.norm(p), 5 * 0.1 - 0.5 * 10 * 0.01)
+    p, v = braking_state(np.ones(3), np.zeros(3), 10.0, 1.0)
+    np.testing.assert_allclose(p, 1.0)
+
+
+def test_hold_setpoint_brakes_within_the_limit():
+    np.testing.assert_allclose(hold_accel_enu(np.array([30.0, -0.5, 0.0]), 10.0), [-10.0, 0.5, 0.0])
+    np.testing.assert_allclose(hold_accel_enu(None, 10.0), 0.0)
+
+
+def test_mission_epoch_is_the_median_offset():
+    assert mission_epoch_unix_s([100.0, 101.0, 150.0], [10.0, 11.0, 10.0]) == pytest.approx(90.0)
+    assert mission_epoch_unix_s([], []) is None
+
+
+def _td_snap(t, err, vel=0.0, controlled=True, available=True):
+    from cduuf_mav.fleet import FleetSnapshot
+
+    return FleetSnapshot(
+        t_s=t, uav_ids=(1,), uav_position_enu_m=np.array([[err, 0.0, 0.0]]), uav_velocity_enu_mps=np.array([[1.0 + vel, 0, 0]]),
+        uav_features=np.array([[0.3, 70.0]]), uav_accel_limit_mps2=np.array([10.0]), usv_ids=(1, 2),
+        usv_position_enu_m=np.zeros((2, 3)), usv_velocity_enu_mps=np.array([[1.0, 0, 0], [1.0, 0, 0]]),
+        usv_accel_enu_mps2=np.zeros((2, 3)), usv_features=np.ones((2, 2)),
+        usv_available=np.array([available, True]), uav_controlled=np.array([controlled]))
+
+
+def test_touchdown_needs_the_hold_time_and_latches():
+    det = TouchdownDetector(TouchdownRules(error_m=0.2, speed_mps=0.5, hold_s=0.5))
+    assert det.update(_td_snap(0.0, 0.1), (1,)) == []
+    assert det.update(_td_snap(0.3, 0.1), (1,)) == []
+    assert det.update(_td_snap(0.4, 0.5), (1,)) == []  # error too big: the clock restarts
+    assert det.update(_td_snap(0.5, 0.1), (1,)) == []
+    assert det.update(_td_snap(0.9, 0.1, vel=0.6), (1,)) == []  # relative speed too big
+    assert det.update(_td_snap(1.0, 0.1), (1,)) == []
+    assert det.update(_td_snap(1.2, 0.1), (2,)) == []  # reassigned: the clock restarts
+    det.update(_td_snap(1.3, 0.1), (1,))
+    tds = det.update(_td_snap(1.8, 0.1), (1,))
+    assert [(t.uav_id, t.usv_id, t.t_s) for t in tds] == [(1, 1, 1.8)]
+    assert det.update(_td_snap(2.0, 5.0), (None,)) == [] and det.all_down((1,))  # latched
+
+
+def test_touchdown_not_on_an_unavailable_usv_or_when_uncontrolled():
+    det = TouchdownDetector(TouchdownRules(hold_s=0.0))
+    assert det.update(_td_snap(0.0, 0.0, available=False), (1,)) == []
+    assert det.update(_td_snap(0.1, 0.0, controlled=False), (1,)) == []
+    assert len(det.update(_td_snap(0.2, 0.0), (1,))) == 1

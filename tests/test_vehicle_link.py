@@ -1,0 +1,155 @@
+"""Both vehicle links against a real ``cduuf sitl`` process over loopback UDP: connect,
+parameters, state samples (ENU, measurement time), hold stream, arm, offboard, acceleration
+setpoints (frame checked by the motion they cause), land; and the error paths (busy port, no
+vehicle). Ports 22200-22299."""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from cduuf_mav.scenario import load_scenario
+from cduuf_mav.vehicle_link.base import LinkError, LinkTimeout, VehicleLink
+from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
+from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink, check_udp_port_free
+from tests.gcs_procs import Proc
+
+pytestmark = pytest.mark.timeout(90)
+
+
+@pytest.fixture
+def sitl(tmp_path, request):
+    """One emulated UAV (paper-sinusoid's UAV 1) sending its API link to ``port``."""
+    procs = []
+
+    def start(port: int) -> Proc:
+        p = Proc(["sitl", "--scenario", "paper-sinusoid", "--count", "1", "--api-remote-base", str(port),
+                  "--api-local-base", str(port + 50), "--gcs-port", "0"], tmp_path / f"sitl{port}.log")
+        procs.append(p)
+        return p
+
+    try:
+        yield start
+    finally:
+        for p in procs:
+            p.stop()
+
+
+def _wait(pred, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _fly(link: VehicleLink) -> None:
+    sc = load_scenario("paper-sinusoid")
+    start = sc.uav_initial_states()[0][0]
+    link.connect(15.0)
+    try:
+        params = link.read_params(["LF_SIZE_M", "LF_ENERGY_WH", "CDUUF_ACC_MAX", "NO_SUCH_PARAM"], 3.0)
+        assert params.keys() == {"LF_SIZE_M", "LF_ENERGY_WH", "CDUUF_ACC_MAX"}
+        assert params["LF_SIZE_M"] == pytest.approx(0.3, abs=1e-6)
+        assert params["LF_ENERGY_WH"] == pytest.approx(70.0)
+        assert params["CDUUF_ACC_MAX"] == pytest.approx(10.0)
+        smp = _wait(link.latest_sample, 5.0, "a state sample")
+        # ENU at the boundary: the scenario start (25-30 m up) comes back as ENU, z positive
+        np.testing.assert_allclose(smp.position_enu_m, start, atol=0.05)
+        now = time.time()
+        assert now - 1.0 < smp.t_meas_unix_s <= now + 1e-3
+        assert link.link_alive()
+        link.start_hold_stream()
+        time.sleep(0.8)
+        link.arm(5.0)
+        link.start_offboard(5.0)
+        assert link.status().offboard and link.status().armed
+        # +2 m/s^2 east and +2 m/s^2 up (ENU) for ~0.6 s: the vehicle must move east and climb
+        t_end = time.monotonic() + 0.6
+        while time.monotonic() < t_end:
+            link.send_accel_enu(np.array([2.0, 0.0, 2.0]))
+            time.sleep(0.04)
+        time.sleep(0.1)
+        s2 = link.latest_sample()
+        assert s2.velocity_enu_mps[0] > 0.6 and s2.velocity_enu_mps[2] > 0.6, s2
+        assert abs(s2.velocity_enu_mps[1]) < 0.2
+        assert s2.position_enu_m[2] > start[2]
+        # the keep-alive falls back to hold (braking) when the caller goes quiet
+        time.sleep(1.5)
+        s3 = link.latest_sample()
+        assert np.linalg.norm(s3.velocity_enu_mps) < 0.5 * np.linalg.norm(s2.velocity_enu_mps)
+        assert link.status().offboard  # the stream kept offboard alive (COM_OF_LOSS_T = 1 s)
+        assert link.land(3.0)
+        _wait(lambda: link.status().mode == "land", 3.0, "land mode")
+    finally:
+        link.close()
+
+
+def test_pymavlink_link_flies_the_emulator(sitl):
+    sitl(22200)
+    link = PymavlinkLink(1, 22200)
+    _fly(link)
+    assert link.frames_in > 50 and link.frames_out > 20
+    assert math.isfinite(link.clock_offset_s)  # wall clock minus the boot clock, estimated
+    check_udp_port_free("127.0.0.1", 22200)  # released by close()
+
+
+@pytest.mark.interop
+def test_mavsdk_link_flies_the_emulator(sitl):
+    sitl(22220)
+    link = MavsdkLink(1, 22220)
+    _fly(link)
+    assert link.sends > 10 and link.send_errors == 0
+
+
+def test_pymavlink_frame_hook_sees_raw_frames_both_ways(sitl):
+    sitl(22240)
+    seen = {"in": 0, "out": 0}
+    first: dict[str, bytes] = {}
+
+    def hook(direction, data, sysid, t):
+        assert sysid == 1 and isinstance(data, bytes) and t > 1e9
+        seen[direction] += 1
+        first.setdefault(direction, data)
+
+    link = PymavlinkLink(1, 22240, frame_hook=hook)
+    try:
+        link.connect(15.0)
+        link.read_params(["LF_SIZE_M"], 2.0)
+        assert seen["in"] > 0 and seen["out"] > 0
+        assert first["in"][0] == 0xFD and first["out"][0] == 0xFD  # MAVLink 2 magic both ways
+    finally:
+        link.close()
+
+
+def test_busy_port_is_refused():
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", 22260))
+    try:
+        with pytest.raises(LinkError, match="22260"):
+            PymavlinkLink(1, 22260).connect(1.0)
+        link = MavsdkLink(1, 22260)
+        try:
+            with pytest.raises(LinkError, match="22260"):
+                link.connect(1.0)
+        finally:
+            link.close()
+    finally:
+        blocker.close()
+
+
+def test_no_vehicle_times_out_quickly():
+    link = PymavlinkLink(3, 22261)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(LinkTimeout, match="UAV 3"):
+            link.connect(0.5)
+    finally:
+        link.close()
+    assert time.monotonic() - t0 < 3.0
