@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", default=None, help="scenario name or .toml path (features, limits, starts)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the scenario's random starts")
     ap.add_argument("--start-on-ground", action="store_true", help="put every UAV on the surface (z = 0), disarmed")
+    ap.add_argument("--altitude", type=float, default=0.0,
+                    help="without a scenario: start height (m); above 0 the UAVs start armed and holding")
     ap.add_argument("--api-remote-base", type=_port, default=DEFAULT_API_REMOTE_BASE)
     ap.add_argument("--api-local-base", type=_port, default=DEFAULT_API_LOCAL_BASE)
     ap.add_argument("--gcs-local-base", type=_port, default=DEFAULT_GCS_LOCAL_BASE)
@@ -133,7 +135,7 @@ def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
             p0, v0 = starts[i]
         else:
             f, lim = {"size_m": 0.3, "energy_wh": 70.0}, 10.0
-            p0, v0 = (5.0 * i, 0.0, 0.0), (0.0, 0.0, 0.0)
+            p0, v0 = (5.0 * i, 0.0, max(args.altitude, 0.0)), (0.0, 0.0, 0.0)
         if args.start_on_ground:
             p0, v0 = (p0[0], p0[1], 0.0), (0.0, 0.0, 0.0)
         if args.accel_limit is not None:
