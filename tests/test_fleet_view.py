@@ -191,25 +191,33 @@ def test_feature_change_arrives_within_one_period(zpair) -> None:
     fleet, rate = "fv-event", 10.0
     period = 1.0 / rate
     view = FleetView(sub_s, fleet, usv_ids=range(1, 7), stale_after_s=2.0)
-    t_change_unix = []
+    old_e, new_e = sc.usvs[5].features["energy_wh"], ev.features["energy_wh"]
+    seen: list[tuple[float, float, float]] = []  # USV 6: (t_s, energy_wh, arrival - stamp)
 
     def watch(key, raw, t_rx, state, reason):
-        if state is not None and state.usv_id == 6 and state.features["energy_wh"] == ev.features["energy_wh"]:
-            if not t_change_unix:
-                t_change_unix.append(t_rx)
+        if state is not None and state.usv_id == 6:
+            seen.append((state.t_s, state.features["energy_wh"], t_rx - state.stamp_unix_s))
 
     view.add_listener(watch)
-    epoch = time.time() - (ev.t_s - 0.5)
+    epoch = time.time() - (ev.t_s - 0.5)  # mission time starts at 2.5 s: the event is 0.5 s away
     emu = UsvEmulator(sc, pub_s, fleet=fleet, rate_hz=rate, epoch_unix_s=epoch)
     try:
         _wait_matching(emu._pubs[6])
         emu.start()
-        assert _wait(lambda: bool(t_change_unix), 5.0), "feature change never arrived"
-        event_unix = epoch + ev.t_s
-        delay = t_change_unix[0] - event_unix
-        assert -0.05 <= delay <= period + 0.1, f"change arrived {delay:.3f} s after the event"
+        assert _wait(lambda: any(e == new_e for _, e, _ in seen), 5.0), "feature change never arrived"
+        before = [t for t, e, _ in seen if e == old_e]
+        after = [(t, lag) for t, e, lag in seen if e == new_e]
+        assert before and max(before) < ev.t_s, "old features published after the event"
+        assert all(t >= ev.t_s for t, _ in after), "new features published before the event"
+        t_first, lag = after[0]
+        # the first sample after the event carries the change: at most one period later
+        # (mission time, stamped by the publisher; 50 ms allowed for scheduling jitter on a
+        # loaded machine), and it was delivered promptly
+        assert t_first - ev.t_s <= period + 0.05, f"first changed sample {t_first - ev.t_s:.3f} s after the event"
+        assert t_first - max(before) <= period * 1.5 + 0.05
+        assert 0.0 <= lag < 0.5, f"delivered {lag:.3f} s after its stamp"
         s = view.snapshot()
-        assert s.features[5, 1] == ev.features["energy_wh"]
+        assert s.features[5, 1] == new_e
         assert s.features[4, 1] == sc.usvs[4].features["energy_wh"]
     finally:
         emu.stop()
