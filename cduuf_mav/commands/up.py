@@ -250,7 +250,7 @@ def main(argv: list[str]) -> int:
         except subprocess.TimeoutExpired:
             pass
         code = gcs.proc.poll()
-        status = 0 if code == 0 and summary_text is not None else (130 if stop_requested else 1)
+        status = 130 if stop_requested else (0 if code == 0 and summary_text is not None else 1)
     except _Stop:
         status = 130
     except OSError as exc:

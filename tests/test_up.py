@@ -1,0 +1,133 @@
+"""``cduuf up`` end to end: the paper's scenario 2 (paper-sinusoid, USV-6 failure at t = 3 s) flown
+by real processes (UAV emulators, USV emulators, ground station) over loopback UDP and Zenoh,
+through each vehicle link; and a clean stop on SIGTERM. No orphan process may survive.
+Ports 22300-22499."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cduuf_mav.features import compatibility
+from cduuf_mav.scenario import load_scenario
+from tests.gcs_procs import wait_gone
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+
+MISSION_LIMIT_S = 25.0
+"""Stated time: every UAV is down on its USV before the scenario's 25 s of mission time."""
+WALL_LIMIT_S = 100.0
+"""The whole ``cduuf up`` (start-up, mission, landing, shutdown) must finish within this."""
+
+
+def _up(tmp_path: Path, link: str, port: int, fleet: str, scenario: str = "paper-sinusoid") -> tuple[subprocess.CompletedProcess, Path, float]:
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--scenario", scenario, "--link", link, "--out", str(out),
+            "--api-port-base", str(port), "--api-local-base", str(port + 20), "--zenoh-port", str(port + 40),
+            "--fleet", fleet, "--time-limit", str(MISSION_LIMIT_S), "--no-figures"]
+    t0 = time.monotonic()
+    try:
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=WALL_LIMIT_S + 20, start_new_session=True)
+    finally:
+        left = wait_gone(fleet, 10.0)
+    wall = time.monotonic() - t0
+    assert not left, f"orphan processes survived cduuf up: {left}"
+    return res, out, wall
+
+
+def _trajectory(out: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t (T,), assignment (T, n_a)) from the run's trajectory.csv."""
+    rows = list(csv.DictReader(open(out / "trajectory.csv")))
+    n_a = sum(1 for k in rows[0] if k.startswith("uav") and k.endswith("_usv"))
+    t = np.array([float(r["t"]) for r in rows])
+    a = np.array([[int(float(r[f"uav{i}_usv"])) for i in range(1, n_a + 1)] for r in rows])
+    return t, a
+
+
+def check_paper_sinusoid(out: Path, scenario_name: str = "paper-sinusoid", failed_usv: int | None = 6,
+                         failure_t_s: float = 3.0) -> dict:
+    """The issue's invariants on a ground-station run folder; returns summary.json."""
+    sc = load_scenario(scenario_name)
+    s = json.loads((out / "summary.json").read_text())
+    g = s["gcs"]
+    assert g["end_reason"] == "all down", g
+    tds = {int(u): v for u, v in g["touchdowns"].items()}
+    assert sorted(tds) == list(range(1, len(sc.uavs) + 1)), f"not every UAV landed: {tds}"
+    assert max(v["t_s"] for v in tds.values()) < MISSION_LIMIT_S
+    # each on a compatible USV (features in force at its touchdown), at most one UAV per USV
+    uav_f = sc.uav_feature_matrix()
+    for u, v in tds.items():
+        m = compatibility(uav_f, sc.usv_feature_matrix(v["t_s"]), sc.feature_rules)
+        assert m[v["usv"] - 1, u - 1], f"UAV {u} landed on incompatible USV {v['usv']}"
+    assert len({v["usv"] for v in tds.values()}) == len(tds), f"two UAVs on one USV: {tds}"
+    assert s["one_uav_per_usv"] is True and s["max_uavs_per_usv"] <= 1
+    # the minimum inter-UAV distance stays at or above D_min at every tick
+    assert s["first_below_d_min"] is None and s["ticks_below_d_min"] == 0
+    assert s["min_distance"]["distance_m"] >= s["d_min_m"] == 1.0
+    if failed_usv is not None:
+        assert failed_usv not in {v["usv"] for v in tds.values()}
+        t, a = _trajectory(out)
+        assert (a[t < failure_t_s] == failed_usv).any(), "scenario should use the USV before its failure"
+        late = t > failure_t_s + 0.5  # the feature change reaches the GCS within a sample period
+        assert not (a[late] == failed_usv).any(), "a UAV stayed assigned to the failed USV"
+    return s
+
+
+@pytest.mark.parametrize(("link", "port"), [("pymavlink", 22300), pytest.param("mavsdk", 22360, marks=pytest.mark.interop)])
+def test_up_flies_paper_sinusoid_end_to_end(tmp_path, link, port):
+    fleet = f"t5up{link}{port}"
+    res, out, wall = _up(tmp_path, link, port, fleet)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert wall < WALL_LIMIT_S
+    s = check_paper_sinusoid(out)
+    assert s["gcs"]["link"] == link
+    # the printout is the simulator's summary
+    assert "assignment over time" in res.stdout and "at most one UAV per USV: True" in res.stdout
+    # parameters were read from the vehicles, not taken from the scenario
+    for params in s["gcs"]["param_sources"].values():
+        assert all(src == "vehicle" for _, src in params.values()), params
+    # the recording is beside the results (pymavlink: raw frames in the .tlog)
+    rec = out / "recording"
+    assert (rec / "manifest.json").exists() and (rec / "fleet.mcap").stat().st_size > 1000
+    if link == "pymavlink":
+        assert (rec / "mavlink.tlog").stat().st_size > 10_000
+    for name in ("sitl", "gcs", "usv"):
+        assert (out / "logs" / f"{name}.log").exists()
+
+
+def test_up_stops_cleanly_on_sigterm(tmp_path):
+    fleet = "t5upterm"
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--out", str(out), "--api-port-base", "22420",
+            "--api-local-base", "22440", "--zenoh-port", "22460", "--fleet", fleet, "--no-figures", "--no-record"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        seen = ""
+        while time.monotonic() < deadline and "USV emulators started" not in seen:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen += line
+        assert "USV emulators started" in seen, seen
+        time.sleep(2.0)  # flying
+        p.send_signal(signal.SIGTERM)
+        stdout, stderr = p.communicate(timeout=40)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+    left = wait_gone(fleet, 10.0)
+    assert not left, f"orphans after SIGTERM: {left}"
+    assert p.returncode in (0, 130), stderr[-2000:]
+    # the ground station landed the fleet and still wrote its run folder
+    s = json.loads((out / "summary.json").read_text())
+    assert s["gcs"]["end_reason"] == "stopped" and s["n_ticks"] > 10
