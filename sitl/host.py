@@ -153,7 +153,10 @@ class Host:
                     self.sim_t += dt
                     t = self.sim_t
                     for node in self.nodes:
-                        node.vehicle.step(dt, t)
+                        try:
+                            node.vehicle.step(dt, t)
+                        except Exception:  # noqa: BLE001 - one vehicle's bug must not stop the others
+                            self._fault(node, "physics step")
                     next_step += dt
                     n += 1
                     self.steps += 1
@@ -161,7 +164,15 @@ class Host:
                     self.overruns += 1
                     next_step = now + dt
                 for node in self.nodes:
-                    node.send_due(now)
+                    try:
+                        node.send_due(now)
+                    except Exception:  # noqa: BLE001
+                        self._fault(node, "telemetry")
+
+    def _fault(self, node: MavlinkNode, where: str) -> None:
+        node.counters["faults"] = node.counters.get("faults", 0) + 1
+        if node.counters["faults"] <= 3 or node.counters["faults"] % 1000 == 0:
+            log.exception("sysid %d: %s failed (%d faults so far)", node.sysid, where, node.counters["faults"])
 
     def start(self) -> Host:
         """Run in a daemon thread; returns self."""

@@ -69,11 +69,10 @@ def test_cli_rejects_bad_options_clearly():
         (["--scenario", "no-such-scenario"], "unknown scenario"),
         (["--scenario", "paper-circles", "--instance", "4", "--count", "3"], "do not exist"),
         (["--count", "0"], "count >= 1"),
-        (["--api-local-base", "70000"], "port out of range"),
+        (["--gcs-local-base", "70000"], "port out of range"),
     ]
     for args, msg in cases:
-        p = _spawn(*args, "--api-remote-base", str(API_REMOTE), "--api-local-base" if "--api-local-base" not in args
-                   else "--gcs-local-base", str(API_LOCAL) if "--api-local-base" not in args else str(GCS_LOCAL),
+        p = _spawn(*args, "--api-remote-base", str(API_REMOTE), "--api-local-base", str(API_LOCAL),
                    "--gcs-port", "0", "--duration", "1")
         try:
             _, err = p.communicate(timeout=20)
@@ -95,3 +94,34 @@ def test_cli_port_in_use_is_a_clear_error():
         assert p.returncode == 2 and "cannot bind" in err, err
     finally:
         s.close()
+
+
+def _configs(*argv: str):
+    from sitl.cli import build_parser, configs_from_args
+
+    return configs_from_args(build_parser().parse_args(list(argv)))
+
+
+def test_instances_beyond_ten_keep_14540_plus_i_and_drop_a_colliding_gcs_link():
+    cfgs = _configs("--count", "12")
+    assert [c.links()[0].remote[1] for c in cfgs] == [14540 + i for i in range(12)]  # no collapse onto 14549
+    assert all(c.gcs_port == 0 for c in cfgs)  # 14550 is instance 10's API port: GCS link off
+    cfgs = _configs("--count", "12", "--gcs-port", "14450")
+    assert all(c.links()[1].remote == ("127.0.0.1", 14450) for c in cfgs)
+    assert [c.links()[1].local[1] for c in cfgs] == [18570 + i for i in range(12)]
+    with pytest.raises(ValueError, match="collides"):
+        _configs("--count", "12", "--gcs-port", "14550")
+    cfgs = _configs("--count", "3", "--instance", "4")
+    assert [c.instance for c in cfgs] == [4, 5, 6] and cfgs[0].links()[0].local == ("127.0.0.1", 14584)
+    assert cfgs[0].gcs_port == 14550
+
+
+def test_scenario_features_limits_and_options_reach_the_configs():
+    cfgs = _configs("--scenario", "paper-sinusoid", "--seed", "5", "--param", "COM_OF_LOSS_T=0.4",
+                    "--wind", "0.1,0,0", "--start-on-ground")
+    sc = load_scenario("paper-sinusoid")
+    assert len(cfgs) == len(sc.uavs)
+    for c, u in zip(cfgs, sc.uavs):
+        assert dict(c.features) == u.features and c.accel_limit_mps2 == u.accel_limit_mps2
+        assert c.position_enu_m[2] == 0.0 and c.params == {"COM_OF_LOSS_T": 0.4}
+        assert c.disturbance.wind_acc_mps2 == (0.1, 0.0, 0.0) and c.datum == tuple(sc.datum)

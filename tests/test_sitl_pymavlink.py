@@ -152,3 +152,31 @@ def test_offboard_loss_failsafe_hold_then_land():
     finally:
         c.close()
         host.stop()
+
+
+def test_takeoff_land_command_int_and_extra_gcs_peer(ground_vehicle):
+    host, c = ground_vehicle
+    assert c.set_param("MIS_TAKEOFF_ALT", 2.0) == pytest.approx(2.0)
+    assert c.set_param("MPC_TKO_SPEED", 3.0) == pytest.approx(3.0)
+    assert c.command(22) == 2  # DENIED: disarmed
+    assert c.command(400, 1) == 0
+    assert c.command(22) == 0
+    assert c.command(22) == 0  # MAVSDK-style retry: acknowledged, not re-run
+    c.heartbeat_mode(FlightMode.TAKEOFF.custom_mode)
+    c.heartbeat_mode(FlightMode.HOLD.custom_mode, 6.0)
+    lp = c.expect("LOCAL_POSITION_NED", 1.0)
+    assert lp.z == pytest.approx(-2.0, abs=0.2)
+    # a second GCS (another address) announces itself with a heartbeat and gets telemetry too
+    other = Client(BASE + 60, sysid=1)
+    try:
+        other.conn.mav.srcSystem = 246
+        hb = other.conn.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(other.conn.mav)  # MAV_TYPE_GCS
+        other.conn.port.sendto(hb, ("127.0.0.1", BASE + 80))  # udpin sends only to peers it heard
+        other.expect("LOCAL_POSITION_NED", 3.0)
+    finally:
+        other.close()
+    # land through COMMAND_INT
+    c.conn.mav.command_int_send(1, 1, 0, 21, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    c.expect("COMMAND_ACK", 2.0, lambda m: m.command == 21 and m.result == 0)
+    c.heartbeat_mode(FlightMode.LAND.custom_mode)
+    c.expect("EXTENDED_SYS_STATE", 10.0, lambda m: m.landed_state == 1, "on ground")
