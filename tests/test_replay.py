@@ -284,3 +284,48 @@ def test_live_reemits_recorded_frames_over_udp(recording: Path) -> None:
     stop = threading.Event()
     stop.set()
     assert emit_live(tl, "127.0.0.1", LIVE_PORT, speed=1.0, stop=stop).interrupted
+
+
+UP_PORT = 23100  # cduuf up: ground station 23100+, emulators 23120+, Zenoh 23140
+
+
+@pytest.mark.integration
+def test_records_a_cduuf_up_run_and_replays_it_identically(tmp_path: Path) -> None:
+    """The whole stack (emulated PX4 UAVs, USVs over Zenoh, ground station) flies 4 s; its
+    recording replays to the same decisions, and its .tlog holds the real MAVLink traffic."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "up"
+    fleet = f"rec6up{os.getpid()}"
+    argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--out", str(out), "--api-port-base", str(UP_PORT),
+            "--api-local-base", str(UP_PORT + 20), "--zenoh-port", str(UP_PORT + 40), "--fleet", fleet,
+            "--time-limit", "4", "--no-figures", "--quiet"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        text, _ = p.communicate(timeout=150)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+    assert p.returncode == 0, text[-3000:]
+    rec = out / "recording"
+    run = run_replay(rec)
+    rep = run.report
+    assert not run.damaged and rep.n_ticks >= 40
+    assert rep.assignment_mismatches == 0 and rep.assignment_compared == rep.n_ticks
+    assert rep.max_setpoint_diff_mps2 is not None and rep.max_setpoint_diff_mps2 <= 1e-6
+    tl = read_tlog(rec / "mavlink.tlog")
+    assert not tl.truncated and not tl.corrupt
+    kinds = {}
+    for f in tl.frames:
+        kinds[(f.header.sysid, f.header.msgid)] = kinds.get((f.header.sysid, f.header.msgid), 0) + 1
+    for sysid in range(1, 6):  # PX4 system ids 1..5: telemetry in
+        assert kinds.get((sysid, 32), 0) > 20 and kinds.get((sysid, 0), 0) >= 1
+    assert sum(v for (s, m), v in kinds.items() if m == 84) >= 5 * rep.n_ticks * 0.9  # setpoints out
