@@ -4,12 +4,15 @@ groups, stop them for sure, and find orphans. Ports: the ground-station helper's
 
 from __future__ import annotations
 
+import csv
 import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 PY = [sys.executable, "-m", "cduuf_mav.cli"]
 
@@ -80,3 +83,27 @@ def wait_gone(token: str, timeout_s: float = 5.0) -> list[int]:
         time.sleep(0.1)
         left = processes_mentioning(token)
     return left
+
+
+def run_up(out: Path, port: int, fleet: str, *extra: str, timeout_s: float = 120.0) -> tuple[subprocess.CompletedProcess, float, list[int]]:
+    """Run ``cduuf up`` on ports ``port`` (ground station), ``port + 20`` (emulators) and
+    ``port + 40`` (Zenoh) with fleet ``fleet``; returns the result, the wall time (s) and the
+    PIDs of processes still mentioning ``fleet`` 10 s after it exited (orphans)."""
+    argv = PY + ["up", "--out", str(out), "--api-port-base", str(port), "--api-local-base", str(port + 20),
+                 "--zenoh-port", str(port + 40), "--fleet", fleet, *extra]
+    t0 = time.monotonic()
+    try:
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, start_new_session=True)
+    finally:
+        left = wait_gone(fleet, 10.0)
+    return res, time.monotonic() - t0, left
+
+
+def read_assignments(out: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t (T,), assigned USV id (T, n_a), 0 = none) from a run folder's trajectory.csv."""
+    with open(out / "trajectory.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    n_a = sum(1 for k in rows[0] if k.startswith("uav") and k.endswith("_usv"))
+    t = np.array([float(r["t"]) for r in rows])
+    a = np.array([[int(float(r[f"uav{i}_usv"])) for i in range(1, n_a + 1)] for r in rows])
+    return t, a

@@ -5,7 +5,6 @@ Ports 22300-22499."""
 
 from __future__ import annotations
 
-import csv
 import json
 import signal
 import subprocess
@@ -18,7 +17,7 @@ import pytest
 
 from cduuf_mav.features import compatibility
 from cduuf_mav.scenario import load_scenario
-from tests.gcs_procs import wait_gone
+from tests.gcs_procs import read_assignments, run_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 
@@ -28,28 +27,12 @@ WALL_LIMIT_S = 100.0
 """The whole ``cduuf up`` (start-up, mission, landing, shutdown) must finish within this."""
 
 
-def _up(tmp_path: Path, link: str, port: int, fleet: str, scenario: str = "paper-sinusoid") -> tuple[subprocess.CompletedProcess, Path, float]:
+def _up(tmp_path: Path, link: str, port: int, fleet: str) -> tuple[subprocess.CompletedProcess, Path, float]:
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--scenario", scenario, "--link", link, "--out", str(out),
-            "--api-port-base", str(port), "--api-local-base", str(port + 20), "--zenoh-port", str(port + 40),
-            "--fleet", fleet, "--time-limit", str(MISSION_LIMIT_S), "--no-figures"]
-    t0 = time.monotonic()
-    try:
-        res = subprocess.run(argv, capture_output=True, text=True, timeout=WALL_LIMIT_S + 20, start_new_session=True)
-    finally:
-        left = wait_gone(fleet, 10.0)
-    wall = time.monotonic() - t0
+    res, wall, left = run_up(out, port, fleet, "--link", link, "--time-limit", str(MISSION_LIMIT_S), "--no-figures",
+                             timeout_s=WALL_LIMIT_S + 20)
     assert not left, f"orphan processes survived cduuf up: {left}"
     return res, out, wall
-
-
-def _trajectory(out: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(t (T,), assignment (T, n_a)) from the run's trajectory.csv."""
-    rows = list(csv.DictReader(open(out / "trajectory.csv")))
-    n_a = sum(1 for k in rows[0] if k.startswith("uav") and k.endswith("_usv"))
-    t = np.array([float(r["t"]) for r in rows])
-    a = np.array([[int(float(r[f"uav{i}_usv"])) for i in range(1, n_a + 1)] for r in rows])
-    return t, a
 
 
 def check_paper_sinusoid(out: Path, scenario_name: str = "paper-sinusoid", failed_usv: int | None = 6,
@@ -74,7 +57,7 @@ def check_paper_sinusoid(out: Path, scenario_name: str = "paper-sinusoid", faile
     assert s["min_distance"]["distance_m"] >= s["d_min_m"] == 1.0
     if failed_usv is not None:
         assert failed_usv not in {v["usv"] for v in tds.values()}
-        t, a = _trajectory(out)
+        t, a = read_assignments(out)
         assert (a[t < failure_t_s] == failed_usv).any(), "scenario should use the USV before its failure"
         late = t > failure_t_s + 0.5  # the feature change reaches the GCS within a sample period
         assert not (a[late] == failed_usv).any(), "a UAV stayed assigned to the failed USV"

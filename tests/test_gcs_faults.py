@@ -1,0 +1,141 @@
+"""Ground-station fault handling with real processes over loopback: a UAV emulator killed in
+flight (the others still land, nobody comes closer than D_min, the lost UAV is reported) and a USV
+that goes silent (the UAV it carried is reassigned and lands elsewhere). Ports 22500-22699."""
+
+from __future__ import annotations
+
+import json
+import queue
+import re
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cduuf_mav.features import compatibility
+from cduuf_mav.scenario import load_scenario
+from tests.gcs_procs import Proc, read_assignments, run_up, wait_gone
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+
+
+def _events(proc: Proc) -> queue.Queue:
+    """JSON events of a ``cduuf gcs --events json`` child, read by a thread."""
+    q: queue.Queue = queue.Queue()
+
+    def pump() -> None:
+        assert proc.p.stdout is not None
+        for line in proc.p.stdout:
+            try:
+                q.put(json.loads(line))
+            except ValueError:
+                continue
+        q.put(None)
+
+    threading.Thread(target=pump, daemon=True).start()
+    return q
+
+
+def _next(q: queue.Queue, pred, timeout_s: float, what: str) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            ev = q.get(timeout=max(0.01, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        if ev is None:
+            raise AssertionError(f"ground station exited while waiting for {what}")
+        if pred(ev):
+            return ev
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _landed_ok(sc, tds: dict[int, dict], uavs: list[int]) -> None:
+    assert sorted(tds) == uavs, tds
+    uav_f = sc.uav_feature_matrix()
+    for u, v in tds.items():
+        m = compatibility(uav_f, sc.usv_feature_matrix(v["t_s"]), sc.feature_rules)
+        assert m[v["usv"] - 1, u - 1], f"UAV {u} on incompatible USV {v['usv']}"
+    assert len({v["usv"] for v in tds.values()}) == len(tds)
+
+
+def test_killed_uav_emulator_others_still_land(tmp_path):
+    """UAV 3 runs in its own emulator process, killed (SIGKILL) at mission time 6 s."""
+    port, fleet, victim = 22500, "t5faultkill", 3
+    zen = f"tcp/127.0.0.1:{port + 40}"
+    out = tmp_path / "run"
+    sc = load_scenario("paper-sinusoid")
+    procs: list[Proc] = []
+    try:
+        for inst, count in ((0, 2), (2, 1), (3, 2)):  # UAVs 1-2, 3, 4-5
+            procs.append(Proc(["sitl", "--scenario", "paper-sinusoid", "--instance", str(inst), "--count", str(count),
+                               "--api-remote-base", str(port), "--api-local-base", str(port + 20), "--gcs-port", "0",
+                               "--log-level", "WARNING"], tmp_path / f"sitl{inst}.log"))
+        gcs = Proc(["gcs", "--scenario", "paper-sinusoid", "--events", "json", "--api-port-base", str(port),
+                    "--fleet", fleet, "--zenoh-listen", zen, "--zenoh-connect", zen, "--out", str(out),
+                    "--no-figures", "--no-record", "--time-limit", "25"], tmp_path / "gcs.log", stdout_pipe=True)
+        procs.append(gcs)
+        q = _events(gcs)
+        _next(q, lambda e: e["event"] == "ready", 60, "ready")
+        procs.append(Proc(["usv", "--scenario", "paper-sinusoid", "--fleet", fleet, "--epoch", repr(time.time()),
+                           "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log"))
+        _next(q, lambda e: e["event"] == "progress" and e["t_s"] >= 6.0, 30, "mission time 6 s")
+        procs[1].kill()  # UAV 3's emulator dies mid-flight
+        ev = _next(q, lambda e: e["event"] == "progress" and victim in e["lost"], 5, "UAV 3 reported lost")
+        assert ev["t_s"] < 8.0
+        end = _next(q, lambda e: e["event"] == "end", 40, "mission end")
+        assert end["reason"] == "all down"
+        gcs.p.wait(timeout=30)
+        assert gcs.p.returncode == 0, gcs.text()[-2000:]
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    assert not wait_gone(fleet, 10.0)
+    s = json.loads((out / "summary.json").read_text())
+    tds = {int(u): v for u, v in s["gcs"]["touchdowns"].items()}
+    _landed_ok(sc, tds, [1, 2, 4, 5])
+    assert victim in s["gcs"]["lost_uavs"]
+    # nobody came closer than D_min, the lost UAV's propagated position included
+    assert s["first_below_d_min"] is None and s["min_distance"]["distance_m"] >= 1.0
+
+
+def _silent_scenario(tmp_path: Path, silent_usv: int, t_s: float) -> Path:
+    """paper-sinusoid without the charging failure, where USV ``silent_usv`` goes silent at ``t_s``."""
+    text = load_scenario_text("paper-sinusoid")
+    text = re.sub(r'name = "paper-sinusoid"', 'name = "t5-silent"', text, count=1)
+    text = text[: text.index("[[events]]")]
+    text += f'[[events]]\nt_s = {t_s}\nusv = {silent_usv}\nkind = "silent"\n'
+    p = tmp_path / "t5-silent.toml"
+    p.write_text(text)
+    return p
+
+
+def load_scenario_text(name: str) -> str:
+    from importlib import resources
+
+    return (resources.files("cduuf_mav") / "scenarios" / f"{name}.toml").read_text()
+
+
+def test_silent_usv_its_uav_is_reassigned(tmp_path):
+    silent, t_silent = 6, 5.0
+    path = _silent_scenario(tmp_path, silent, t_silent)
+    sc = load_scenario(path)
+    out = tmp_path / "run"
+    res, wall, left = run_up(out, 22600, "t5faultsilent", "--scenario", str(path), "--time-limit", "25",
+                             "--no-figures", "--no-record")
+    assert not left, f"orphans: {left}"
+    assert res.returncode == 0, res.stderr[-3000:]
+    t, a = read_assignments(out)
+    before = a[(t > t_silent - 1.5) & (t < t_silent)]
+    carried = sorted({i + 1 for i in np.nonzero((before == silent).any(axis=0))[0]})
+    assert carried, "no UAV was on the USV before it went silent: the test would prove nothing"
+    late = t > t_silent + 1.0  # stale after 0.5 s without samples
+    assert not (a[late] == silent).any(), "a UAV stayed assigned to the silent USV"
+    s = json.loads((out / "summary.json").read_text())
+    tds = {int(u): v for u, v in s["gcs"]["touchdowns"].items()}
+    _landed_ok(sc, tds, [1, 2, 3, 4, 5])
+    for u in carried:
+        assert tds[u]["usv"] != silent
+    assert s["first_below_d_min"] is None
