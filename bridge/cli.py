@@ -96,7 +96,8 @@ def main(argv: list[str]) -> int:
     try:
         conn = open_mavlink(args.mavlink)
     except Exception as exc:  # noqa: BLE001 - bad URL, busy port, missing device
-        print(f"cduuf bridge: cannot open {args.mavlink!r}: {exc}", file=sys.stderr)
+        hint = " (serial links need pyserial: pip install pyserial)" if "serial" in str(exc) else ""
+        print(f"cduuf bridge: cannot open {args.mavlink!r}: {exc}{hint}", file=sys.stderr)
         return 2
     try:
         session = open_session(opts)
