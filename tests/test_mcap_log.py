@@ -36,7 +36,8 @@ def _snap(rng: np.random.Generator, t: float, n_a: int = 3, n_s: int = 4) -> Fle
 
 def _result(rng: np.random.Generator, n_a: int = 3) -> TickResult:
     return TickResult(rng.uniform(-10, 10, size=(n_a, 3)), tuple([2, None, 1][:n_a]),
-                      TickDiagnostics("optimal", "gurobi", 0.004, 0.003, objective=12.5, switched=True, message="m"))
+                      TickDiagnostics("optimal", "gurobi", 0.004, 0.003, objective=12.5, switched=True, message="m",
+                                      counters={"ticks": 3, "switches": 1}))
 
 
 def test_snapshot_and_result_round_trip_exactly() -> None:

@@ -104,6 +104,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                     "fallback": {"type": "boolean"},
                     "switched": {"type": "boolean"},
                     "message": {"type": "string"},
+                    "counters": {"type": "object", "additionalProperties": {"type": "integer"},
+                                 "description": "controller running totals since start (ticks, switches, ...)"},
                 },
             },
         },
@@ -228,6 +230,7 @@ def result_to_dict(result: TickResult, tick: int, t_s: float, uav_ids: Sequence[
             "fallback": bool(dg.fallback),
             "switched": bool(dg.switched),
             "message": str(dg.message),
+            "counters": {str(k): int(v) for k, v in (getattr(dg, "counters", None) or {}).items()},
         },
     }
 
@@ -244,6 +247,8 @@ def result_from_dict(d: Mapping[str, Any]) -> TickResult:
         fallback=bool(dg.get("fallback", False)),
         switched=bool(dg.get("switched", False)),
         message=str(dg.get("message", "")),
+        **({"counters": {str(k): int(v) for k, v in dg["counters"].items()}}
+           if isinstance(dg.get("counters"), dict) and "counters" in TickDiagnostics.__dataclass_fields__ else {}),
     )
     acc = d["accel_enu_mps2"]
     return TickResult(
