@@ -7,7 +7,8 @@ it over loopback TCP. After a warm-up it measures for D seconds:
 - latency: receipt wall time - the sample's ``stamp_unix_s`` (same host clock), per sample:
   median, p95, max;
 - sustained rate: accepted samples per second, against the N x R offered, and the loss;
-- the fleet view's ``snapshot()`` time (what the ground station pays every tick).
+- the fleet view's ``snapshot()`` time (what the ground station pays every tick);
+- CPU use (% of one core) of the publisher process and of this (subscriber) process.
 
     python tools/bench_zenoh.py [--sizes 6,50] [--rate-hz 50] [--duration 10] [--port 21900]
 """
@@ -42,6 +43,15 @@ def scenario_toml(n: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (Linux /proc; nan elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
 def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
@@ -74,6 +84,7 @@ def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: in
             time.sleep(0.05)
         time.sleep(warmup_s)
         c0 = view.counters()
+        cpu0_pub, cpu0_self = cpu_s(proc.pid), time.process_time()
         recording.set()
         t0 = time.monotonic()
         snap_t: list[float] = []
@@ -85,6 +96,8 @@ def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: in
         recording.clear()
         elapsed = time.monotonic() - t0
         c1 = view.counters()
+        cpu_pub = (cpu_s(proc.pid) - cpu0_pub) / elapsed
+        cpu_self = (time.process_time() - cpu0_self) / elapsed
     finally:
         view.close()
         session.close()
@@ -109,6 +122,8 @@ def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: in
         "lat_max_ms": float(la.max()) if len(la) else float("nan"),
         "snap_med_us": pct(st, 50),
         "snap_p95_us": pct(st, 95),
+        "cpu_pub_pct": 100.0 * cpu_pub,
+        "cpu_sub_pct": 100.0 * cpu_self,
     }
 
 
@@ -124,13 +139,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Zenoh USV-state benchmark: {args.rate_hz:g} Hz per USV, {args.duration:g} s per size, "
           f"publisher in its own process, loopback TCP, {os.cpu_count()} CPUs")
     print(f"{'USVs':>5} {'offered/s':>10} {'received/s':>11} {'loss%':>6} {'lat med ms':>11} {'p95 ms':>8} "
-          f"{'max ms':>8} {'snapshot med us':>16} {'p95 us':>8}")
+          f"{'max ms':>8} {'snapshot med us':>16} {'p95 us':>8} {'CPU pub%':>9} {'CPU sub%':>9}")
     with tempfile.TemporaryDirectory() as tmp:
         for k, n in enumerate(sizes):
             r = run_one(n, args.rate_hz, args.duration, args.warmup, args.port + k, Path(tmp))
             print(f"{r['n']:>5} {r['offered_hz']:>10.0f} {r['rate_hz']:>11.1f} {r['loss_pct']:>6.2f} "
                   f"{r['lat_med_ms']:>11.3f} {r['lat_p95_ms']:>8.3f} {r['lat_max_ms']:>8.2f} "
-                  f"{r['snap_med_us']:>16.1f} {r['snap_p95_us']:>8.1f}", flush=True)
+                  f"{r['snap_med_us']:>16.1f} {r['snap_p95_us']:>8.1f} {r['cpu_pub_pct']:>9.1f} {r['cpu_sub_pct']:>9.1f}", flush=True)
             if r["rejected"]:
                 print(f"      ({r['rejected']} samples rejected)")
     return 0
