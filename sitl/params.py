@@ -31,7 +31,7 @@ def _defaults(sysid: int) -> dict[str, tuple[float, int]]:
         "MPC_ACC_UP_MAX": (10.0, REAL32),
         "MPC_ACC_DOWN_MAX": (10.0, REAL32),
         "COM_OF_LOSS_T": (1.0, REAL32),
-        "COM_OBL_RC_ACT": (0.0, INT32),  # hold position (then land, see vehicle.py)
+        "COM_OBL_RC_ACT": (0.0, INT32),  # 4: land at once; any other value: hold, then land
         "CDUUF_FS_HOLD_T": (5.0, REAL32),  # s in HOLD after offboard loss before LAND
         "COM_DISARM_LAND": (2.0, REAL32),
         "MIS_TAKEOFF_ALT": (2.5, REAL32),

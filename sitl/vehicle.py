@@ -328,9 +328,14 @@ class Vehicle:
         mode = self.mode
         if mode is FlightMode.OFFBOARD:
             if t_s - self.setpoint_t > self.params.get("COM_OF_LOSS_T"):
-                self._enter(FlightMode.HOLD, t_s)
-                self.failsafe = True
-                self._say(2, "Failsafe: offboard setpoints lost, holding position")
+                if self.params.get("COM_OBL_RC_ACT") == 4.0:  # PX4's "Land mode"
+                    self._enter(FlightMode.LAND, t_s)
+                    self.failsafe = True
+                    self._say(2, "Failsafe: offboard setpoints lost, landing")
+                else:
+                    self._enter(FlightMode.HOLD, t_s)
+                    self.failsafe = True
+                    self._say(2, "Failsafe: offboard setpoints lost, holding position")
         elif mode is FlightMode.HOLD and self.failsafe:
             if t_s - self.mode_t > self.params.get("CDUUF_FS_HOLD_T"):
                 self._enter(FlightMode.LAND, t_s)

@@ -36,6 +36,16 @@ async def until(fn, pred, timeout_s, what):
     raise AssertionError(f"{what}: not reached within {timeout_s} s (last value {last!r})")
 
 
+async def identification(info):
+    """MAVSDK's identification, or None while AUTOPILOT_VERSION has not arrived yet."""
+    from mavsdk.asyncio.plugins.info import InfoError
+
+    try:
+        return await info.get_identification()
+    except InfoError:
+        return None
+
+
 async def fly_with_mavsdk(host, port: int) -> None:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
@@ -59,7 +69,7 @@ async def fly_with_mavsdk(host, port: int) -> None:
         await par.set_param_float("MPC_LAND_SPEED", 3.0)
         await par.set_param_float("COM_DISARM_LAND", -1.0)
         info = InfoAsync(system)
-        ident = await until(info.get_identification, lambda i: i is not None, 5.0, "identification")
+        ident = await until(lambda: identification(info), lambda i: i is not None, 5.0, "identification")
         assert str(UID_PREFIX | 1) in str(ident) or hex(UID_PREFIX | 1)[2:] in str(ident).lower()
         bat = await tel.battery()
         assert 99.0 <= bat.remaining_percent <= 100.0 or 0.99 <= bat.remaining_percent <= 1.0
@@ -111,5 +121,51 @@ def test_mavsdk_flies_offboard_acceleration():
     host = start_uavs([cfg])
     try:
         asyncio.run(asyncio.wait_for(fly_with_mavsdk(host, BASE + 40), 90.0))
+    finally:
+        host.stop()
+
+
+async def three_vehicles(host, base_port: int) -> None:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.info import InfoAsync
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as mav:
+        for i in range(3):
+            await mav.add_any_connection(f"udpin://127.0.0.1:{base_port + i}")
+        systems = await until(mav.get_systems, lambda s: len(s) == 3, 15.0, "three systems discovered")
+        by_id = {await s.get_system_id(): s for s in systems}
+        assert set(by_id) == {1, 2, 3}
+        uids = set()
+        plugins = {}  # keep every plugin alive: a collected OffboardAsync stops re-sending setpoints
+        for sid, system in sorted(by_id.items()):
+            info = InfoAsync(system)
+            ident = await until(lambda: identification(info), lambda i: i is not None, 5.0, "identification")
+            uids.add(str(ident))
+            tel, off = TelemetryAsync(system), OffboardAsync(system)
+            plugins[sid] = (tel, off, info)
+            await until(tel.health_all_ok, bool, 10.0, f"health of {sid}")
+            await until(tel.armed, bool, 3.0, f"armed {sid}")  # started in the air: armed, holding
+            await ActionAsync(system).arm()  # already armed: accepted
+            await off.set_acceleration_ned(AccelerationNed(0.0, 0.0, -0.2 * sid))
+            await off.start()
+        assert len(uids) == 3  # a distinct UID per vehicle (MAVSDK #353 was about identical ones)
+        await asyncio.sleep(1.5)
+        for sid, (tel, off, _) in plugins.items():
+            node = host.node(sid)
+            assert int(await tel.flight_mode()) == 7
+            assert node.vehicle.acc[2] == pytest.approx(0.2 * sid)  # each got its own setpoint (ENU up)
+            assert node.rejects == 0
+            await off.stop()
+
+
+def test_mavsdk_three_vehicles_one_client():
+    cfgs = [UavConfig(instance=i, api_remote_base=BASE + 50, api_local_base=BASE + 90, gcs_port=0,
+                      position_enu_m=(5.0 * i, 0.0, 15.0)) for i in range(3)]
+    host = start_uavs(cfgs)
+    try:
+        asyncio.run(asyncio.wait_for(three_vehicles(host, BASE + 50), 60.0))
     finally:
         host.stop()

@@ -90,6 +90,15 @@ def test_offboard_loss_holds_then_lands():
     assert math.isfinite(sum(v.pos + v.vel))
 
 
+def test_offboard_loss_with_land_action_lands_at_once():
+    v = make(COM_OF_LOSS_T=0.3, COM_OBL_RC_ACT=4.0)
+    sp = Setpoint(acc=(0.0, 0.0, 0.0))
+    v.on_setpoint(sp, 0.0)
+    v.set_mode(FlightMode.OFFBOARD, 0.0)
+    run(v, 0.0, 0.5)
+    assert v.mode is FlightMode.LAND and v.failsafe
+
+
 def test_hold_brakes_and_keeps_position():
     v = make(pos=(0.0, 0.0, 10.0), vel=(3.0, 0.0, 0.0))
     run(v, 0.0, 15.0)
