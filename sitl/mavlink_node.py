@@ -453,6 +453,8 @@ class MavlinkNode:
             return v.takeoff(p[6], t), None
         if cmd == ml.MAV_CMD_NAV_LAND:
             return v.land(t), None
+        if cmd == ml.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return v.return_to_launch(t), None
         if cmd == ml.MAV_CMD_NAV_LOITER_UNLIM:
             return v.set_mode(FlightMode.HOLD, t), None
         self._reject("unsupported_cmd", now)

@@ -34,6 +34,7 @@ class FlightMode(enum.Enum):
     HOLD = (MAIN_AUTO, SUB_AUTO_LOITER)
     TAKEOFF = (MAIN_AUTO, SUB_AUTO_TAKEOFF)
     LAND = (MAIN_AUTO, SUB_AUTO_LAND)
+    RTL = (MAIN_AUTO, SUB_AUTO_RTL)
 
     @property
     def custom_mode(self) -> int:
@@ -78,6 +79,7 @@ def mode_from_do_set_mode(base_mode: float, main_mode: float, sub_mode: float) -
             SUB_AUTO_LOITER: FlightMode.HOLD,
             SUB_AUTO_TAKEOFF: FlightMode.TAKEOFF,
             SUB_AUTO_LAND: FlightMode.LAND,
+            SUB_AUTO_RTL: FlightMode.RTL,
             SUB_AUTO_READY: FlightMode.HOLD,
             0: FlightMode.HOLD,
         }.get(s)

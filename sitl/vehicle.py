@@ -16,6 +16,7 @@ Where u comes from, by mode:
 - HOLD / POSCTL: hold the position captured on entry (PD law, velocity limited).
 - TAKEOFF: climb to MIS_TAKEOFF_ALT above the take-off point at MPC_TKO_SPEED, then HOLD.
 - LAND: descend at MPC_LAND_SPEED, holding x/y; on touchdown disarm after COM_DISARM_LAND s.
+- RTL: fly to above home at the current height (at most HOLD_VEL_MAX), then LAND.
 The sea surface is z = 0: a vehicle at or below it is on the surface (landed state ON_GROUND,
 z clamped to 0, no downward speed). Above the surface nothing is clamped, so a vehicle can
 descend onto a moving deck anywhere; deciding that it landed on a boat is the ground station's job.
@@ -235,6 +236,8 @@ class Vehicle:
             return self.takeoff(math.nan, t_s)
         if mode is FlightMode.LAND:
             return self.land(t_s)
+        if mode is FlightMode.RTL:
+            return self.return_to_launch(t_s)
         self._enter(mode, t_s)
         return ACCEPTED
 
@@ -248,6 +251,14 @@ class Vehicle:
         z = alt_amsl_m - self.datum_alt_m if math.isfinite(alt_amsl_m) else max(self.pos[2], 0.0) + h
         self._enter(FlightMode.TAKEOFF, t_s)
         self.target = (self.pos[0], self.pos[1], max(z, 0.5))
+        return ACCEPTED
+
+    def return_to_launch(self, t_s: float) -> int:
+        """MAV_CMD_NAV_RETURN_TO_LAUNCH: back above home at the current height, then land."""
+        if not self.armed or self.landed_state == LANDED_ON_GROUND:
+            self._say(4, "RTL denied: not flying")
+            return DENIED
+        self._enter(FlightMode.RTL, t_s)
         return ACCEPTED
 
     def land(self, t_s: float) -> int:
@@ -311,6 +322,8 @@ class Vehicle:
             self.target = (self.pos[0], self.pos[1], max(self.pos[2], 0.0))
         elif mode is FlightMode.LAND:
             self.target = (self.pos[0], self.pos[1], 0.0)
+        elif mode is FlightMode.RTL:
+            self.target = (self.home[0], self.home[1], max(self.pos[2], 0.0))
         if mode is not FlightMode.HOLD:
             self.failsafe = False
         self.mode = mode
@@ -341,6 +354,11 @@ class Vehicle:
                 self._enter(FlightMode.LAND, t_s)
                 self.failsafe = True
                 self._say(2, "Failsafe: offboard not regained, landing")
+        elif mode is FlightMode.RTL:
+            dx, dy = self.target[0] - self.pos[0], self.target[1] - self.pos[1]
+            if dx * dx + dy * dy < 0.25 and self.vel[0] ** 2 + self.vel[1] ** 2 < 0.04:
+                self._enter(FlightMode.LAND, t_s)
+                self._say(6, "RTL: above home, landing")
         elif mode is FlightMode.TAKEOFF:
             if self.pos[2] >= self.target[2] - 0.1:
                 self._enter(FlightMode.HOLD, t_s)

@@ -70,9 +70,11 @@ def hostile_datagrams(rng: random.Random, sysid: int) -> list[tuple[str, bytes]]
     return out
 
 
-def test_vehicle_survives_10000_hostile_datagrams():
+def test_vehicle_survives_10000_hostile_datagrams(caplog):
     cfg = UavConfig(instance=0, api_remote_base=BASE + 40, api_local_base=BASE + 80, gcs_port=0,
                     position_enu_m=(0.0, 0.0, 30.0))
+    caplog.set_level("WARNING", logger="sitl")
+    t0 = time.monotonic()
     host = start_uavs([cfg])
     c = Client(BASE + 40, sysid=1)
     attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -119,6 +121,9 @@ def test_vehicle_survives_10000_hostile_datagrams():
         st = c.expect("SYS_STATUS", 2.0)
         assert st.errors_comm == min(node.rejects, 65535)
         c.expect("STATUSTEXT", 6.0, lambda m: m.text.startswith("rx rejects"))
+        # logged at a bounded rate (one line per 10 s at most), not once per datagram
+        lines = [r for r in caplog.records if "rejected input" in r.getMessage()]
+        assert 1 <= len(lines) <= 1 + (time.monotonic() - t0) / 10.0
     finally:
         attacker.close()
         c.close()

@@ -99,6 +99,19 @@ def test_offboard_loss_with_land_action_lands_at_once():
     assert v.mode is FlightMode.LAND and v.failsafe
 
 
+def test_return_to_launch_flies_home_then_lands():
+    v = make(pos=(0.0, 0.0, 0.0), MPC_LAND_SPEED=3.0)
+    v.arm(True, False, 0.0)
+    assert v.return_to_launch(0.0) == DENIED  # on the ground
+    sp = Setpoint(pos=(8.0, -6.0, 5.0))
+    v.on_setpoint(sp, 0.0)
+    v.set_mode(FlightMode.OFFBOARD, 0.0)
+    t = run(v, 0.0, 10.0, sp)
+    assert v.set_mode(FlightMode.RTL, t) == ACCEPTED
+    t = run(v, t, 15.0)
+    assert v.landed_state == LANDED_ON_GROUND and abs(v.pos[0]) < 0.6 and abs(v.pos[1]) < 0.6
+
+
 def test_hold_brakes_and_keeps_position():
     v = make(pos=(0.0, 0.0, 10.0), vel=(3.0, 0.0, 0.0))
     run(v, 0.0, 15.0)

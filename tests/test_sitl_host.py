@@ -1,0 +1,75 @@
+"""sitl.host: fixed-step physics in one loop, seeded sensor noise, fault isolation between
+vehicles, clean failure on a taken port."""
+
+import socket
+import statistics
+import time
+
+import pytest
+
+from sitl.host import Host, UavConfig, start_uavs
+from sitl.vehicle import Disturbance
+
+pytestmark = pytest.mark.integration
+
+BASE = 20700  # this file's ports: 20700-20799
+
+
+def _cfg(i: int, **kw) -> UavConfig:
+    return UavConfig(instance=i, api_remote_base=BASE + 40, api_local_base=BASE + 80, gcs_port=0,
+                     position_enu_m=(0.0, 0.0, 10.0), **kw)
+
+
+def wait_steps(host: Host, n: int, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    start = host.steps
+    while host.steps - start < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert host.steps - start >= n, "physics did not advance"
+
+
+def test_fixed_steps_and_seeded_noise():
+    host = start_uavs([_cfg(0, disturbance=Disturbance(noise_pos_m=0.5, seed=1)), _cfg(1)])
+    try:
+        wait_steps(host, 20)
+        assert host.sim_t == pytest.approx(host.steps * host.dt, rel=1e-9)
+        noisy, clean = host.nodes
+        zs = [noisy._measured()[0][2] for _ in range(2000)]
+        assert statistics.mean(zs) == pytest.approx(10.0, abs=0.05)
+        assert statistics.stdev(zs) == pytest.approx(0.5, rel=0.1)
+        assert noisy.vehicle.pos[2] == 10.0  # the truth is untouched
+        assert clean._measured()[0] is clean.vehicle.pos  # noise off by default
+    finally:
+        host.stop()
+
+
+def test_one_faulty_vehicle_does_not_stop_the_others():
+    host = start_uavs([_cfg(0), _cfg(1)])
+    try:
+        bad = host.nodes[0].vehicle
+
+        def broken(dt, t):
+            raise RuntimeError("injected fault")
+
+        bad.step = broken
+        wait_steps(host, 30)
+        assert host.nodes[0].counters["faults"] >= 30
+        good = host.nodes[1]
+        t_before = host.sim_t
+        wait_steps(host, 10)
+        assert host.sim_t > t_before and good.counters.get("faults", 0) == 0
+    finally:
+        host.stop()
+
+
+def test_taken_port_raises_and_releases_the_others():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", BASE + 81))
+    try:
+        with pytest.raises(OSError, match="cannot bind"):
+            start_uavs([_cfg(0), _cfg(1)])
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", BASE + 80))  # instance 0's port was closed again
+        probe.close()
+    finally:
+        s.close()
