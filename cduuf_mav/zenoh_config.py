@@ -26,6 +26,7 @@ ZenohMode = Literal["peer", "client", "router"]
 RENDEZVOUS_ENDPOINT = "tcp/127.0.0.1:7447"
 """The well-known loopback endpoint of the one-machine default."""
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
+CONNECT_RETRY_JSON5 = "{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}"
 
 
 class ZenohConfigError(ValueError):
@@ -109,6 +110,9 @@ def build_config(opts: ZenohOptions | None = None):  # -> zenoh.Config
     if default_listen_fail is not None:
         settings.append(("listen/exit_on_failure", default_listen_fail))
     settings.append(("scouting/multicast/enabled", "true" if opts.multicast_scouting else "false"))
+    # Retry failed connects within a second (Zenoh's default backs off to 4 s), so a process
+    # started before the one it connects to is linked about a second after that one appears.
+    settings.append(("connect/retry", CONNECT_RETRY_JSON5))
     settings.extend(opts.overrides)
     for key, value in settings:
         try:

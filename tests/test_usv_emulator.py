@@ -213,3 +213,27 @@ def test_usv_command_bad_options() -> None:
     assert main(["--scenario", "paper-circles", "--fleet", "a*b"]) == 2
     assert main(["--scenario", "paper-circles", "--zenoh-cfg", "novalue"]) == 2
     assert main(["--scenario", "paper-circles", "--usv", "9", "--zenoh-listen", "tcp/127.0.0.1:21231"]) == 2
+
+
+@pytest.mark.integration
+def test_consumer_connecting_before_the_publisher_listens() -> None:
+    """Explicit endpoints (as `cduuf up` uses them): the consumer's connect is retried until
+    the publisher's listener appears."""
+    port, fleet = 21241, "emu-order"
+    sub = open_session(ZenohOptions.loopback(port, listen=False))  # nobody listens yet
+    pub = emu = None
+    view = FleetView(sub, fleet, usv_ids=range(1, 6))
+    try:
+        time.sleep(1.5)
+        assert view.counters()["received"] == 0
+        pub = open_session(ZenohOptions.loopback(port))
+        emu = UsvEmulator(load_scenario("paper-circles"), pub, fleet=fleet, rate_hz=20.0)
+        emu.start()
+        assert _wait(lambda: view.snapshot().available.all(), 10.0)
+    finally:
+        if emu is not None:
+            emu.stop()
+        view.close()
+        if pub is not None:
+            pub.close()
+        sub.close()
