@@ -108,8 +108,8 @@ def plot_inter_uav_distances(traj: Trajectory, path: Path, d_min_m: float = 1.0,
     for m, (a, b) in enumerate(pairs):
         ax.semilogy(traj.t_s, dist[:, m], color=cmap(m % 20), lw=1.1, label=f"{a}-{b}")
     ax.axhline(d_min_m, color="red", lw=1.5, ls="--", label=f"D_min = {d_min_m} m")
-    if dist.size:
-        k, m = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    if dist.size and np.isfinite(dist).any():
+        k, m = np.unravel_index(int(np.argmin(np.where(np.isfinite(dist), dist, np.inf))), dist.shape)
         ax.plot(traj.t_s[k], dist[k, m], "v", color="red", ms=7)
         ax.annotate(
             f"min {dist[k, m]:.2f} m, UAV {pairs[m][0]}-{pairs[m][1]}, t = {traj.t_s[k]:.2f} s",

@@ -405,8 +405,8 @@ def summarize(
     out["final_error_m"] = [None if not np.isfinite(e) else float(e) for e in err[-1]]
     # inter-UAV distances
     pairs, dist = traj.pair_distances_m()
-    if pairs:
-        k, m = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    if pairs and np.isfinite(dist).any():  # NaN (a UAV with no known position) is ignored
+        k, m = np.unravel_index(int(np.argmin(np.where(np.isfinite(dist), dist, np.inf))), dist.shape)
         out["min_distance"] = {"distance_m": float(dist[k, m]), "t_s": float(t[k]), "pair": list(pairs[m])}
         below = dist < d_min_m
         rows = np.flatnonzero(below.any(axis=1))

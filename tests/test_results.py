@@ -139,3 +139,13 @@ def test_write_run_folder(tmp_path):
     assert s["switches"] == 1 and s["first_below_d_min"]["pair"] == [1, 2]
     back = read_trajectory_csv(tmp_path / "run" / "trajectory.csv")
     assert back.ticks is not None and len(back.ticks) == 5
+
+
+def test_summarize_ignores_unknown_positions():
+    """A UAV whose position is unknown at a tick (NaN, e.g. a lost link in the ground station)
+    does not poison the distance figures."""
+    traj = hand_made()
+    traj.uav_position_enu_m[1, 1] = np.nan
+    s = summarize(traj)
+    assert s["min_distance"]["distance_m"] == pytest.approx(0.5)
+    assert s["landing_time_s"] == [4.0, 3.0]
