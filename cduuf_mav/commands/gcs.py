@@ -209,6 +209,9 @@ def main(argv: list[str]) -> int:
             recorder.close()
     if outcome is None:
         return status or 1
+    if outcome.ticks == 0:
+        print(f"cduuf gcs: stopped before the mission started ({outcome.reason}); UAVs commanded to land", file=sys.stderr)
+        return 130
     traj = outcome.recorder.trajectory()
     summary = {"scenario": scenario.name, "profile": config.profile, "cbf_enabled": config.cbf_enabled,
                **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids)}

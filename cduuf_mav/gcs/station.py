@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -34,13 +35,13 @@ from typing import Any
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.fleet import FleetSnapshot
+from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, mission_epoch_unix_s
 from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules
 from cduuf_mav.results import TrajectoryRecorder
 from cduuf_mav.scenario import Scenario
 from cduuf_mav.usv_schema import DEFAULT_FLEET, usv_id_from_key
-from cduuf_mav.vehicle_link.base import LinkError, VehicleLink
+from cduuf_mav.vehicle_link.base import LinkError, VehicleLink, hold_accel_enu
 from cduuf_mav.zenoh_config import ZenohOptions
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,7 @@ class GcsSettings:
     usv_wait_s: float = 20.0
     hold_stream_s: float = 1.0
     progress_period_s: float = 0.5
+    switch_interval_s: float = 0.0005
     recording_dir: Path | None = None
 
 
@@ -197,6 +199,7 @@ class GroundStation:
         ]
         self._emit("connecting", link=s.link, ports=[s.api_port_base + k for k in range(self.n_uav)])
         self._parallel("connect", lambda ln: ln.connect(s.connect_timeout_s))
+        self._parallel("first state sample", lambda ln: _wait_sample(ln, 5.0))
         self._read_params()
         self.controller = Controller(self.config, self.scenario.feature_rules, self.n_uav, self.n_usv)
         self._warm_up()
@@ -270,9 +273,9 @@ class GroundStation:
         self.controller.tick(snap)
 
     # ---- the loop -----------------------------------------------------------------------------
-    def _wait_usvs(self) -> float:
+    def _wait_usvs(self) -> float | None:
         """Wait until every USV is heard (or ``usv_wait_s``, then at least one); returns the
-        mission epoch (wall-clock s of mission time 0)."""
+        mission epoch (wall-clock s of mission time 0), None if stopped first."""
         deadline = time.monotonic() + self.settings.usv_wait_s
         while not self.stop_event.is_set():
             heard = [self.fleet_view.latest(j) for j in self.usv_ids]
@@ -284,16 +287,36 @@ class GroundStation:
             if time.monotonic() > deadline + 10.0:
                 raise GcsError(f"no USV heard on Zenoh fleet {self.settings.fleet!r} within {self.settings.usv_wait_s:.0f} s")
             time.sleep(0.02)
-        raise GcsError("stopped before any USV was heard")
+        return None
 
     def run(self) -> RunOutcome:
-        """Steps 5-7 of the module docstring; returns the outcome (also when stopped)."""
+        """Steps 5-7 of the module docstring; returns the outcome (also when stopped).
+
+        While it runs, the interpreter's thread switch interval is lowered to
+        ``switch_interval_s`` so the loop thread waits less for the GIL held by the receiver
+        threads (the default 5 ms shows up directly in the send latency's tail)."""
+        previous = sys.getswitchinterval()
+        sys.setswitchinterval(self.settings.switch_interval_s)
+        try:
+            return self._run()
+        finally:
+            sys.setswitchinterval(previous)
+
+    def _run(self) -> RunOutcome:
         s = self.settings
-        epoch = self._wait_usvs()
-        period = 1.0 / s.rate_hz
-        limit = s.time_limit_s if s.time_limit_s is not None else self.scenario.duration_s
         recorder = TrajectoryRecorder(self.uav_ids, self.usv_ids, self.scenario.feature_names,
                                       self.uav_features.copy(), self.scenario.feature_rules)
+        try:
+            epoch = self._wait_usvs()
+        except GcsError:
+            self._end_mission()
+            raise
+        if epoch is None:
+            self._end_mission()
+            self._emit("end", reason="stopped", landed=0, ticks=0, min_distance_m=math.inf, touchdowns={})
+            return RunOutcome("stopped", {}, recorder, [], math.inf, self.param_sources, {}, [], 0)
+        period = 1.0 / s.rate_hz
+        limit = s.time_limit_s if s.time_limit_s is not None else self.scenario.duration_s
         detector = TouchdownDetector(s.touchdown)
         timings: list[TickTiming] = []
         fallback_counts: dict[str, int] = {}
@@ -338,7 +361,10 @@ class GroundStation:
                                          self.uav_limits, fv, s.stale)
             t1 = time.perf_counter()
             # ---- solve ----
-            result = self.controller.tick(snap)
+            try:
+                result = self.controller.tick(snap)
+            except Exception as exc:  # noqa: BLE001 - the contract says never; brake if it does
+                result = self._brake(snap, exc)
             t2 = time.perf_counter()
             # ---- send ----
             acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(self.n_uav, 3)
@@ -390,6 +416,13 @@ class GroundStation:
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
                           fallback_counts, sorted(lost_ever), k)
 
+    def _brake(self, snap: FleetSnapshot, exc: Exception) -> TickResult:
+        """The safe command if ``Controller.tick`` ever raised: brake every UAV within its limit."""
+        acc = np.stack([hold_accel_enu(v, float(x)) for v, x in zip(snap.uav_velocity_enu_mps, self.uav_limits)])
+        log.error("controller.tick raised %s: %s (braking)", type(exc).__name__, exc)
+        return TickResult(acc, (None,) * self.n_uav,
+                          TickDiagnostics("error", "gcs-brake", 0.0, 0.0, fallback=True, message=f"{type(exc).__name__}: {exc}"[:200]))
+
     def _end_mission(self) -> None:
         """Land every UAV still linked; disarm those already on the surface."""
         def finish(ln: VehicleLink) -> None:
@@ -415,6 +448,14 @@ class GroundStation:
                 _quiet(obj.close)
         if self.session is not None:
             _quiet(self.session.close)
+
+
+def _wait_sample(ln: VehicleLink, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while ln.latest_sample() is None:
+        if time.monotonic() > deadline:
+            raise LinkError(f"UAV {ln.uav_id}: heard, but no LOCAL_POSITION_NED within {timeout_s:.0f} s")
+        time.sleep(0.02)
 
 
 def _quiet(fn: Callable[..., Any], *args: Any) -> None:

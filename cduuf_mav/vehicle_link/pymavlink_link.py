@@ -42,6 +42,24 @@ ACCEL_TYPE_MASK = 3135
 PX4_MAIN_OFFBOARD = 6
 HOLD_AFTER_SILENCE_S = 0.3
 """The keep-alive repeats the caller's last acceleration for this long, then falls back to hold."""
+_HANDLED_IDS = frozenset({
+    ml.MAVLINK_MSG_ID_HEARTBEAT, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    ml.MAVLINK_MSG_ID_PARAM_VALUE, ml.MAVLINK_MSG_ID_COMMAND_ACK,
+})
+
+
+def _unhandled_single_frame(data: bytes) -> bool:
+    """True when ``data`` is exactly one MAVLink 2 frame of a message this link ignores (the
+    emulator streams ATTITUDE at 100 Hz and GLOBAL_POSITION_INT at 50 Hz on the API link): it
+    is then not parsed at all, which keeps the receiver threads off the GIL."""
+    if len(data) < 12 or data[0] != 0xFD:
+        return False
+    n = 12 + data[1] + (13 if data[2] & 0x01 else 0)
+    if len(data) != n:
+        return False
+    return (data[7] | data[8] << 8 | data[9] << 16) not in _HANDLED_IDS
+
+
 _MAIN_NAMES = {1: "manual", 2: "altctl", 3: "posctl", 4: "auto", 5: "acro", 6: "offboard", 7: "stabilized"}
 _AUTO_SUB = {1: "ready", 2: "takeoff", 3: "hold", 4: "mission", 5: "rtl", 6: "land"}
 
@@ -197,6 +215,10 @@ class PymavlinkLink(VehicleLink):
                     self.frame_hook("in", data, self.sysid, t_unix)
                 except Exception:  # noqa: BLE001
                     pass
+            if _unhandled_single_frame(data):
+                if data[5] == self.sysid:
+                    self._touch(t_mono)
+                continue
             try:
                 msgs = mav.parse_buffer(data) or []
             except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal

@@ -1,0 +1,154 @@
+"""Benchmark the ground station's loop: tick-period jitter and latency from the newest telemetry
+sample's arrival to the setpoint send, split into solver and everything else.
+
+Runs the real stack on loopback: ``cduuf sitl`` (the scenario's UAVs) and ``cduuf usv`` as child
+processes, the ground station in this process (so its per-tick perf_counter stamps are at hand).
+Prints median / p95 / max in ms of:
+
+- ``jitter``: actual tick start minus its scheduled time (fixed-rate schedule);
+- ``period error``: interval between consecutive tick starts minus the nominal period;
+- ``latency``: newest UAV sample's arrival (receiver thread stamp) -> last setpoint of the tick
+  handed to the socket, and its parts: ``wait`` (arrival -> tick start: the sample's age when the
+  tick fires, set by the telemetry phase, not by code), ``snapshot`` (reading links and fleet view,
+  alignment, stale rules), ``controller`` (``Controller.tick``), of which ``solver`` (the backend's
+  own solve time) and ``model`` (the rest of the tick: model update, checks), and ``send``
+  (encoding and sending every UAV's setpoint);
+- ``gcs processing``: snapshot + model + send, i.e. everything but the solver from tick start to
+  the last send; and ``arrival -> send minus solver`` (the same plus the wait).
+
+    python tools/bench_gcs.py                       # paper-sinusoid 5 x 6 at the default rate
+    python tools/bench_gcs.py --rate-hz 50 --json   # machine-readable
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cduuf_mav.commands.gcs import DEFAULT_RATE_HZ  # noqa: E402
+
+
+def stats_ms(x: np.ndarray) -> dict[str, float]:
+    x = np.asarray(x, dtype=float) * 1e3
+    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
+
+
+def _child(argv: list[str], log: Path) -> subprocess.Popen:
+    fh = open(log, "wb")  # noqa: SIM115 - lives as long as the child
+    return subprocess.Popen([sys.executable, "-m", "cduuf_mav.cli", *argv], stdout=fh, stderr=fh,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def _stop(p: subprocess.Popen) -> None:
+    for sig, wait in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 2.0)):
+        if p.poll() is not None:
+            break
+        try:
+            os.killpg(p.pid, sig)
+            p.wait(timeout=wait)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
+
+
+def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None) -> dict:
+    from cduuf_mav.config import load_config
+    from cduuf_mav.gcs.station import GcsSettings, GroundStation
+    from cduuf_mav.scenario import load_scenario
+    from cduuf_mav.zenoh_config import ZenohOptions
+
+    sc = load_scenario(scenario_name)
+    cfg = load_config(overrides=sc.controller)
+    fleet = f"bench{port}"
+    zen = f"tcp/127.0.0.1:{port + 40}"
+    logs = Path(tempfile.mkdtemp(prefix="bench_gcs_"))
+    sitl = _child(["sitl", "--scenario", scenario_name, "--api-remote-base", str(port), "--api-local-base", str(port + 20),
+                   "--gcs-port", "0", "--log-level", "WARNING"], logs / "sitl.log")
+    usv = None
+    settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
+                           zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
+                           linger_s=1e9)  # fly the whole time limit
+    station = GroundStation(sc, cfg, settings)
+    try:
+        station.setup()
+        usv = _child(["usv", "--scenario", scenario_name, "--fleet", fleet, "--epoch", repr(time.time()),
+                      "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], logs / "usv.log")
+        outcome = station.run()
+    finally:
+        station.close()
+        for p in (usv, sitl):
+            if p is not None:
+                _stop(p)
+    tm = outcome.timings
+    start = np.array([t.start for t in tm])
+    sched = np.array([t.scheduled for t in tm])
+    arrival = np.array([t.newest_arrival for t in tm])
+    built = np.array([t.built for t in tm])
+    solved = np.array([t.solved for t in tm])
+    sent = np.array([t.sent for t in tm])
+    solver = np.array([t.solver_s for t in tm])
+    controller = solved - built
+    model = np.maximum(controller - solver, 0.0)
+    period = 1.0 / rate_hz
+    gcs_proc = (built - start) + model + (sent - solved)
+    res = {
+        "scenario": scenario_name, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
+        "jitter": stats_ms(start - sched),
+        "period_error": stats_ms(np.abs(np.diff(start) - period)) if len(tm) > 1 else None,
+        "latency": stats_ms(sent - arrival),
+        "wait": stats_ms(start - arrival),
+        "snapshot": stats_ms(built - start),
+        "controller": stats_ms(controller),
+        "solver": stats_ms(solver),
+        "model": stats_ms(model),
+        "send": stats_ms(sent - solved),
+        "gcs_processing_excl_solver": stats_ms(gcs_proc),
+        "arrival_to_send_excl_solver": stats_ms(sent - arrival - solver),
+        "overruns": int(np.sum(start - sched > period)),
+        "landed": len(outcome.touchdowns),
+    }
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="paper-sinusoid", help="scenario (default paper-sinusoid: 5 UAVs x 6 USVs)")
+    ap.add_argument("--rate-hz", type=float, default=DEFAULT_RATE_HZ, help=f"control rate (default {DEFAULT_RATE_HZ:g})")
+    ap.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    ap.add_argument("--port-base", type=int, default=22800, help="UDP/TCP ports used: base .. base + 45")
+    ap.add_argument("--duration", type=float, default=None, help="mission seconds (default: the scenario's duration)")
+    ap.add_argument("--json", action="store_true", help="print JSON")
+    args = ap.parse_args(argv)
+    res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
+          f"backend {res['backend']}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}")
+    print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
+    rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
+            ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),
+            ("  snapshot", "snapshot"), ("  controller.tick", "controller"), ("    solver", "solver"),
+            ("    model update / checks", "model"), ("  send setpoints", "send"),
+            ("gcs processing excl. solver", "gcs_processing_excl_solver"),
+            ("arrival -> send excl. solver", "arrival_to_send_excl_solver")]
+    for label, key in rows:
+        v = res[key]
+        if v is not None:
+            print(f"{label:<34}{v['median']:>9.3f}{v['p95']:>9.3f}{v['max']:>9.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
