@@ -44,7 +44,8 @@ from sitl.vehicle import (  # noqa: E402
 log = logging.getLogger("sitl")
 
 LOG_EVERY_S = 10.0
-STATUSTEXT_EVERY_S = 5.0
+STATUSTEXT_EVERY_S = 5.0  # reject summary period
+STATUSTEXT_PER_S = 10  # at most this many event STATUSTEXTs (and log lines) a second
 DUPLICATE_WINDOW_S = 2.5  # an accepted command repeated within this window is acknowledged, not re-run
 MAX_PEERS = 4
 
@@ -219,9 +220,8 @@ class MavlinkNode:
         self._rejects_announced = 0
         self._noise = noise
         self.last_setpoint_rx_t = -math.inf
-        # instrumentation for latency benchmarks: (time the setpoint arrived, time it first
-        # influenced a LOCAL_POSITION_NED sent) -- set by the host
-        self.on_setpoint_hook: Callable[[float], None] | None = None
+        self._text_window_t = -math.inf
+        self._texts_in_window = 0
 
     # ---- bookkeeping ----------------------------------------------------------------------
     @property
@@ -372,8 +372,6 @@ class MavlinkNode:
         self.counters["setpoints"] += 1
         v.on_setpoint(sp, now - self.t_boot)
         self.last_setpoint_rx_t = now
-        if self.on_setpoint_hook is not None:
-            self.on_setpoint_hook(now)
 
     # ---- commands -------------------------------------------------------------------------
     def _on_command(self, link: Link, msg: Any, addr: tuple[str, int], now: float) -> None:
@@ -390,8 +388,8 @@ class MavlinkNode:
             result = hit[0]  # a retry of a command already executed: same answer, not re-executed
         else:
             result, after = self._execute(link, cmd, p, addr, now)
-            if len(self._cmd_cache) > 64:
-                self._cmd_cache = {k: h for k, h in self._cmd_cache.items() if now - h[1] < DUPLICATE_WINDOW_S}
+            while len(self._cmd_cache) >= 64:  # O(1) eviction of the oldest entry
+                del self._cmd_cache[next(iter(self._cmd_cache))]
             if result == ACCEPTED:  # only a success is replayed; a refusal is re-evaluated
                 self._cmd_cache[key] = (result, now)
             link.send(link.mav.command_ack_encode(cmd, result, 0, 0, src[0], src[1]), addr)
@@ -491,7 +489,8 @@ class MavlinkNode:
             changed = params.set(name, value)
         except ParamError as exc:
             self._reject("bad_param", now)
-            self.vehicle.events.append((4, f"Param {name} rejected: {exc}"[:50]))
+            if len(self.vehicle.events) < 8:
+                self.vehicle.events.append((4, f"Param {name} rejected: {exc}"[:50]))
             changed = [name]
         refresh = getattr(self.vehicle, "refresh_params", None)
         if refresh is not None:
@@ -505,7 +504,13 @@ class MavlinkNode:
         v = self.vehicle
         if v.events:
             events, v.events[:] = list(v.events), []
+            if now - self._text_window_t >= 1.0:
+                self._text_window_t, self._texts_in_window = now, 0
             for sev, text in events:
+                self._texts_in_window += 1
+                if self._texts_in_window > STATUSTEXT_PER_S:  # a flood of refused commands
+                    self.counters["statustext_dropped"] = self.counters.get("statustext_dropped", 0) + 1
+                    continue
                 log.info("sysid %d: %s", self.sysid, text)
                 for lk in self.links:
                     lk.send(lk.mav.statustext_encode(sev, text.encode()[:50]))

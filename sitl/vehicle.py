@@ -333,8 +333,6 @@ class Vehicle:
         self.armed = False
         self.failsafe = False
         self.touchdown_t = None
-        if self.mode is not FlightMode.POSCTL:
-            self.mode = FlightMode.HOLD if self.landed_state != LANDED_ON_GROUND else self.mode
         self._say(6, why)
 
     def _supervise(self, t_s: float) -> None:
@@ -391,7 +389,7 @@ class Vehicle:
         for k in range(3):
             vd = vel[k] if vel is not None else 0.0
             if pos is not None:
-                vd += KP_POS / KD_VEL * (pos[k] - p[k]) * 1.0
+                vd += KP_POS / KD_VEL * (pos[k] - p[k])
                 if vel is None:
                     vd = vmax if vd > vmax else (-vmax if vd < -vmax else vd)
             a = KD_VEL * (vd - v[k]) if (pos is not None or vel is not None) else 0.0

@@ -128,3 +128,29 @@ def test_vehicle_survives_10000_hostile_datagrams(caplog):
         attacker.close()
         c.close()
         host.stop()
+
+
+def test_flood_of_refused_commands_is_answered_but_statustext_is_rate_limited():
+    cfg = UavConfig(instance=1, api_remote_base=BASE + 40, api_local_base=BASE + 80, gcs_port=0,
+                    position_enu_m=(0.0, 0.0, 30.0))
+    host = start_uavs([cfg])
+    c = Client(BASE + 41, sysid=2)
+    try:
+        c.expect("HEARTBEAT", 5.0)
+        t0 = time.monotonic()
+        got = []
+        for k in range(2000):  # valid disarm requests in the air: each DENIED, each would say why
+            c.conn.mav.command_long_send(2, 1, 400, 0, 0.0, 0, k, 0, 0, 0, 0)
+            if k % 50 == 49:
+                got += c.pump(0.02)  # keep our receive buffer drained
+        got += c.pump(1.0)
+        elapsed = time.monotonic() - t0
+        acks = [m for m in got if m.get_type() == "COMMAND_ACK" and m.command == 400]
+        texts = [m for m in got if m.get_type() == "STATUSTEXT" and "Disarming denied" in m.text]
+        assert len(acks) >= 1800 and all(m.result == 2 for m in acks)
+        assert 1 <= len(texts) <= 10 * (elapsed + 1)
+        node = host.nodes[0]
+        assert node.counters["statustext_dropped"] >= 1000 and node.vehicle.armed
+    finally:
+        c.close()
+        host.stop()
