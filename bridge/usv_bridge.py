@@ -132,6 +132,7 @@ class UsvBridge:
     # ---- what is still missing -----------------------------------------------------------
     @property
     def missing_features(self) -> list[str]:
+        """Features not known yet (neither given as options nor read from parameters)."""
         return [n for n in self.feature_names if n not in self.features]
 
     def _mission_t(self, now: float) -> float:
@@ -300,6 +301,7 @@ class UsvBridge:
                 log.info("system %s: %d published, counts %s%s", self.sysid, self.published, self.counts, wait)
 
     def close(self) -> None:
+        """Undeclare the Zenoh publisher (the session and the MAVLink link are the caller's)."""
         if self._pub is not None:
             try:
                 self._pub.undeclare()

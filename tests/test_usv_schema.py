@@ -190,3 +190,26 @@ def test_property_arbitrary_bytes_never_raise_anything_else(raw: bytes) -> None:
         pass
     except msgspec.MsgspecError as exc:  # pragma: no cover - would be a bug
         pytest.fail(f"leaked {exc!r}")
+
+
+def test_public_api_documented() -> None:
+    """Every public function, class and method of the Zenoh-side modules has a docstring."""
+    import importlib
+    import inspect
+
+    missing = []
+    for modname in ("cduuf_mav.usv_schema", "cduuf_mav.zenoh_config", "cduuf_mav.fleet_view", "sitl.usv",
+                    "bridge.usv_bridge"):
+        mod = importlib.import_module(modname)
+        assert mod.__doc__, modname
+        for name, obj in vars(mod).items():
+            if name.startswith("_") or getattr(obj, "__module__", None) != modname:
+                continue
+            if inspect.isfunction(obj) or inspect.isclass(obj):
+                if not inspect.getdoc(obj):
+                    missing.append(f"{modname}.{name}")
+            if inspect.isclass(obj):
+                for mname, m in vars(obj).items():
+                    if not mname.startswith("_") and inspect.isfunction(m) and not inspect.getdoc(m):
+                        missing.append(f"{modname}.{name}.{mname}")
+    assert not missing, missing
