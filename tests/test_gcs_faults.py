@@ -16,6 +16,8 @@ import pytest
 
 from cduuf_mav.features import compatibility
 from cduuf_mav.scenario import load_scenario
+from cduuf_mav.usv_schema import GcsAssignment, GcsDiagnostics, decode, gcs_assignment_key, gcs_diagnostics_key
+from cduuf_mav.zenoh_config import ZenohOptions, open_session
 from tests.gcs_procs import Proc, read_assignments, run_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
@@ -68,6 +70,7 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
     out = tmp_path / "run"
     sc = load_scenario("paper-sinusoid")
     procs: list[Proc] = []
+    session = None
     try:
         for inst, count in ((0, 2), (2, 1), (3, 2)):  # UAVs 1-2, 3, 4-5
             procs.append(Proc(["sitl", "--scenario", "paper-sinusoid", "--instance", str(inst), "--count", str(count),
@@ -79,6 +82,21 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
         procs.append(gcs)
         q = _events(gcs)
         _next(q, lambda e: e["event"] == "ready", 60, "ready")
+        # a third party watching the ground station's key space
+        session = open_session(ZenohOptions(connect=(zen,), listen=("tcp/127.0.0.1:0",)))
+        got: dict[str, list] = {"assignment": [], "diagnostics": [], "bad": []}
+
+        def on_sample(sample) -> None:
+            key = str(sample.key_expr).rsplit("/", 1)[-1]
+            try:
+                got[key].append(decode(sample.payload.to_bytes()))
+            except Exception as exc:  # noqa: BLE001
+                got["bad"].append(exc)
+
+        # keep the subscribers referenced: dropping them undeclares them
+        subs = [session.declare_subscriber(gcs_assignment_key(fleet), on_sample),
+                session.declare_subscriber(gcs_diagnostics_key(fleet), on_sample)]
+        assert len(subs) == 2
         procs.append(Proc(["usv", "--scenario", "paper-sinusoid", "--fleet", fleet, "--epoch", repr(time.time()),
                            "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log"))
         _next(q, lambda e: e["event"] == "progress" and e["t_s"] >= 6.0, 30, "mission time 6 s")
@@ -90,6 +108,8 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
         gcs.p.wait(timeout=30)
         assert gcs.p.returncode == 0, gcs.text()[-2000:]
     finally:
+        if session is not None:
+            session.close()
         for p in reversed(procs):
             p.stop()
     assert not wait_gone(fleet, 10.0)
@@ -97,6 +117,13 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
     tds = {int(u): v for u, v in s["gcs"]["touchdowns"].items()}
     _landed_ok(sc, tds, [1, 2, 4, 5])
     assert victim in s["gcs"]["lost_uavs"]
+    # the assignment and diagnostics were published on Zenoh every tick, valid, naming the lost UAV
+    assert not got["bad"]
+    assert len(got["assignment"]) > 100 and len(got["diagnostics"]) > 100
+    assert all(isinstance(m, GcsAssignment) and set(m.assignment) == {1, 2, 3, 4, 5} for m in got["assignment"])
+    assert all(isinstance(m, GcsDiagnostics) and m.backend for m in got["diagnostics"])
+    assert any(victim in m.lost_uavs for m in got["diagnostics"])
+    assert not any(m.lost_uavs for m in got["diagnostics"] if m.t_s < 5.0)
     # nobody came closer than D_min, the lost UAV's propagated position included
     assert s["first_below_d_min"] is None and s["min_distance"]["distance_m"] >= 1.0
 
