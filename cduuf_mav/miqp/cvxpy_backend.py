@@ -106,7 +106,7 @@ class CvxpyBackend:
                         TimeLimit=cfg.time_limit_s, Threads=cfg.threads, Presolve=0, OutputFlag=0)
         return dict(scip_params={"numerics/feastol": max(cfg.feasibility_tol, 1e-8),
                                  "numerics/dualfeastol": max(cfg.optimality_tol, 1e-8),
-                                 "limits/gap": cfg.mip_gap, "limits/absgap": 1e-10,
+                                 "limits/gap": max(cfg.mip_gap, 1e-5), "limits/absgap": 1e-7,
                                  "limits/time": cfg.time_limit_s})
 
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:

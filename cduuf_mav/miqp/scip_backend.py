@@ -2,9 +2,8 @@
 
 Each tick the transformed problem is freed and coefficients, right-hand sides and bounds are
 changed in place (``chgCoefLinear``, ``chgRhs``, ``chgVarLb``/``chgVarUb``). SCIP takes a
-linear objective, so the quadratic part of (17a) is an epigraph: minimise the assignment term
-plus z subject to z >= sum |u_i|^2 + l sum M delta^2 (+ w s^2); that one constraint is
-replaced only when M changes. Feasibility and integrality tolerances are the configuration's
+linear objective, so each square in (17a) gets an epigraph variable t >= x^2 and the objective
+is linear in t and alpha; a change of M changes objective coefficients only. Feasibility and integrality tolerances are the configuration's
 (tight by default, so SCIP and gurobi agree; at SCIP's defaults the big-M rows (17d) were seen
 broken by up to 1e-2, paper/NOTES.md).
 """
@@ -47,8 +46,10 @@ class ScipBackend:
         # SoPlex without GMP cannot go below ~1e-8 on these rows: clamp there
         m.setParam("numerics/feastol", max(cfg.feasibility_tol, 1e-8))
         m.setParam("numerics/dualfeastol", max(cfg.optimality_tol, 1e-8))
-        m.setParam("limits/gap", cfg.mip_gap)
-        m.setParam("limits/absgap", 1e-10)
+        # SCIP's outer approximation of the quadratic epigraph closes the last ~1e-6 of the gap
+        # very slowly (the optimum is found at once; proving it takes seconds): stop at 1e-5
+        m.setParam("limits/gap", max(cfg.mip_gap, 1e-5))
+        m.setParam("limits/absgap", 1e-7)
         m.setParam("limits/time", cfg.time_limit_s)
         m.setParam("parallel/maxnthreads", cfg.threads)
         m.setParam("randomization/randomseedshift", 0)
@@ -57,7 +58,15 @@ class ScipBackend:
         self.d = [[m.addVar(lb=0.0, ub=dm, name=f"d_{i}_{j}") for j in range(n_s)] for i in range(n_a)]
         self.al = [[m.addVar(vtype="B", name=f"a_{j}_{i}") for i in range(n_a)] for j in range(n_s)]
         self.s = [m.addVar(lb=0.0, ub=dm, name=f"s_{i}") for i in range(n_a)] if prob.has_soft_cap else []
-        self.z = m.addVar(lb=0.0, ub=None, name="z")
+        # separable epigraphs t >= x^2 (one per quadratic variable): SCIP's tangent cuts on
+        # univariate squares close the gap far faster than one cut family on a sum of squares
+        def epi(v, name):
+            t = m.addVar(lb=0.0, ub=None, name=name)
+            m.addCons(v * v <= t)
+            return t
+        self.tu = [[epi(v, f"tu_{i}_{a}") for a, v in enumerate(row)] for i, row in enumerate(self.u)]
+        self.td = [[epi(v, f"td_{i}_{j}") for j, v in enumerate(row)] for i, row in enumerate(self.d)]
+        self.ts = [epi(v, f"ts_{i}") for i, v in enumerate(self.s)]
         self.clf = [[m.addCons(scip.quicksum(0.0 * v for v in self.u[i]) - self.d[i][j] <= 0.0, name=f"clf_{i}_{j}")
                      for j in range(n_s)] for i in range(n_a)]
         self.cbf = []
@@ -84,7 +93,6 @@ class ScipBackend:
         for j in range(n_s):
             m.addCons(scip.quicksum(self.al[j][i] for i in range(n_a)) <= 1.0)
         self.model = m
-        self._epi = None
         self._m_key = None
         self._shape = self._shape_key(prob)
         self.builds += 1
@@ -129,16 +137,11 @@ class ScipBackend:
                     m.chgVarUb(self.al[j][i], 1.0 if prob.available[j] else 0.0)
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
         if key != self._m_key:
-            if self._epi is not None:
-                m.delCons(self._epi)
-            quad = scip.quicksum(v * v for row in self.u for v in row)
-            quad += scip.quicksum(prob.l_slack * self.d[i][j] * self.d[i][j]
-                                  for i in range(n_a) for j in range(n_s) if prob.m[j, i])
-            if self.s:
-                quad += scip.quicksum(prob.w_match * v * v for v in self.s)
-            self._epi = m.addCons(quad <= self.z, name="epigraph")
-            lin = scip.quicksum(prob.c_assign * self.al[j][i] for j in range(n_s) for i in range(n_a) if not prob.m[j, i])
-            m.setObjective(lin + self.z, "minimize")
+            obj = scip.quicksum(t for row in self.tu for t in row)
+            obj += scip.quicksum(prob.l_slack * self.td[i][j] for i in range(n_a) for j in range(n_s) if prob.m[j, i])
+            obj += scip.quicksum(prob.w_match * t for t in self.ts)
+            obj += scip.quicksum(prob.c_assign * self.al[j][i] for j in range(n_s) for i in range(n_a) if not prob.m[j, i])
+            m.setObjective(obj, "minimize")
             self._m_key = key
 
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
@@ -158,8 +161,10 @@ class ScipBackend:
             u = np.array([[sol[v] for v in row] for row in self.u])
             d = np.array([[sol[v] for v in row] for row in self.d])
             al = np.array([[sol[v] for v in row] for row in self.al])
-            return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.getObjVal()),
-                            solver_time_s=t)
+            al = np.round(al)
+            # report (17a) at SCIP's point (its own value is in the epigraph variables t)
+            return Solution(status="optimal", u=u, delta=d, alpha=al, objective=prob.objective(u, d, al),
+                            solver_time_s=t, extra={"scip_objective": float(m.getObjVal())})
         if st == "infeasible":
             return Solution(status="infeasible", solver_time_s=t, message="scip: infeasible")
         if st in ("timelimit", "userinterrupt", "nodelimit"):
