@@ -60,6 +60,41 @@ def test_replay_reproduces_recorded_decisions(recording: Path, tmp_path: Path) -
     assert summary["n_ticks"] == n and summary["final_assignment"] is not None
 
 
+def test_parallel_replay_in_chunks_equals_sequential(recording: Path) -> None:
+    seq = run_replay(recording).report
+    par = run_replay(recording, jobs=3, warmup_ticks=5).report
+    assert par.jobs == 3 and par.n_ticks == seq.n_ticks
+    assert [c.replayed_assignment for c in par.comparisons] == [c.replayed_assignment for c in seq.comparisons]
+    assert [c.t_s for c in par.comparisons] == [c.t_s for c in seq.comparisons]
+    for a, b in zip(par.results, seq.results):
+        assert np.array_equal(a.accel_enu_mps2, b.accel_enu_mps2)
+    assert par.identical
+    with pytest.raises(ValueError, match="drop --speed"):
+        run_replay(recording, jobs=2, speed=2.0)
+
+
+def test_live_stops_cleanly_on_sigterm(recording: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = [sys.executable, "-m", "cduuf_mav.cli", "replay", str(recording), "--live", "--speed", "0.05",
+            "--udp", f"127.0.0.1:{LIVE_PORT + 1}"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert "re-emitting" in p.stdout.readline()  # started (bounded: the child prints it at once)
+        time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=10)
+        assert p.returncode == 130 and "interrupted" in out
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5)
+
+
 def test_what_if_with_another_configuration_differs(recording: Path, tmp_path: Path) -> None:
     run = run_replay(recording, overrides={"w3_rate": 0.5, "d_min_m": 3.0})
     assert run.report.setpoint_mismatches > 0 and not run.report.identical

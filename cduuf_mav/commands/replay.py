@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="mapping TOML: system id -> UAV/USV member, features, datum (third-party .tlog)")
     ap.add_argument("--tick-hz", type=float, default=None, metavar="HZ",
                     help="with --mapping: snapshot rate (default: the mapping's tick_hz, else 1/dt_s)")
+    ap.add_argument("--jobs", type=int, default=1, metavar="N",
+                    help="replay in N worker processes, one chunk each, as fast as possible (default 1)")
+    ap.add_argument("--warmup", type=int, default=10, metavar="TICKS",
+                    help="with --jobs: ticks replayed before each chunk to rebuild controller state (default 10)")
     ap.add_argument("--tol", type=float, default=1e-6, metavar="MPS2",
                     help="setpoints within this (m/s^2, max abs per axis) are equal (default 1e-6)")
     ap.add_argument("--check", action="store_true", help="exit 1 unless every decision is reproduced")
@@ -115,6 +119,9 @@ def main(argv: list[str]) -> int:
     if args.speed is not None and not args.speed > 0:
         print(f"cduuf replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2
+    if args.jobs < 1 or args.warmup < 0:
+        print("cduuf replay: --jobs must be >= 1 and --warmup >= 0", file=sys.stderr)
+        return 2
     if args.live:
         return _live(args)
     from cduuf_mav.config import ConfigError
@@ -132,7 +139,8 @@ def main(argv: list[str]) -> int:
     try:
         overrides = _parse_set(args.sets)
         run = run_replay(args.recording, config_path=args.config, overrides=overrides, mapping_path=args.mapping,
-                         tick_hz=args.tick_hz, speed=speed, setpoint_tol_mps2=args.tol, stop=interrupted.is_set)
+                         tick_hz=args.tick_hz, speed=speed, setpoint_tol_mps2=args.tol, stop=interrupted.is_set,
+                         jobs=args.jobs, warmup_ticks=args.warmup)
     except ConfigError as exc:
         hint = "" if args.config else " (the recording's configuration does not load in this version: pass --config FILE)"
         print(f"cduuf replay: {exc}{hint}", file=sys.stderr)

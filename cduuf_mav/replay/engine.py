@@ -66,6 +66,8 @@ class ReplayReport:
     setpoint_tol_mps2: float = DEFAULT_SETPOINT_TOL_MPS2
     issues: list[str] = field(default_factory=list)
     interrupted: bool = False
+    jobs: int = 1
+    warmup_ticks: int = 0
 
     @property
     def n_ticks(self) -> int:
@@ -130,6 +132,8 @@ class ReplayReport:
             "frames_per_s": self.frames / wall if wall > 0 and self.frames else None,
             "real_time_factor": dur / wall if wall > 0 and dur > 0 else None,
             "interrupted": self.interrupted,
+            "jobs": self.jobs,
+            "warmup_ticks": self.warmup_ticks,
             "issues": list(self.issues),
         }
 
@@ -204,6 +208,99 @@ def replay_inputs(
     except KeyboardInterrupt:
         rep.interrupted = True
     rep.wall_time_s = time.perf_counter() - t_wall0
+    return rep
+
+
+# ---- parallel replay ----------------------------------------------------------------------
+
+DEFAULT_WARMUP_TICKS = 10
+"""Ticks replayed (and discarded) before each parallel chunk, to rebuild the controller's state."""
+
+
+def _worker_init() -> None:
+    """Workers die on SIGTERM (Pool.terminate) and leave Ctrl-C to the parent."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _replay_chunk(args: tuple[Any, ...]) -> tuple[list[TickComparison], list[TickResult], float]:
+    inputs, warm, config, rules, n_uav, n_usv, tol = args
+    rep = replay_inputs(inputs, config, rules, n_uav, n_usv, setpoint_tol_mps2=tol, keep=True)
+    return rep.comparisons[warm:], rep.results[warm:], rep.wall_time_s
+
+
+def replay_parallel(
+    inputs: Sequence[ReplayInput],
+    config: Any,
+    feature_rules: Sequence[FeatureRule],
+    n_uav: int,
+    n_usv: int,
+    *,
+    jobs: int = 2,
+    warmup_ticks: int = DEFAULT_WARMUP_TICKS,
+    setpoint_tol_mps2: float = DEFAULT_SETPOINT_TOL_MPS2,
+    stop: Callable[[], bool] | None = None,
+) -> ReplayReport:
+    """:func:`replay_inputs` as fast as possible in ``jobs`` worker processes, one contiguous
+    chunk each. Each chunk starts with a fresh Controller that first replays the
+    ``warmup_ticks`` ticks before the chunk (results discarded): the controller's only memory
+    is its previous assignment (and the solver's model), so once the warm-up has re-created it
+    the chunk's decisions equal a sequential replay's. That is a property of the recording, not
+    a guarantee (ties between assignments could keep chains apart longer), so the comparison
+    with the recording, reported as usual, is the check. ``stop()`` is polled; on stop the
+    workers are terminated and the report is ``interrupted`` with no ticks."""
+    import multiprocessing as mp
+
+    items = list(inputs)
+    n = len(items)
+    jobs = max(1, min(int(jobs), n))
+    if jobs == 1:
+        return replay_inputs(items, config, feature_rules, n_uav, n_usv, setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+    bounds = [n * c // jobs for c in range(jobs + 1)]
+    tasks = []
+    for c in range(jobs):
+        a, b = bounds[c], bounds[c + 1]
+        w = min(warmup_ticks, a)
+        tasks.append((items[a - w : b], w, config, tuple(feature_rules), n_uav, n_usv, setpoint_tol_mps2))
+    rep = ReplayReport(setpoint_tol_mps2=setpoint_tol_mps2)
+    t0 = time.perf_counter()
+    ctx = mp.get_context("fork")
+    pool = ctx.Pool(jobs, initializer=_worker_init)
+    rep.jobs, rep.warmup_ticks = jobs, warmup_ticks
+    try:
+        pending = [pool.apply_async(_replay_chunk, (t,)) for t in tasks]
+        while not all(p.ready() for p in pending):
+            if stop is not None and stop():
+                rep.interrupted = True
+                pool.terminate()
+                return rep
+            time.sleep(0.05)
+        k = 0
+        for c, p in enumerate(pending):
+            comps, results, _ = p.get()
+            a = bounds[c]
+            for off, (cmp_, res) in enumerate(zip(comps, results)):
+                rep.comparisons.append(TickComparison(
+                    tick=k, t_s=cmp_.t_s, recorded_assignment=cmp_.recorded_assignment,
+                    replayed_assignment=cmp_.replayed_assignment, same_assignment=cmp_.same_assignment,
+                    setpoint_diff_mps2=cmp_.setpoint_diff_mps2, recorded_status=cmp_.recorded_status,
+                    replayed_status=cmp_.replayed_status, replayed_solver_time_s=cmp_.replayed_solver_time_s))
+                rep.results.append(res)
+                rep.snapshots.append(items[a + off].snapshot)
+                rep.frames += items[a + off].n_frames
+                if not rep.backend:
+                    rep.backend = str(res.diagnostics.backend)
+                k += 1
+    except KeyboardInterrupt:
+        rep.interrupted = True
+        pool.terminate()
+        return rep
+    finally:
+        pool.close()
+        pool.join()
+        rep.wall_time_s = time.perf_counter() - t0
     return rep
 
 

@@ -13,7 +13,10 @@ from typing import Any, Callable
 import numpy as np
 
 from cduuf_mav.fleet import FeatureRule
-from cduuf_mav.replay.engine import DEFAULT_SETPOINT_TOL_MPS2, ReplayReport, load_recording, recorded_config, replay_inputs
+from cduuf_mav.replay.engine import (
+    DEFAULT_SETPOINT_TOL_MPS2, DEFAULT_WARMUP_TICKS, ReplayReport, load_recording, recorded_config, replay_inputs,
+    replay_parallel,
+)
 
 REPLAY_TICKS_CSV = "replay_ticks.csv"
 
@@ -47,11 +50,22 @@ def run_replay(
     speed: float | None = None,
     setpoint_tol_mps2: float = DEFAULT_SETPOINT_TOL_MPS2,
     stop: Callable[[], bool] | None = None,
+    jobs: int = 1,
+    warmup_ticks: int = DEFAULT_WARMUP_TICKS,
 ) -> ReplayRun:
     """Replay ``recording`` (a recording folder, or with ``mapping_path`` a ``.tlog`` file or a
     folder whose ``.tlog`` is used). Raises RecordingError / MappingError / ConfigError on input
     that cannot be replayed at all; damage that still leaves something to replay is reported in
-    ``issues`` with ``damaged`` set."""
+    ``issues`` with ``damaged`` set. ``jobs`` > 1: :func:`replay_parallel` (no pacing)."""
+
+    def replay(inputs: list[Any], cfg: Any, rules: Any, n_a: int, n_s: int) -> ReplayReport:
+        if jobs > 1:
+            if speed is not None:
+                raise ValueError("--jobs > 1 replays as fast as possible: drop --speed")
+            return replay_parallel(inputs, cfg, rules, n_a, n_s, jobs=jobs, warmup_ticks=warmup_ticks,
+                                   setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+        return replay_inputs(inputs, cfg, rules, n_a, n_s, speed=speed, setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+
     from cduuf_mav.config import load_config
     from cduuf_mav.recording.manifest import MANIFEST, TLOG, RecordingError
 
@@ -61,8 +75,7 @@ def run_replay(
             raise RecordingError(f"{p}: a bare .tlog needs --mapping FILE (system id -> fleet member, features)")
         rec = load_recording(p)
         cfg = recorded_config(rec.manifest, config_path, overrides)
-        rep = replay_inputs(rec.inputs, cfg, rec.feature_rules, rec.n_uav, rec.n_usv, speed=speed,
-                            setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+        rep = replay(rec.inputs, cfg, rec.feature_rules, rec.n_uav, rec.n_usv)
         rep.frames = rec.tlog_frames
         damaged = any(("cut short" in i or "corrupt" in i or "no footer" in i or "truncated" in i or "bad_crc" in i)
                       for i in rec.issues)
@@ -88,8 +101,7 @@ def run_replay(
     ti = inputs_from_tlog(tlog, mapping, tick_hz=hz)
     if not ti.inputs:
         raise RecordingError(f"{tlog}: nothing to replay: " + "; ".join(ti.issues))
-    rep = replay_inputs(ti.inputs, cfg, ti.feature_rules, len(ti.uav_ids), len(ti.usv_ids), speed=speed,
-                        setpoint_tol_mps2=setpoint_tol_mps2, stop=stop)
+    rep = replay(ti.inputs, cfg, ti.feature_rules, len(ti.uav_ids), len(ti.usv_ids))
     rep.frames = len(ti.tlog.frames)
     return ReplayRun(rep, str(tlog), "tlog", cfg, ti.feature_rules, ti.inputs[0].snapshot.uav_features, ti.issues,
                      ti.tlog.truncated or ti.tlog.corrupt, Path(mapping_path).stem)
