@@ -134,6 +134,52 @@ def test_damaged_recording_gives_clear_error_and_partial_replay(recording: Path,
         run_replay(tmp_path / "nowhere")
 
 
+KILLED_RUN = """
+import sys, time, msgspec
+from cduuf_mav.recording import Recorder
+from cduuf_mav.recording.sim_hook import SimRecordingHook
+from cduuf_mav.scenario import load_scenario
+from cduuf_mav.config import load_config
+from cduuf_mav.sim import simulate
+sc = msgspec.structs.replace(load_scenario("paper-sinusoid"), duration_s=60.0)
+cfg = load_config(overrides=sc.controller)
+start = time.time()
+rec = Recorder(sys.argv[1], sc.name, cfg, feature_rules=sc.feature_rules, source="sim", start_unix_s=start,
+               clock=lambda: start, flush_interval_s=0.05, mcap_chunk_bytes=8192)
+hook = SimRecordingHook(rec, sc, start)
+def on_tick(snap, res):
+    hook(snap, res)
+    if hook.ticks == 60:
+        print("ticking", flush=True)
+simulate(sc, cfg, seed=0, progress=False, on_tick=on_tick)
+"""
+
+
+def test_recording_of_a_killed_process_replays_its_readable_part(tmp_path: Path) -> None:
+    """A recorder whose process is SIGKILLed mid-run leaves a folder that replays up to the last flush."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(folder)], stdout=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        assert p.stdout.readline().strip() == "ticking"
+        time.sleep(1.0)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=10)
+    run = run_replay(folder)
+    assert run.damaged
+    text = " ".join(run.issues)
+    assert "not closed cleanly" in text and ("no footer" in text or "cut short" in text)
+    assert run.report.n_ticks >= 30 and run.report.identical
+    assert read_tlog(folder / "mavlink.tlog").frames
+
+
 # ---- a third-party .tlog ------------------------------------------------------------------
 
 DATUM = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home

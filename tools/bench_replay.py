@@ -33,13 +33,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="paper-sinusoid", help="scenario to record (default: the 5 x 6 fleet)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backend", default="gurobi", help="controller backend for the replay (default gurobi)")
+    ap.add_argument("--jobs", type=int, default=2, help="also replay in this many parallel chunks (1: skip)")
     ap.add_argument("--keep", type=Path, default=None, help="where to keep the recording made")
     args = ap.parse_args(argv)
 
     import msgspec
 
     from cduuf_mav.recording.tlog import read_tlog
-    from cduuf_mav.replay.engine import load_recording, recorded_config, replay_inputs
+    from cduuf_mav.replay.engine import load_recording, recorded_config, replay_inputs, replay_parallel
     from cduuf_mav.replay.tlog_source import Mapping, MemberDecl, inputs_from_tlog
 
     tmp = None
@@ -102,6 +103,14 @@ def main(argv: list[str] | None = None) -> int:
           f"frames/s, {dur / total:.1f}x real time")
     print(f"decisions identical to the recording: {rep.identical} (assignment mismatches {rep.assignment_mismatches}, "
           f"max setpoint diff {rep.max_setpoint_diff_mps2})")
+    if args.jobs > 1:
+        par = replay_parallel(rec.inputs, cfg, rec.feature_rules, rec.n_uav, rec.n_usv, jobs=args.jobs)
+        print(f"parallel replay, {args.jobs} worker processes ({par.warmup_ticks} warm-up ticks per chunk): {n} ticks in "
+              f"{par.wall_time_s:.2f} s = {n / par.wall_time_s:,.1f} ticks/s = {dur / par.wall_time_s:.1f}x real time; "
+              f"identical {par.identical}")
+    import os
+
+    print(f"(machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end)")
     if tmp is not None:
         tmp.cleanup()
     return 0
