@@ -362,6 +362,8 @@ def test_live_reemits_recorded_frames_over_udp(recording: Path) -> None:
     parser = ml.MAVLink(None)
     msgs = [parser.decode(bytearray(b)) for b in got[:50]]
     assert {m.get_type() for m in msgs} >= {"HEARTBEAT", "LOCAL_POSITION_NED"}
+    st2 = emit_live(tl, "127.0.0.1", LIVE_PORT, speed=0.0, exclude_sysids={255})
+    assert st2.frames_sent == sum(1 for f in tl.frames if f.header.sysid != 255) < len(tl.frames)
     stop = threading.Event()
     stop.set()
     assert emit_live(tl, "127.0.0.1", LIVE_PORT, speed=1.0, stop=stop).interrupted

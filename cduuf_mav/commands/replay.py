@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--live", action="store_true", help="re-emit the recorded MAVLink frames over UDP instead")
     ap.add_argument("--udp", default="127.0.0.1:14550", metavar="HOST:PORT",
                     help="with --live: where to send (default 127.0.0.1:14550)")
+    ap.add_argument("--exclude-sysid", type=int, action="append", default=[], metavar="N",
+                    help="with --live: do not send frames from system N (repeatable; e.g. 245, the recording GCS)")
     return ap
 
 
@@ -102,7 +104,7 @@ def _live(args: argparse.Namespace) -> int:
     try:
         print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
               f"at {'max' if speed <= 0 else f'{speed:g}x'} pace", flush=True)
-        st = emit_live(tl, host, port, speed=speed, stop=stop)
+        st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid))
     finally:
         for s, h in prev.items():
             signal.signal(s, h)

@@ -51,14 +51,17 @@ def emit_live(
     speed: float = 1.0,
     stop: threading.Event | None = None,
     start_offset_s: float = 0.0,
+    exclude_sysids: frozenset[int] | set[int] = frozenset(),
 ) -> LiveStats:
     """Send every frame of ``source`` (a ``.tlog`` path or a read result) to ``host:port``.
 
     ``speed``: multiple of recorded pace (<= 0 or inf: as fast as possible). ``stop``: set it to
-    end early (the stats say ``interrupted``). A KeyboardInterrupt also ends it cleanly."""
+    end early (the stats say ``interrupted``). A KeyboardInterrupt also ends it cleanly.
+    ``exclude_sysids``: frames from these systems are not sent (e.g. the recording ground
+    station's own, 245, when another ground station watches)."""
     tl = source if isinstance(source, TlogReadResult) else read_tlog(source)
     st = LiveStats()
-    frames = tl.frames
+    frames = [f for f in tl.frames if f.header.sysid not in exclude_sysids] if exclude_sysids else tl.frames
     if not frames:
         return st
     st.recorded_s = tl.duration_s
