@@ -1,0 +1,267 @@
+"""Controller.tick: optimal ticks, fallbacks that never raise, partial fleets, the switch check,
+and a closed loop that lands on both paper scenarios (default profile)."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+
+from cduuf_mav.config import default_config, literal_config
+from cduuf_mav.controller import Controller
+from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot
+from cduuf_mav.miqp.problem import Solution
+from cduuf_mav.scenario import load_scenario
+
+
+def scenario_snapshot(sc, t, q, p):
+    eta, nu, tau = sc.usv_states(t)
+    n_a, n_s = len(sc.uavs), len(sc.usvs)
+    return FleetSnapshot(
+        t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
+        uav_features=sc.uav_feature_matrix(), uav_accel_limit_mps2=np.array([u.accel_limit_mps2 for u in sc.uavs]),
+        usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta, usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau,
+        usv_features=sc.usv_feature_matrix(t),
+    )
+
+
+@pytest.fixture(scope="module")
+def sin():
+    return load_scenario("paper-sinusoid")
+
+
+def _ctl(sc, cfg=None):
+    return Controller(cfg or default_config(), sc.feature_rules, len(sc.uavs), len(sc.usvs))
+
+
+def test_optimal_tick(sin):
+    ctl = _ctl(sin)
+    q, p = sin.uav_initial_states(0)
+    r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    d = r.diagnostics
+    assert d.status == "optimal" and not d.fallback and d.backend == ctl.backend_name == "gurobi"
+    assert r.accel_enu_mps2.shape == (5, 3) and np.all(np.abs(r.accel_enu_mps2) <= 10.0 + 1e-9)
+    assigned = [a for a in r.assignment if a is not None]
+    assert len(assigned) == 5 and len(set(assigned)) == 5
+    m = sin.usv_feature_matrix(0.0)
+    fa = sin.uav_feature_matrix()
+    for i, j in enumerate(r.assignment):  # compatible
+        assert np.all(m[j - 1] >= fa[i])
+    assert d.counters["optimal"] == 1 and d.solver_time_s > 0
+
+
+def test_nan_input_gives_invalid_input_and_a_bounded_brake(sin):
+    ctl = _ctl(sin)
+    q, p = sin.uav_initial_states(0)
+    ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    q2 = q.copy()
+    q2[2, 1] = np.nan
+    p2 = np.full_like(p, 30.0)
+    r = ctl.tick(scenario_snapshot(sin, 0.02, q2, p2))
+    assert r.diagnostics.status == "invalid_input" and r.diagnostics.fallback
+    assert "uav_position_enu_m" in r.diagnostics.message
+    np.testing.assert_allclose(r.accel_enu_mps2, -10.0)  # brake: -clip(2 * 30, 10)
+    assert all(a is not None for a in r.assignment)  # last assignment kept (documented rule)
+    snap = scenario_snapshot(sin, 0.04, q, p)
+    bad = dataclasses.replace(snap, usv_velocity_enu_mps=np.full((6, 3), np.inf))
+    assert ctl.tick(bad).diagnostics.status == "invalid_input"
+    wrong = dataclasses.replace(snap, uav_features=np.ones((5, 3)))
+    r = ctl.tick(wrong)
+    assert r.diagnostics.status == "invalid_input" and "uav_features" in r.diagnostics.message
+    assert r.diagnostics.counters["invalid_input"] == 3 and r.diagnostics.counters["fallbacks"] == 3
+
+
+def test_brake_is_proportional_below_saturation(sin):
+    ctl = _ctl(sin, default_config(brake_gain_per_s=2.0))
+    q, p = sin.uav_initial_states(0)
+    p = np.tile([1.0, -2.0, 20.0], (5, 1))
+    q[0, 0] = np.nan
+    r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    np.testing.assert_allclose(r.accel_enu_mps2, np.tile([-2.0, 4.0, -10.0], (5, 1)))
+    assert r.assignment == (None,) * 5  # nothing decided yet
+
+
+def test_forced_infeasible_falls_back(sin):
+    ctl = _ctl(sin)
+    q, p = sin.uav_initial_states(0)
+    snap = scenario_snapshot(sin, 0.0, q, p)
+    snap = dataclasses.replace(snap, usv_available=np.array([True, True, False, False, False, True]))
+    r = ctl.tick(snap)  # 5 controlled UAVs, 3 USVs: (17e)-(17f) cannot hold
+    assert r.diagnostics.status == "infeasible" and r.diagnostics.fallback
+    assert np.all(np.abs(r.accel_enu_mps2) <= 10.0)
+    assert r.diagnostics.counters["infeasible"] == 1
+
+
+def test_solver_error_and_exception_fall_back(sin, caplog):
+    ctl = _ctl(sin)
+    q, p = sin.uav_initial_states(0)
+    snap = scenario_snapshot(sin, 0.0, q, p)
+    good = ctl.tick(snap)
+    real = ctl._backend.solve
+
+    def broken(prob, fixed_assignment=None):
+        raise RuntimeError("solver crashed")
+
+    ctl._backend.solve = broken
+    with caplog.at_level(logging.ERROR):
+        r = ctl.tick(snap)
+    assert r.diagnostics.status == "error" and "solver crashed" in r.diagnostics.message
+    assert r.assignment == good.assignment  # keep rule
+    ctl._backend.solve = lambda prob, fixed_assignment=None: Solution(status="timeout", message="time limit")
+    assert ctl.tick(snap).diagnostics.status == "timeout"
+    ctl._backend.solve = real
+    r = ctl.tick(snap)
+    assert r.diagnostics.status == "optimal"
+    assert r.diagnostics.counters["error"] == 1 and r.diagnostics.counters["timeout"] == 1
+
+
+def test_drop_rule_forgets_the_assignment(sin):
+    ctl = _ctl(sin, default_config(fallback_assignment="drop", fallback="zero"))
+    q, p = sin.uav_initial_states(0)
+    ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    q[0] = np.inf
+    r = ctl.tick(scenario_snapshot(sin, 0.02, q, p))
+    assert r.assignment == (None,) * 5 and np.all(r.accel_enu_mps2 == 0)
+
+
+def test_time_limit_gives_timeout_not_exception(sin):
+    ctl = _ctl(sin, default_config(time_limit_s=1e-6))
+    q, p = sin.uav_initial_states(0)
+    r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    assert r.diagnostics.status in ("timeout", "optimal")  # a tiny model may finish at once
+    assert np.all(np.abs(r.accel_enu_mps2) <= 10.0)
+
+
+def test_uncontrolled_uav_and_unavailable_usv(sin):
+    ctl = _ctl(sin)
+    q, p = sin.uav_initial_states(0)
+    snap = scenario_snapshot(sin, 0.0, q, p)
+    snap = dataclasses.replace(snap, uav_controlled=np.array([True, True, False, True, True]),
+                               usv_available=np.array([True, True, True, True, False, True]))
+    r = ctl.tick(snap)
+    assert r.diagnostics.status == "optimal"
+    assert r.assignment[2] is None and np.all(r.accel_enu_mps2[2] == 0)
+    assert 5 not in r.assignment
+    assert len({a for a in r.assignment if a}) == 4
+
+
+def test_uncontrolled_uav_stays_an_obstacle():
+    """UAV 2 is uncontrolled and flies at UAV 1; UAV 1's command keeps h >= 0."""
+    cfg = default_config()
+    ctl = Controller(cfg, PAPER_FEATURES, 2, 2)
+    snap = FleetSnapshot(
+        t_s=0.0, uav_ids=(1, 2), uav_position_enu_m=np.array([[0.0, 0, 20], [4.0, 0, 20]]),
+        uav_velocity_enu_mps=np.array([[0.0, 0, 0], [-3.0, 0, 0]]), uav_features=np.array([[0.3, 70], [0.3, 70]]),
+        uav_accel_limit_mps2=np.array([10.0, 10.0]), usv_ids=(1, 2),
+        usv_position_enu_m=np.array([[30.0, 0, 0], [-30.0, 0, 0]]), usv_velocity_enu_mps=np.zeros((2, 3)),
+        usv_accel_enu_mps2=np.zeros((2, 3)), usv_features=np.array([[1.0, 200], [1.0, 200]]),
+        uav_controlled=np.array([True, False]),
+    )
+    prob = ctl.problem(snap)
+    assert prob.cbf_g.shape == (1, 3) and np.any(prob.cbf_g[0] != 0)
+    r = ctl.tick(snap)
+    assert r.diagnostics.status == "optimal" and r.assignment[1] is None
+    u1 = r.accel_enu_mps2[0]
+    g, rhs = prob.cbf_g[0], prob.cbf_rhs[0]
+    assert g @ (u1 - 0.0) <= rhs + 1e-6
+
+
+class LyingBackend:
+    """A real gurobi backend whose answers on 'lie' ticks are a worse assignment reported as
+    optimal (what NOTES.md saw gurobi do at large kappa)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name = inner.name
+        self.lie = False
+
+    def solve(self, prob, fixed_assignment=None):
+        if fixed_assignment is not None or not self.lie:
+            return self.inner.solve(prob, fixed_assignment=fixed_assignment)
+        best = self.inner.solve(prob).assignment()
+        worse = best.copy()
+        worse[[0, 1]] = worse[[1, 0]]  # swap two identical UAVs
+        return self.inner.solve(prob, fixed_assignment=worse)
+
+
+def test_switch_check_catches_a_non_optimal_answer(sin):
+    ctl = _ctl(sin)
+    liar = LyingBackend(ctl._backend)
+    ctl._backend = liar
+    q, p = sin.uav_initial_states(0)
+    first = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    liar.lie = True
+    r = ctl.tick(scenario_snapshot(sin, 0.02, q, p))
+    assert r.assignment == first.assignment  # the worse switch was rejected
+    assert r.diagnostics.counters["switch_rejected_not_optimal"] == 1
+    assert "not optimal" in r.diagnostics.message and not r.diagnostics.switched
+
+
+def test_auto_backend_falls_back_to_scip_on_licence_refusal(caplog):
+    cfg = default_config(time_limit_s=2.0)
+    n = 10  # 3*10 + 2*100 + 10 variables: over the pip licence's 200
+    rng = np.random.default_rng(0)
+    ctl = Controller(cfg, PAPER_FEATURES, n, n)
+    snap = FleetSnapshot(
+        t_s=0.0, uav_ids=tuple(range(1, n + 1)),
+        uav_position_enu_m=np.column_stack([rng.uniform(-30, 30, (n, 2)), np.full(n, 25.0)]),
+        uav_velocity_enu_mps=np.zeros((n, 3)), uav_features=np.tile([0.3, 70.0], (n, 1)),
+        uav_accel_limit_mps2=np.full(n, 10.0), usv_ids=tuple(range(1, n + 1)),
+        usv_position_enu_m=np.column_stack([rng.uniform(-30, 30, (n, 2)), np.zeros(n)]),
+        usv_velocity_enu_mps=np.zeros((n, 3)), usv_accel_enu_mps2=np.zeros((n, 3)),
+        usv_features=np.tile([1.0, 200.0], (n, 1)),
+    )
+    with caplog.at_level(logging.WARNING):
+        r = ctl.tick(snap)
+    if ctl.backend_name == "gurobi":
+        pytest.skip("gurobipy has a full licence here: nothing refuses the model")
+    assert ctl.backend_name == "scip" and r.diagnostics.backend == "scip"
+    assert r.diagnostics.counters["backend_switches"] == 1
+    assert sum("switching to scip" in rec.getMessage() for rec in caplog.records) == 1
+    ctl.tick(snap)
+    assert ctl.counters["backend_switches"] == 1  # logged and switched once
+
+
+def _fly(sc, cfg, seed, duration=None):
+    ctl = _ctl(sc, cfg)
+    q, p = sc.uav_initial_states(seed)
+    dt = cfg.dt_s
+    steps = int(round((duration or sc.duration_s) / dt))
+    errs, statuses, mind = [], set(), np.inf
+    for k in range(steps + 1):
+        t = k * dt
+        snap = scenario_snapshot(sc, t, q, p)
+        r = ctl.tick(snap)
+        statuses.add(r.diagnostics.status)
+        assigned = [a for a in r.assignment if a is not None]
+        assert len(assigned) == len(set(assigned))  # at most one UAV per USV
+        if sc.name == "paper-sinusoid" and t > 3.0:
+            assert 6 not in r.assignment
+        errs.append([np.linalg.norm(q[i] - snap.usv_position_enu_m[a - 1]) for i, a in enumerate(r.assignment)])
+        d = np.linalg.norm(q[:, None] - q[None], axis=2)
+        mind = min(mind, np.min(d[np.triu_indices(len(q), 1)]))
+        u = r.accel_enu_mps2
+        q, p = q + p * dt + 0.5 * u * dt * dt, p + u * dt
+    final = np.max(np.array(errs)[-int(2.0 / dt):], axis=0)  # max over the final 2 s
+    return final, mind, statuses, ctl.counters
+
+
+@pytest.mark.parametrize("name", ["paper-circles", "paper-sinusoid"])
+def test_default_profile_lands(name):
+    sc = load_scenario(name)
+    cfg = default_config(**sc.controller)
+    final, mind, statuses, counters = _fly(sc, cfg, seed=0)
+    assert statuses == {"optimal"}
+    assert np.max(final) < 0.05, final
+    assert mind > cfg.d_min_m
+    assert counters["switches"] <= 6
+
+
+def test_literal_profile_shows_the_papers_plateau(sin):
+    """NOTES.md: the literal model leaves UAV-5 (one compatible USV after t = 3 s) trailing by up
+    to 0.87 m (an envelope: the error swings with the USV's sinusoid; at 23-25 s it is near it)."""
+    final, mind, statuses, _ = _fly(sin, literal_config(), seed=0, duration=25.0)
+    assert statuses == {"optimal"} and mind > 1.0
+    assert 0.5 < final[4] < 1.2
