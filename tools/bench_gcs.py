@@ -14,7 +14,10 @@ Prints median / p95 / max in ms of:
   own solve time) and ``model`` (the rest of the tick: model update, checks), and ``send``
   (encoding and sending every UAV's setpoint);
 - ``gcs processing``: snapshot + model + send, i.e. everything but the solver from tick start to
-  the last send; and ``arrival -> send minus solver`` (the same plus the wait).
+  the last send, and its ground-station-side part (snapshot + send, without the controller's
+  model update); and ``arrival -> send minus solver`` (the same plus the wait).
+- ``load``: the machine's 1-minute load average at the end (the figures are wall-clock
+  times on a shared machine: read them with it).
 
     python tools/bench_gcs.py                       # paper-sinusoid 5 x 6 at the default rate
     python tools/bench_gcs.py --rate-hz 50 --json   # machine-readable
@@ -114,9 +117,12 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         "model": stats_ms(model),
         "send": stats_ms(sent - solved),
         "gcs_processing_excl_solver": stats_ms(gcs_proc),
+        "gcs_own": stats_ms((built - start) + (sent - solved)),
         "arrival_to_send_excl_solver": stats_ms(sent - arrival - solver),
         "overruns": int(np.sum(start - sched > period)),
         "landed": len(outcome.touchdowns),
+        "load": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
     }
     return res
 
@@ -135,13 +141,15 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res, indent=2))
         return 0
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
-          f"backend {res['backend']}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}")
+          f"backend {res['backend']}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
+          f"load {res['load']:.1f} on {res['cpus']} CPUs")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),
             ("  snapshot", "snapshot"), ("  controller.tick", "controller"), ("    solver", "solver"),
             ("    model update / checks", "model"), ("  send setpoints", "send"),
             ("gcs processing excl. solver", "gcs_processing_excl_solver"),
+            ("  of which snapshot + send", "gcs_own"),
             ("arrival -> send excl. solver", "arrival_to_send_excl_solver")]
     for label, key in rows:
         v = res[key]
