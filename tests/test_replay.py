@@ -324,6 +324,13 @@ def test_third_party_tlog_through_a_mapping(tmp_path: Path) -> None:
     assert r["assignment_compared_ticks"] == 0  # a third-party log has no assignment to compare with
     assert r["frames"] == len(ti.tlog.frames)
     assert summary["status_counts"].get("optimal", 0) >= 20  # 3 UAVs, 3 boats until boat 5 goes stale
+    # a template from the log itself: HEARTBEAT types pick the roles, the GCS is left out
+    tpl = tmp_path / "template.toml"
+    assert replay_cmd.main([str(tlog), "--make-mapping", str(tpl)]) == 0
+    m2 = load_mapping(tpl)
+    assert [d.sysid for d in m2.uav] == [1, 2, 3] and [d.sysid for d in m2.usv] == [4, 5, 6]
+    assert m2.datum is not None and abs(m2.datum[2] - DATUM[2]) < 0.01
+    assert replay_cmd.main([str(tlog), "--make-mapping", str(tpl)]) == 2  # never overwrites
     # bad mapping files: clear errors
     mp.write_text(MAPPING.replace("sysid = 3", "sysid = 2"))
     with pytest.raises(MappingError, match="mapped more than once"):

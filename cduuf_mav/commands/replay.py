@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="results folder (default: runs/replay-<recording name>)")
     ap.add_argument("--mapping", type=Path, default=None, metavar="FILE",
                     help="mapping TOML: system id -> UAV/USV member, features, datum (third-party .tlog)")
+    ap.add_argument("--make-mapping", type=Path, default=None, metavar="FILE",
+                    help="write a mapping template for RECORDING's .tlog (systems by HEARTBEAT type) and exit")
     ap.add_argument("--tick-hz", type=float, default=None, metavar="HZ",
                     help="with --mapping: snapshot rate (default: the mapping's tick_hz, else 1/dt_s)")
     ap.add_argument("--jobs", type=int, default=1, metavar="N",
@@ -115,6 +117,24 @@ def _live(args: argparse.Namespace) -> int:
     return 3 if damaged else 0
 
 
+def _make_mapping(args: argparse.Namespace) -> int:
+    from cduuf_mav.recording.manifest import MANIFEST, TLOG, read_manifest
+    from cduuf_mav.recording.tlog import read_tlog
+    from cduuf_mav.replay.tlog_source import mapping_template
+
+    p = Path(args.recording)
+    tlog = (read_manifest(p).tlog_path if (p / MANIFEST).exists() else p / TLOG) if p.is_dir() else p
+    if not tlog.is_file():
+        print(f"cduuf replay: {tlog}: no such .tlog", file=sys.stderr)
+        return 2
+    if args.make_mapping.exists():
+        print(f"cduuf replay: {args.make_mapping} exists; not overwritten", file=sys.stderr)
+        return 2
+    args.make_mapping.write_text(mapping_template(read_tlog(tlog)))
+    print(f"wrote {args.make_mapping}: fill in the feature values, then cduuf replay {tlog} --mapping {args.make_mapping}")
+    return 0
+
+
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf replay``; returns the exit status."""
     args = build_parser().parse_args(argv)
@@ -126,6 +146,8 @@ def main(argv: list[str]) -> int:
         return 2
     if args.live:
         return _live(args)
+    if args.make_mapping is not None:
+        return _make_mapping(args)
     from cduuf_mav.config import ConfigError
     from cduuf_mav.recording.manifest import RecordingError
     from cduuf_mav.replay.run import run_replay, write_outputs

@@ -317,3 +317,43 @@ def _snapshot(t: float, t0: float, uavs: list[_Member], usvs: list[_Member], use
         usv_available=np.array(ok_s, dtype=bool),
         uav_controlled=np.array(ok_a, dtype=bool),
     )
+
+
+_UAV_TYPES = {1, 2, 3, 4, 7, 8, 13, 14, 15, 19, 20, 21, 22, 23, 24, 25, 29, 35}  # fixed wing, multirotors, VTOLs, ...
+_USV_TYPES = {10, 11, 12}  # ground rover, surface boat, submarine
+_GCS_TYPES = {6, 18, 26, 27, 30, 31, 32, 33, 34, 36}  # GCS, onboard controller, gimbal, ADSB, ... (not vehicles)
+
+
+def mapping_template(tl: TlogReadResult) -> str:
+    """A mapping-file template for the systems of a ``.tlog``: each system's HEARTBEAT type picks
+    ``[[uav]]`` or ``[[usv]]`` (boats and rovers), the datum is the first GLOBAL_POSITION_INT seen;
+    the feature values are placeholders (0) to fill in."""
+    kinds: dict[int, tuple[int, int]] = {}
+    first_gpi: tuple[float, float, float] | None = None
+    has_pos: set[int] = set()
+    for f in tl.frames:
+        h = f.header
+        if h.msgid == MSG_HEARTBEAT and h.sysid not in kinds:
+            msg = decode_frame(f.data)
+            if msg is not None:
+                kinds[h.sysid] = (int(msg.type), int(msg.autopilot))
+        elif h.msgid in (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT):
+            has_pos.add(h.sysid)
+            if h.msgid == MSG_GLOBAL_POSITION_INT and first_gpi is None:
+                msg = decode_frame(f.data)
+                if msg is not None:
+                    first_gpi = (msg.lat * 1e-7, msg.lon * 1e-7, round(msg.alt * 1e-3 - msg.relative_alt * 1e-3, 3))
+    lines = [f"# mapping for {tl.path} (template: fill in the feature values)"]
+    if first_gpi is not None:
+        lines.append(f"datum = [{first_gpi[0]:.7f}, {first_gpi[1]:.7f}, {first_gpi[2]}]   # first GLOBAL_POSITION_INT (alt: its home)")
+    lines += ["tick_hz = 10.0", "stale_s = 1.0", 'position_source = "auto"',
+              'features = [{ name = "size_m", rule = "ge" }, { name = "energy_wh", rule = "ge" }]', ""]
+    for sysid in sorted(has_pos | set(kinds)):
+        typ, ap = kinds.get(sysid, (-1, -1))
+        if typ in _GCS_TYPES or sysid not in has_pos:
+            lines.append(f"# sysid {sysid}: MAV_TYPE {typ}, no position: not a fleet member")
+            continue
+        kind = "usv" if typ in _USV_TYPES else "uav"
+        lines += [f"[[{kind}]]   # MAV_TYPE {typ}, MAV_AUTOPILOT {ap}", f"sysid = {sysid}",
+                  "features = { size_m = 0.0, energy_wh = 0.0 }", ""]
+    return "\n".join(lines) + "\n"
