@@ -173,3 +173,20 @@ def test_truncated_and_corrupt_files_give_partial_results(tmp_path: Path) -> Non
     assert res.frames == [] and res.corrupt
     with pytest.raises(TlogError, match="cannot read"):
         read_tlog(tmp_path / "missing.tlog")
+
+
+def test_a_clock_step_of_days_is_a_jump_and_a_bad_length_near_the_end_is_corruption(tmp_path: Path) -> None:
+    fr = _frames(30)
+    recs = [(T0_US + k * 20_000 + (3 * 86_400_000_000 if k >= 10 else 0), b) for k, b in enumerate(fr)]
+    path = tmp_path / "days.tlog"
+    _write_records(path, recs)
+    res = read_tlog(path)
+    assert len(res.frames) == 30 and res.counts() == {"clock_jump": 1}
+    # a corrupted length byte in the second-to-last record points past the end of the file
+    data = bytearray(path.read_bytes())
+    rec_len = 8 + len(fr[0])
+    data[28 * rec_len + 8 + 1] = 255
+    path.write_bytes(bytes(data))
+    res = read_tlog(path)
+    assert not res.truncated and res.corrupt
+    assert len(res.frames) == 29 and res.frames[-1].data == fr[29]

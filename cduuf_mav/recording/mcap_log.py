@@ -25,7 +25,7 @@ from typing import Any, BinaryIO, Mapping, Sequence
 
 import msgspec
 import numpy as np
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 

@@ -334,26 +334,40 @@ def read_tlog(
             return "bad_crc", length
         return "ok", length
 
+    def synced(q: int) -> bool:
+        """A record at ``q`` that checks out: known message, CRC ok, and a plausible time or a
+        second valid record right after it (so that a real clock jump is not taken for noise)."""
+        st, ln = try_record(q)
+        if st != "ok" or not crc_ok(memoryview(data)[q + 8 : q + 8 + ln]):
+            return False
+        if plausible(_TS.unpack_from(data, q)[0]):
+            return True
+        nxt = q + 8 + ln
+        return nxt >= n or try_record(nxt)[0] == "ok"
+
+    def resync(start: int) -> int | None:
+        q = start
+        while q + 8 + _MIN_FRAME <= n:
+            if data[q + 8] in (MAGIC_V1, MAGIC_V2) and synced(q):
+                return q
+            q += 1
+        return None
+
     while pos < n:
         status, length = try_record(pos)
-        if status == "truncated":
+        if status == "ok":
+            pass
+        elif status == "truncated" and resync(pos + 1) is None:
             issues.append(TlogIssue("truncated", pos, None, f"last record cut short: {n - pos} bytes at offset {pos} ignored"))
             break
-        if status != "ok" or not plausible(_TS.unpack_from(data, pos)[0]):
-            # resynchronise: next offset whose record has a valid header, CRC and a plausible time
+        else:
+            # skip to the next offset whose record checks out
             start = pos
-            found = None
-            q = pos + 1
-            while q + 8 + _MIN_FRAME <= n:
-                if data[q + 8] in (MAGIC_V1, MAGIC_V2):
-                    st, ln = try_record(q)
-                    if st == "ok" and crc_ok(memoryview(data)[q + 8 : q + 8 + ln]) and plausible(_TS.unpack_from(data, q)[0]):
-                        found = q
-                        break
-                q += 1
+            found = resync(pos + 1)
             kind: IssueKind = "bad_crc" if status == "bad_crc" else "corrupt"
             end = found if found is not None else n
-            issues.append(TlogIssue(kind, start, None, f"{end - start} bytes skipped at offset {start} ({'CRC mismatch' if kind == 'bad_crc' else 'not a tlog record'})"))
+            why = "CRC mismatch" if kind == "bad_crc" else "not a tlog record"
+            issues.append(TlogIssue(kind, start, None, f"{end - start} bytes skipped at offset {start} ({why})"))
             if found is None:
                 break
             pos = found
