@@ -4,7 +4,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -178,3 +183,31 @@ def test_cduuf_sim_bad_input_is_a_clear_error(argv, needle, capsys, tmp_path):
     assert rc == 2
     assert needle in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cduuf_sim_stops_on_ctrl_c_and_sigterm(tmp_path, sig):
+    """A real ``cduuf sim`` process stops within seconds on SIGINT / SIGTERM, exit status 130,
+    writing nothing (Gurobi's own Ctrl-C handler must not swallow the signal)."""
+    sc = write_scenario(tmp_path, duration=600.0)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cduuf_mav.cli", "sim", "--scenario", str(sc), "--out", str(out), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # even if our parent ignores it
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        time.sleep(6.0)  # imports done and ticking (a signal before the first tick stops it too)
+        assert proc.poll() is None, proc.communicate()
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, err
+        assert time.monotonic() - t0 < 10
+        assert b"interrupted" in err
+        assert not out.exists()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)

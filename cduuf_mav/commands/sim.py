@@ -4,9 +4,12 @@ folder (trajectory.csv, ticks.csv, summary.json, PNG figures)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
+import threading
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +34,40 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
+class _Stopped(Exception):
+    """Ctrl-C or SIGTERM arrived during the run."""
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """Turn SIGINT / SIGTERM into a stop flag checked between ticks.
+
+    The signals are blocked in this thread (and so in every thread started meanwhile, the
+    solver's included) and taken by a ``sigwait`` thread: Gurobi installs its own SIGINT handler
+    while it optimizes and would otherwise swallow Ctrl-C (the solve stops, the run goes on)."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    wake = signal.SIGUSR1
+    sigs = {signal.SIGINT, signal.SIGTERM, wake}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+
+    def waiter() -> None:
+        if signal.sigwait(sigs) != wake:
+            stop.set()
+
+    th = threading.Thread(target=waiter, name="cduuf-sim-signals", daemon=True)
+    th.start()
+    try:
+        yield stop
+    finally:
+        if th.is_alive() and th.ident is not None:
+            signal.pthread_kill(th.ident, wake)
+            th.join(1.0)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cduuf sim", description=DESCRIPTION,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -49,8 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cduuf sim``; returns the exit status (2 on bad input)."""
+    """Entry point of ``cduuf sim``; returns the exit status (2 on bad input, 130 when stopped
+    by Ctrl-C or SIGTERM)."""
     args = build_parser().parse_args(argv)
+    # block the signals before numpy / the solvers start native threads (they inherit the mask)
+    with _stop_on_signals() as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     import msgspec
 
     from cduuf_mav.config import ConfigError, load_config
@@ -71,17 +115,17 @@ def main(argv: list[str]) -> int:
         return 2
     seed = scenario.uav_start.default_seed if args.seed is None else args.seed
     out = args.out if args.out is not None else Path("runs") / f"sim-{scenario.name}-seed{seed}"
-    def _term(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, _term)
+    def check_stop(snap: object, result: object) -> None:
+        if stop.is_set():
+            raise _Stopped
+
     try:
-        res = simulate(scenario, config, seed=seed, progress=False if args.no_progress else None)
-    except KeyboardInterrupt:
-        print("cduuf sim: interrupted", file=sys.stderr)
+        res = simulate(scenario, config, seed=seed, progress=False if args.no_progress else None,
+                       on_tick=check_stop)
+    except (_Stopped, KeyboardInterrupt):
+        print("cduuf sim: interrupted, nothing written", file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     summary = res.summary()
     paths = write_run(out, res.trajectory, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
                       title=f"{scenario.name} seed {seed}")
