@@ -78,7 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
     from cduuf_mav.zenoh_config import add_zenoh_arguments
 
     ap = argparse.ArgumentParser(prog="cduuf gcs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", required=True, metavar="NAME|FILE", help="packaged scenario name or .toml file")
+    ap.add_argument("--scenario", default=None, metavar="NAME|FILE", help="packaged scenario name or .toml file")
+    f = ap.add_argument_group("explicit fleet (instead of --scenario)")
+    f.add_argument("--uavs", type=int, default=None, metavar="N", help="number of UAVs (features from their LF_* parameters)")
+    f.add_argument("--usvs", type=int, default=None, metavar="M", help="number of USVs (ids 1..M on Zenoh)")
+    f.add_argument("--features", default="size_m:ge,energy_wh:ge", metavar="NAME:RULE,...",
+                   help="landing features and rules (ge / le), default the paper's size_m:ge,energy_wh:ge")
     ap.add_argument("--out", type=Path, default=None, metavar="DIR",
                     help="run folder (default: runs/gcs-<scenario>-<UTC time>)")
     add_link_arguments(ap)
@@ -138,7 +143,7 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.gcs.snapshot import StaleRules
-    from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, summary_extras
+    from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, explicit_fleet, summary_extras
     from cduuf_mav.gcs.touchdown import TouchdownRules
     from cduuf_mav.results import format_summary, summarize, write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
@@ -146,7 +151,15 @@ def main(argv: list[str]) -> int:
     from cduuf_mav.zenoh_config import ZenohConfigError, options_from_args
 
     try:
-        scenario = load_scenario(args.scenario)
+        if (args.scenario is None) == (args.uavs is None or args.usvs is None):
+            raise ValueError("give either --scenario NAME, or --uavs N and --usvs M")
+        if args.scenario is not None:
+            scenario = load_scenario(args.scenario)
+        else:
+            feats = [tuple(x.split(":", 1)) if ":" in x else (x, "ge") for x in args.features.split(",") if x]
+            if not feats or any(r not in ("ge", "le") or not n for n, r in feats):
+                raise ValueError(f"--features {args.features!r}: expected NAME:ge|le,...")
+            scenario = explicit_fleet(args.uavs, args.usvs, feats, args.time_limit or 600.0)
         config = load_config(args.config, {**scenario.controller, **parse_set(args.sets)})
         check_fleet(args.fleet)
         zopts = options_from_args(args)
@@ -154,7 +167,7 @@ def main(argv: list[str]) -> int:
             raise ValueError("--touchdown-hold and --linger must be >= 0")
         if args.api_port_base + len(scenario.uavs) - 1 > 65535:
             raise ValueError("--api-port-base too high for the fleet")
-    except (ScenarioError, ConfigError, ZenohConfigError, ValueError) as exc:
+    except (ScenarioError, ConfigError, ZenohConfigError, GcsError, ValueError) as exc:
         print(f"cduuf gcs: {exc}", file=sys.stderr)
         return 2
     out = args.out if args.out is not None else Path("runs") / f"gcs-{scenario.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
@@ -164,6 +177,7 @@ def main(argv: list[str]) -> int:
         stale=StaleRules(uav_lost_after_s=args.uav_lost),
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
+        require_vehicle_features=args.scenario is None,
     )
     printer = _Printer(args.events)
     recorder = None

@@ -63,15 +63,25 @@ def _check_free(kind: int, port: int, what: str) -> None:
         s.close()
 
 
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: SIGTERM this child when ``cduuf up`` dies, even by SIGKILL (no orphans)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - not Linux: the normal stop path still applies
+        pass
+
+
 class Child:
-    """A child process in its own process group."""
+    """A child process in its own process group (SIGTERMed by the kernel if ``cduuf up`` dies)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, stdout_pipe: bool = False) -> None:
         self.name = name
         self.log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if stdout_pipe else self.log,
-            stderr=self.log, start_new_session=True,
+            stderr=self.log, start_new_session=True, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
         )
 
     @property

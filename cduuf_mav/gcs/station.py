@@ -75,6 +75,7 @@ class GcsSettings:
     hold_stream_s: float = 1.0
     progress_period_s: float = 0.5
     switch_interval_s: float = 0.0005
+    require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
 
@@ -120,6 +121,22 @@ def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: fl
 
         return MavsdkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2)
     raise GcsError(f"unknown link {kind!r}: use one of {LINKS}")
+
+
+def explicit_fleet(n_uav: int, n_usv: int, features: Sequence[tuple[str, str]], duration_s: float = 600.0) -> Scenario:
+    """A stand-in Scenario for a fleet given by counts only (``cduuf gcs --uavs N --usvs M``):
+    UAV features must then come from the vehicles' parameters (placeholders 0 here), limits from
+    CDUUF_ACC_MAX / MPC_ACC_HOR_MAX (10 m/s^2 if neither answers), USVs only from Zenoh."""
+    from cduuf_mav.paths import StationaryPath
+    from cduuf_mav.scenario import FeatureDecl, UavDecl, UsvDecl
+
+    if n_uav < 1 or n_usv < 1:
+        raise GcsError("--uavs and --usvs must be >= 1")
+    decls = [FeatureDecl(n, r) for n, r in features]  # type: ignore[arg-type]
+    zero = {n: 0.0 for n, _ in features}
+    return Scenario(name=f"explicit-{n_uav}x{n_usv}", duration_s=duration_s, features=decls,
+                    uavs=[UavDecl(features=dict(zero)) for _ in range(n_uav)],
+                    usvs=[UsvDecl(path=StationaryPath(), features=dict(zero)) for _ in range(n_usv)])
 
 
 def _min_pair_distance(q: np.ndarray) -> float:
@@ -226,13 +243,14 @@ class GroundStation:
 
     def _read_params(self) -> None:
         names = {f"LF_{n.upper()}": k for k, n in enumerate(self.scenario.feature_names)}
-        wanted = list(names) + ["CDUUF_ACC_MAX"]
+        wanted = list(names) + ["CDUUF_ACC_MAX", "MPC_ACC_HOR_MAX"]
         got: dict[int, dict[str, float]] = {}
 
         def read(ln: VehicleLink) -> None:
             got[ln.uav_id] = ln.read_params(wanted, 3.0)
 
         self._parallel("read parameters", read)
+        missing = []
         for ln in self.links:
             i = ln.uav_id - 1
             vals = got.get(ln.uav_id, {})
@@ -243,14 +261,19 @@ class GroundStation:
                     src[pname] = (vals[pname], "vehicle")
                 else:
                     src[pname] = (float(self.uav_features[i, k]), "scenario")
-            acc = vals.get("CDUUF_ACC_MAX")
-            if acc is not None and math.isfinite(acc) and acc > 0:
-                self.uav_limits[i] = acc
-                src["CDUUF_ACC_MAX"] = (acc, "vehicle")
+                    missing.append(f"UAV {ln.uav_id} {pname}")
+            for pname in ("CDUUF_ACC_MAX", "MPC_ACC_HOR_MAX"):  # PX4 proper has only the second
+                acc = vals.get(pname)
+                if acc is not None and math.isfinite(acc) and acc > 0:
+                    self.uav_limits[i] = acc
+                    src["CDUUF_ACC_MAX"] = (acc, "vehicle" if pname == "CDUUF_ACC_MAX" else "vehicle MPC_ACC_HOR_MAX")
+                    break
             else:
                 src["CDUUF_ACC_MAX"] = (float(self.uav_limits[i]), "scenario")
             ln.accel_limit_mps2 = float(self.uav_limits[i])
             self.param_sources[ln.uav_id] = src
+        if missing and self.settings.require_vehicle_features:
+            raise GcsError("landing features not readable from the vehicles (no scenario to fall back on): " + ", ".join(missing))
 
     def _param_report(self) -> dict[str, dict[str, list[Any]]]:
         return {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in self.param_sources.items()}
