@@ -168,3 +168,25 @@ def test_truncated_mcap_gives_the_ticks_before_the_damage(tmp_path: Path) -> Non
     (tmp_path / "flip.mcap").write_bytes(bytes(flipped))
     res2 = read_mcap(tmp_path / "flip.mcap")
     assert res2.error is not None and len(res2.ticks) < 300
+
+
+def test_a_frame_sent_to_several_links_is_logged_once(tmp_path: Path) -> None:
+    from pymavlink.dialects.v20 import common as ml
+
+    class Sink:
+        last = b""
+
+        def write(self, b: bytes) -> None:
+            self.last = bytes(b)
+
+    mav = ml.MAVLink(Sink(), srcSystem=245, srcComponent=190)
+    rec = Recorder(tmp_path / "r", "x", None)
+    mav.heartbeat_send(6, 8, 0, 0, 4)
+    for sysid in (1, 2, 3):  # one GCS heartbeat, sent on three vehicle links
+        rec.mavlink_out(mav.file.last, sysid)
+    mav.heartbeat_send(6, 8, 0, 0, 4)  # the next one (new sequence number) is logged again
+    rec.mavlink_out(mav.file.last, 1)
+    stats = rec.close()
+    assert stats["frames_out"] == 2 and stats["frames_out_repeated"] == 2
+    res = read_tlog(tmp_path / "r" / "mavlink.tlog")
+    assert len(res.frames) == 2 and res.issues == []

@@ -121,6 +121,8 @@ class Recorder:
         self._by_sysid: Counter[str] = Counter()
         self._first_error: str | None = None
         self._flush_interval = float(flush_interval_s)
+        self._recent_out: deque[bytes] = deque(maxlen=32)
+        self._recent_out_set: set[bytes] = set()
         self._thread = threading.Thread(target=self._run, name="cduuf-recorder", daemon=True)
         self._thread.start()
 
@@ -236,6 +238,16 @@ class Recorder:
             try:
                 if item[0] == _MAV:
                     _, t_us, data, sysid, direction = item
+                    if direction == "out":
+                        # one frame sent to several links (a broadcast HEARTBEAT) is logged once,
+                        # as MAVProxy does; the tlog reader would call the copies duplicates
+                        if data in self._recent_out_set:
+                            self._counts["frames_out_repeated"] += 1
+                            continue
+                        if len(self._recent_out) == self._recent_out.maxlen:
+                            self._recent_out_set.discard(self._recent_out[0])
+                        self._recent_out.append(data)
+                        self._recent_out_set.add(data)
                     n = self._tlog.write(data, t_us)
                     self._counts[f"frames_{direction}"] += n
                     self._by_sysid[f"{direction}:{sysid}"] += n
