@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 
 from cduuf_mav.paths import UsvPath
 from sitl.boat import Boat
-from sitl.mavlink_node import API_RATES_HZ, BOAT_RATES_HZ, GCS_RATES_HZ, LinkSpec, MavlinkNode, rates_with
+from sitl.mavlink_node import LinkSpec, MavlinkNode
+from sitl.telemetry import API_RATES_HZ, BOAT_RATES_HZ, GCS_RATES_HZ, rates_with
 from sitl.params import ParamStore
 from sitl.vehicle import Disturbance, Vehicle
 

@@ -6,6 +6,8 @@ fixed remote address, as PX4 SITL does) and the vehicle behind it. It never bloc
 raises on input: the host calls ``on_datagram`` for each datagram received and ``send_due`` on
 each scheduler pass. Frames are NED on the wire, ENU in the vehicle (``cduuf_mav.frames``).
 
+Message builders and default stream rates live in ``sitl.telemetry``.
+
 Every datagram is framed and decoded on its own (no parser state carries over between UDP
 datagrams, so a truncated one cannot corrupt the next). Rejects are counted by kind in
 ``counters``, logged at most every ``LOG_EVERY_S``, reported in SYS_STATUS.errors_comm, and
@@ -20,7 +22,7 @@ import os
 import socket
 import struct
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -30,16 +32,20 @@ from pymavlink.dialects.v20 import common as ml  # noqa: E402
 from cduuf_mav.frames import LocalTangentPlane  # noqa: E402
 from sitl.params import INT32, ParamError, ParamStore  # noqa: E402
 from sitl.px4_modes import FlightMode, mode_from_do_set_mode  # noqa: E402
-from sitl.vehicle import (  # noqa: E402
-    ACCEPTED,
-    DENIED,
-    GRAVITY,
-    LANDED_ON_GROUND,
-    TEMPORARILY_REJECTED,
-    UNSUPPORTED,
-    SetpointError,
-    setpoint_from_ned,
+from sitl.telemetry import (  # noqa: E402,F401  (rates and UID_PREFIX re-exported)
+    API_RATES_HZ,
+    BOAT_RATES_HZ,
+    GCS_RATES_HZ,
+    MSG_NAMES,
+    SENDERS,
+    UID_PREFIX,
+    autopilot_version,
+    rates_with,
 )
+from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, SetpointError, setpoint_from_ned  # noqa: E402
+
+__all__ = ["API_RATES_HZ", "BOAT_RATES_HZ", "GCS_RATES_HZ", "UID_PREFIX", "REJECT_KINDS", "Link", "LinkSpec",
+           "MavlinkNode", "rates_with"]
 
 log = logging.getLogger("sitl")
 
@@ -48,52 +54,6 @@ STATUSTEXT_EVERY_S = 5.0  # reject summary period
 STATUSTEXT_PER_S = 10  # at most this many event STATUSTEXTs (and log lines) a second
 DUPLICATE_WINDOW_S = 2.5  # an accepted command repeated within this window is acknowledged, not re-run
 MAX_PEERS = 4
-
-# PX4 "onboard" defaults on the API link and "normal" defaults on the GCS link (Hz; PX4
-# mavlink_main.cpp). HEARTBEAT is 1 Hz everywhere.
-API_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": 1.0,
-    "SYS_STATUS": 5.0,
-    "EXTENDED_SYS_STATE": 5.0,
-    "LOCAL_POSITION_NED": 30.0,
-    "GLOBAL_POSITION_INT": 50.0,
-    "ATTITUDE": 100.0,
-    "BATTERY_STATUS": 0.5,
-    "HOME_POSITION": 0.5,
-}
-GCS_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": 1.0,
-    "SYS_STATUS": 1.0,
-    "EXTENDED_SYS_STATE": 1.0,
-    "LOCAL_POSITION_NED": 1.0,
-    "GLOBAL_POSITION_INT": 5.0,
-    "ATTITUDE": 15.0,
-    "BATTERY_STATUS": 0.5,
-    "HOME_POSITION": 0.5,
-}
-BOAT_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": 1.0,
-    "SYS_STATUS": 1.0,
-    "LOCAL_POSITION_NED": 10.0,
-    "GLOBAL_POSITION_INT": 10.0,
-    "BATTERY_STATUS": 1.0,
-}
-
-_SENSORS = (
-    ml.MAV_SYS_STATUS_SENSOR_3D_GYRO | ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL | ml.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | ml.MAV_SYS_STATUS_SENSOR_GPS
-    | ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | ml.MAV_SYS_STATUS_SENSOR_YAW_POSITION | ml.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | ml.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | ml.MAV_SYS_STATUS_SENSOR_BATTERY | ml.MAV_SYS_STATUS_AHRS | ml.MAV_SYS_STATUS_PREARM_CHECK
-)
-_CAPABILITIES = (
-    ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | ml.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | ml.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-    | ml.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-)
-PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release, as PX4 packs it
-UID_PREFIX = 0x4344_5546_0000_0000  # "CDUF": uid = prefix | (instance << 16) | sysid
 
 REJECT_KINDS = ("garbage", "truncated", "bad_crc", "unknown_msg", "bad_setpoint", "bad_command",
                 "bad_param", "unsupported_cmd")
@@ -146,6 +106,10 @@ class Link:
             self.sock.close()
             raise OSError(f"{spec.name} link: cannot bind UDP {spec.local[0]}:{spec.local[1]}: {exc}") from exc
         self.sock.setblocking(False)
+        try:  # room for bursts (the kernel caps it at net.core.rmem_max)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:
+            pass
         self.mav = ml.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.peers: dict[tuple[str, int], float] = {}  # extra GCS peers heard, -> last heartbeat t
         # [next_due_s, interval_s, message name]; interval 0 = off
@@ -189,7 +153,8 @@ class MavlinkNode:
 
     def __init__(self, vehicle: VehicleLike, sysid: int, links: list[LinkSpec], datum: tuple[float, float, float],
                  clock: Callable[[], float] = time.monotonic, instance: int = 0, profile: str = "uav",
-                 boat_autopilot: str = "ardupilot", noise: Callable[[], tuple[float, float]] | None = None) -> None:
+                 boat_autopilot: str = "ardupilot",
+                 noise: Callable[[], tuple[list[float], list[float]]] | None = None) -> None:
         if not 1 <= sysid <= 254:
             raise ValueError(f"system id must be in 1..254, got {sysid}")
         self.vehicle = vehicle
@@ -218,7 +183,7 @@ class MavlinkNode:
         self._last_log_t = -math.inf
         self._last_text_t = -math.inf
         self._rejects_announced = 0
-        self._noise = noise
+        self.noise = noise  # () -> (position, velocity) as measured, or None: the truth
         self.last_setpoint_rx_t = -math.inf
         self._text_window_t = -math.inf
         self._texts_in_window = 0
@@ -413,13 +378,13 @@ class MavlinkNode:
                 return UNSUPPORTED, None
             return ACCEPTED, lambda: link.send(sender(link, now), addr)
         if cmd == ml.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return ACCEPTED, lambda: link.send(self._autopilot_version(link, now), addr)
+            return ACCEPTED, lambda: link.send(autopilot_version(self, link, now), addr)
         if cmd == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, us = p[0], p[1]
             if not (mid == mid and us == us and 0 <= mid < 65536):
                 self._reject("bad_command", now)
                 return DENIED, None
-            name = _MSG_NAMES.get(int(mid))
+            name = MSG_NAMES.get(int(mid))
             if name is None:
                 return UNSUPPORTED, None
             if us < 0:
@@ -531,7 +496,7 @@ class MavlinkNode:
                     interval = st[1]
                     # keep the cadence, but never burst to catch up after a stall
                     st[0] = st[0] + interval if st[0] + interval > now else now + interval
-                    sender = _SENDERS[name]
+                    sender = SENDERS[name]
                     lk.send(sender(self, lk, now))
 
     def next_due(self) -> float:
@@ -539,127 +504,9 @@ class MavlinkNode:
 
     def _sender(self, mid: int) -> Callable[[Link, float], Any] | None:
         if mid == ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return self._autopilot_version
-        name = _MSG_NAMES.get(mid)
+            return lambda link, now: autopilot_version(self, link, now)
+        name = MSG_NAMES.get(mid)
         if name is None:
             return None
-        fn = _SENDERS[name]
+        fn = SENDERS[name]
         return lambda link, now: fn(self, link, now)
-
-    def _heartbeat(self, link: Link, now: float) -> Any:
-        v = self.vehicle
-        base = ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if v.armed:
-            base |= ml.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.profile == "uav":
-            base |= ml.MAV_MODE_FLAG_STABILIZE_ENABLED | ml.MAV_MODE_FLAG_GUIDED_ENABLED
-            status = ml.MAV_STATE_CRITICAL if v.failsafe else (
-                ml.MAV_STATE_ACTIVE if v.armed else ml.MAV_STATE_STANDBY)
-            return link.mav.heartbeat_encode(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_PX4, base,
-                                             v.mode.custom_mode, status)
-        status = ml.MAV_STATE_ACTIVE
-        if self.boat_autopilot == "px4":
-            return link.mav.heartbeat_encode(ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_PX4,
-                                             base | ml.MAV_MODE_FLAG_AUTO_ENABLED, (4 << 16) | (4 << 24), status)
-        # ArduPilot Rover: custom_mode is the mode number, AUTO = 10
-        return link.mav.heartbeat_encode(ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                         base | ml.MAV_MODE_FLAG_AUTO_ENABLED, 10, status)
-
-    def _sys_status(self, link: Link, now: float) -> Any:
-        b = getattr(self.vehicle, "battery", None)
-        volt = int(b.voltage_v * 1000) if b else 16000
-        cur = int(b.power_w / b.voltage_v * 100) if b else -1
-        rem = int(round(b.fraction * 100)) if b else -1
-        return link.mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, volt, cur, rem, 0,
-                                          min(self.rejects, 65535), 0, 0, 0, 0)
-
-    def _extended_sys_state(self, link: Link, now: float) -> Any:
-        return link.mav.extended_sys_state_encode(ml.MAV_VTOL_STATE_UNDEFINED, self.vehicle.landed_state)
-
-    def _measured(self) -> tuple[list[float], list[float]]:
-        v = self.vehicle
-        if self._noise is None:
-            return v.pos, v.vel
-        return self._noise()  # type: ignore[return-value]
-
-    def _local_position_ned(self, link: Link, now: float) -> Any:
-        p, vel = self._measured()
-        return link.mav.local_position_ned_encode(self.time_boot_ms(now), p[1], p[0], -p[2], vel[1], vel[0], -vel[2])
-
-    def _global_position_int(self, link: Link, now: float) -> Any:
-        p, vel = self._measured()
-        lat, lon, alt = self.ltp.to_geodetic(p[0], p[1], p[2])
-        hdg = int(round(math.degrees(math.pi / 2.0 - self.vehicle.yaw_enu_rad) * 100)) % 36000
-        rel = p[2] - self.vehicle.home[2]
-        return link.mav.global_position_int_encode(
-            self.time_boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round(rel * 1000)), _cms(vel[1]), _cms(vel[0]), _cms(-vel[2]), hdg)
-
-    def _attitude(self, link: Link, now: float) -> Any:
-        v = self.vehicle
-        yaw_ned = math.pi / 2.0 - v.yaw_enu_rad
-        yaw_ned = math.atan2(math.sin(yaw_ned), math.cos(yaw_ned))
-        a = v.acc
-        # a multirotor tilts its thrust along the commanded acceleration (body x forward, y right)
-        c, s = math.cos(yaw_ned), math.sin(yaw_ned)
-        an, ae = a[1], a[0]
-        fwd, right = c * an + s * ae, -s * an + c * ae
-        up = GRAVITY + a[2]
-        up = up if up > 0.5 else 0.5
-        pitch, roll = -math.atan2(fwd, up), math.atan2(right, up)
-        if not v.armed or v.landed_state == LANDED_ON_GROUND:
-            pitch = roll = 0.0
-        return link.mav.attitude_encode(self.time_boot_ms(now), roll, pitch, yaw_ned, 0.0, 0.0, 0.0)
-
-    def _battery_status(self, link: Link, now: float) -> Any:
-        b = getattr(self.vehicle, "battery", None)
-        cells = [65535] * 10
-        if b is None:
-            return link.mav.battery_status_encode(0, 0, ml.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, -1)
-        cell_mv = int(b.voltage_v / b.cells * 1000)
-        for k in range(b.cells):
-            cells[k] = cell_mv
-        used_wh = b.rated_wh - b.remaining_wh
-        cur_ca = int(b.power_w / b.voltage_v * 100)
-        mah = int(used_wh / (b.cells * 3.7) * 1000)
-        return link.mav.battery_status_encode(0, ml.MAV_BATTERY_FUNCTION_ALL, ml.MAV_BATTERY_TYPE_LIPO, 32767, cells,
-                                              cur_ca, mah, int(used_wh * 36.0), int(round(b.fraction * 100)))
-
-    def _home_position(self, link: Link, now: float) -> Any:
-        h = self.vehicle.home
-        lat, lon, alt = self.ltp.to_geodetic(h[0], h[1], h[2])
-        return link.mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                                             h[1], h[0], -h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
-
-    def _autopilot_version(self, link: Link, now: float) -> Any:
-        uid2 = list(self.uid.to_bytes(8, "little")) + [0] * 10
-        return link.mav.autopilot_version_encode(_CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                 0x26AC, 0x11, self.uid, uid2)
-
-
-def _cms(v_mps: float) -> int:
-    c = int(round(v_mps * 100.0))
-    return -32768 if c < -32768 else (32767 if c > 32767 else c)
-
-
-_SENDERS: dict[str, Callable[[MavlinkNode, Link, float], Any]] = {
-    "HEARTBEAT": MavlinkNode._heartbeat,
-    "SYS_STATUS": MavlinkNode._sys_status,
-    "EXTENDED_SYS_STATE": MavlinkNode._extended_sys_state,
-    "LOCAL_POSITION_NED": MavlinkNode._local_position_ned,
-    "GLOBAL_POSITION_INT": MavlinkNode._global_position_int,
-    "ATTITUDE": MavlinkNode._attitude,
-    "BATTERY_STATUS": MavlinkNode._battery_status,
-    "HOME_POSITION": MavlinkNode._home_position,
-}
-_MSG_NAMES: dict[int, str] = {getattr(ml, f"MAVLINK_MSG_ID_{n}"): n for n in _SENDERS}
-
-
-def rates_with(defaults: Mapping[str, float], overrides: Mapping[str, float] | None) -> dict[str, float]:
-    """``defaults`` updated with ``overrides`` (message name -> Hz, 0 = off); unknown names raise."""
-    out = dict(defaults)
-    for name, hz in (overrides or {}).items():
-        if name not in _SENDERS:
-            raise ValueError(f"unknown telemetry message {name!r}; known: {sorted(_SENDERS)}")
-        out[name] = float(hz)
-    return out

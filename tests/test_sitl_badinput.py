@@ -91,11 +91,17 @@ def test_vehicle_survives_10000_hostile_datagrams(caplog):
         for kind, _ in datagrams:
             sent[kind] = sent.get(kind, 0) + 1
 
+        rx0 = node.counters["rx_datagrams"]
+
         def attack() -> None:
             for k, (_, d) in enumerate(datagrams):
                 attacker.sendto(d, ("127.0.0.1", BASE + 80))
                 if k % 50 == 49:
-                    time.sleep(0.005)  # ~3 s of barrage, below the loopback socket buffer
+                    # pace on what the vehicle has taken in, so the kernel never drops a datagram
+                    # (a loaded machine can starve the host thread for a while)
+                    limit = time.monotonic() + 5.0
+                    while node.counters["rx_datagrams"] - rx0 < k - 150 and time.monotonic() < limit:
+                        time.sleep(0.002)
 
         a_ned = (0.3, 0.4, -0.5)
         c.setpoint = a_ned
@@ -103,8 +109,9 @@ def test_vehicle_survives_10000_hostile_datagrams(caplog):
         th = threading.Thread(target=attack)
         th.start()
         samples = []
-        deadline = time.monotonic() + 20.0
-        while th.is_alive() and time.monotonic() < deadline:
+        t_attack = time.monotonic()
+        deadline = t_attack + 20.0
+        while (th.is_alive() or time.monotonic() < t_attack + 2.0) and time.monotonic() < deadline:
             samples += c.pump(0.2)
         th.join(5.0)
         samples += c.pump(0.5)

@@ -8,6 +8,7 @@ import time
 import pytest
 
 from sitl.host import Host, UavConfig, start_uavs
+from sitl.telemetry import measured
 from sitl.vehicle import Disturbance
 
 pytestmark = pytest.mark.integration
@@ -34,11 +35,11 @@ def test_fixed_steps_and_seeded_noise():
         wait_steps(host, 20)
         assert host.sim_t == pytest.approx(host.steps * host.dt, rel=1e-9)
         noisy, clean = host.nodes
-        zs = [noisy._measured()[0][2] for _ in range(2000)]
+        zs = [measured(noisy)[0][2] for _ in range(2000)]
         assert statistics.mean(zs) == pytest.approx(10.0, abs=0.05)
         assert statistics.stdev(zs) == pytest.approx(0.5, rel=0.1)
         assert noisy.vehicle.pos[2] == 10.0  # the truth is untouched
-        assert clean._measured()[0] is clean.vehicle.pos  # noise off by default
+        assert measured(clean)[0] is clean.vehicle.pos  # noise off by default
     finally:
         host.stop()
 
