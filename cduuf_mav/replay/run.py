@@ -129,6 +129,37 @@ def write_replay_ticks_csv(path: str | Path, report: ReplayReport) -> Path:
     return path
 
 
+REPLAY_PNG = "replay_diff.png"
+
+
+def plot_replay_diff(report: ReplayReport, path: str | Path, title: str = "") -> Path:
+    """Replayed against recorded over time: the max setpoint difference (m/s^2, log scale, the
+    tolerance dashed) and the number of UAVs whose assigned USV differs, per tick."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([c.t_s for c in report.comparisons])
+    d = np.array([c.setpoint_diff_mps2 for c in report.comparisons])
+    nd = np.array([np.nan if c.recorded_assignment is None else
+                   sum(1 for a, b in zip(c.recorded_assignment, c.replayed_assignment) if a != b)
+                   for c in report.comparisons], dtype=float)
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    ax1.semilogy(t, np.where(d > 0, d, np.nan), ".", ms=2)
+    ax1.axhline(report.setpoint_tol_mps2, ls="--", c="k", lw=0.8)
+    ax1.set_ylabel("max |setpoint diff| m/s^2")
+    ax2.step(t, nd, where="post")
+    ax2.set_ylabel("UAVs assigned differently")
+    ax2.set_xlabel("t s")
+    fig.suptitle(title or "replay against recording")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict[str, Path]:
     """The run folder of ``cduuf sim`` (trajectory.csv, ticks.csv, summary.json, figures) for the
     replayed decisions on the recorded states, plus ``replay_ticks.csv``."""
@@ -149,4 +180,7 @@ def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict
         summary = {**summarize(traj, d_min_m=d_min), "replay": run.summary()}
         paths.update(write_run(out, traj, summary, figures=figures, d_min_m=d_min, title=f"replay {Path(run.source).name}"))
     paths["replay_ticks"] = write_replay_ticks_csv(out / REPLAY_TICKS_CSV, rep)
+    if figures and rep.comparisons:
+        src = Path(run.source)
+        paths["replay_diff"] = plot_replay_diff(rep, out / REPLAY_PNG, f"replay of {src.parent.name}/{src.name}")
     return paths
