@@ -18,7 +18,7 @@ from cduuf_mav.features import compatibility
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.usv_schema import GcsAssignment, GcsDiagnostics, decode, gcs_assignment_key, gcs_diagnostics_key
 from cduuf_mav.zenoh_config import ZenohOptions, open_session
-from tests.gcs_procs import Proc, read_assignments, run_up, wait_gone
+from gcs_procs import Proc, read_assignments, run_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 

@@ -17,7 +17,7 @@ import pytest
 
 from cduuf_mav.features import compatibility
 from cduuf_mav.scenario import load_scenario
-from tests.gcs_procs import read_assignments, run_up, wait_gone
+from gcs_procs import read_assignments, run_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 

@@ -16,7 +16,7 @@ from cduuf_mav.scenario import load_scenario
 from cduuf_mav.vehicle_link.base import LinkError, LinkTimeout, VehicleLink
 from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
 from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink, check_udp_port_free
-from tests.gcs_procs import Proc
+from gcs_procs import Proc
 
 pytestmark = pytest.mark.timeout(90)
 
