@@ -154,12 +154,48 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
             "flips": len(lat), "rx_per_s": rx / seconds}
 
 
+def micro() -> dict[str, float]:
+    """Per-call costs (us) of the hot path: one physics step (scalar, as shipped, and the same
+    double integrator written with per-vehicle numpy 3-vectors for comparison) and one
+    LOCAL_POSITION_NED encode."""
+    import timeit
+
+    import numpy as np
+
+    from sitl.params import ParamStore
+    from sitl.px4_modes import FlightMode
+    from sitl.vehicle import Setpoint, Vehicle
+
+    v = Vehicle(ParamStore(1, {"energy_wh": 70.0}), [0.0, 0.0, 20.0])
+    sp = Setpoint(acc=(0.1, 0.2, 0.0))
+    v.on_setpoint(sp, 0.0)
+    v.set_mode(FlightMode.OFFBOARD, 0.0)
+    n = 20000
+    t_scalar = timeit.timeit(lambda: (v.on_setpoint(sp, 0.0), v.step(0.01, 0.0)), number=n) / n
+    p, vel, a = np.zeros(3), np.zeros(3), np.array([0.1, 0.2, 0.0])
+
+    def np_step() -> None:
+        u = np.clip(a, -10.0, 10.0)
+        p[:] = p + vel * 0.01 + 0.5 * u * 1e-4
+        vel[:] = vel + u * 0.01
+        np.linalg.norm(u)
+
+    t_numpy = timeit.timeit(np_step, number=n) / n
+    mav = ml.MAVLink(None, srcSystem=1, srcComponent=1)
+    t_enc = timeit.timeit(lambda: mav.local_position_ned_encode(1, 1.0, 2.0, 3.0, 0.1, 0.2, 0.3).pack(mav),
+                          number=n) / n
+    return {"step_us": 1e6 * t_scalar, "numpy_integrator_us": 1e6 * t_numpy, "encode_us": 1e6 * t_enc}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="5,20,50")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--port-base", type=int, default=24000)
     args = ap.parse_args()
+    m = micro()
+    print(f"hot path: Vehicle.step {m['step_us']:.1f} us (mode machine + control + battery, scalar); "
+          f"bare numpy integrator {m['numpy_integrator_us']:.1f} us; LOCAL_POSITION_NED encode {m['encode_us']:.1f} us")
     print(f"{'UAVs':>5} {'CPU (cores)':>12} {'lat median ms':>14} {'lat p95 ms':>11} {'lat max ms':>11} "
           f"{'samples':>8} {'API msgs/s rx':>14}")
     for n in (int(x) for x in args.sizes.split(",")):
