@@ -208,11 +208,14 @@ class _Sink:
 
 def _third_party_tlog(path: Path) -> None:
     """A MAVProxy-style log written with pymavlink's mavlogfile writer: PX4 UAVs (sysid 1-3),
-    PX4 boats (sysid 4-6; boat 5 goes silent at t = 2 s), a GCS (sysid 255) sending
+    PX4 boats (sysid 4, 5; boat 5 goes silent at t = 2 s), an ArduPilot boat on MAVLink 1 (sysid 6), a GCS (sysid 255) sending
     acceleration setpoints; a duplicated frame, one out of order, and a clock jump at t = 3 s."""
     ltp = LocalTangentPlane(DATUM)
     w = mavutil.mavlogfile(str(path), write=True)
-    links = {s: ml.MAVLink(_Sink(), srcSystem=s, srcComponent=1) for s in range(1, 7)}
+    from pymavlink.dialects.v10 import ardupilotmega as ml1
+
+    links = {s: ml.MAVLink(_Sink(), srcSystem=s, srcComponent=1) for s in range(1, 6)}
+    links[6] = ml1.MAVLink(_Sink(), srcSystem=6, srcComponent=1)  # an ArduPilot Rover boat on MAVLink 1
     gcs = ml.MAVLink(_Sink(), srcSystem=255, srcComponent=190)
     jump = 0
 
@@ -229,8 +232,9 @@ def _third_party_tlog(path: Path) -> None:
                 continue
             mav = links[s]
             if k % 10 == 0:
-                mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR if s <= 3 else ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_PX4,
-                                   129, 6 << 16, ml.MAV_STATE_ACTIVE)
+                mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR if s <= 3 else ml.MAV_TYPE_SURFACE_BOAT,
+                                   ml.MAV_AUTOPILOT_ARDUPILOTMEGA if s == 6 else ml.MAV_AUTOPILOT_PX4,
+                                   129, 10 if s == 6 else 6 << 16, ml.MAV_STATE_ACTIVE)
                 put(t, mav.file.last)
             pos, vel = _truth(s, t)
             e, n, u = pos - np.array(HOMES[s])  # PX4: LOCAL_POSITION_NED is about each vehicle's home
@@ -298,6 +302,8 @@ def test_third_party_tlog_through_a_mapping(tmp_path: Path) -> None:
     assert ti.uav_ids == (1, 2, 3) and ti.usv_ids == (1, 2, 3)
     text = " ".join(ti.issues)
     assert "missing: uav id 4 (sysid 9)" in text
+    assert "stale: usv id 2 (sysid 5)" in text
+    assert sum(1 for f in ti.tlog.frames if f.header.version == 1) > 40
     counts = ti.tlog.counts()
     assert counts.get("duplicate") == 1 and counts.get("clock_jump") == 1 and counts.get("out_of_order") == 1
     assert counts.get("gap", 0) == 0  # boat 5 stops for good: no gap, it just goes stale

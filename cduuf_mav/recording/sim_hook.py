@@ -28,6 +28,7 @@ from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.frames import LocalTangentPlane, enu_to_ned_scalar
 from cduuf_mav.recording.recorder import Recorder
 from cduuf_mav.scenario import Scenario
+from cduuf_mav.usv_schema import UsvState
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
@@ -96,8 +97,6 @@ class SimRecordingHook:
                                          int(round(u * 1000)), _cms(vx), _cms(vy), _cms(vz), hdg)
             rec.mavlink_in(mav.file.last, sysid, t)
         # USV samples as their Zenoh payloads
-        from cduuf_mav.usv_schema import UsvState
-
         names = self.scenario.feature_names
         for k, sid in enumerate(snap.usv_ids):
             if not bool(snap.usv_available[k]):

@@ -271,6 +271,16 @@ def inputs_from_tlog(tlog_path: str | Path, mapping: Mapping, *, tick_hz: float 
         k += 1
     if undecodable:
         issues.append(f"{undecodable} frames of a used message could not be decoded (skipped)")
+    for k, m in enumerate(uavs):
+        bad = [inp.snapshot.t_s for inp in inputs if not inp.snapshot.uav_controlled[k]]
+        if bad:
+            issues.append(f"stale: uav id {m.id} (sysid {m.decl.sysid}) older than {stale:g} s in {len(bad)} ticks "
+                          f"(t = {bad[0]:.2f} .. {bad[-1]:.2f} s): kept as an obstacle, not commanded")
+    for k, m in enumerate(usvs):
+        bad = [inp.snapshot.t_s for inp in inputs if not inp.snapshot.usv_available[k]]
+        if bad:
+            issues.append(f"stale: usv id {m.id} (sysid {m.decl.sysid}) older than {stale:g} s in {len(bad)} ticks "
+                          f"(t = {bad[0]:.2f} .. {bad[-1]:.2f} s): not available")
     for m in (*uavs, *usvs):
         if m.kind == "uav" and not use_global[m.decl.sysid] and m.t_lpn == -math.inf:
             issues.append(f"uav id {m.id} (sysid {m.decl.sysid}) has no LOCAL_POSITION_NED and no datum for GLOBAL_POSITION_INT")
