@@ -305,6 +305,15 @@ class MavlinkNode:
         elif mid == ml.MAVLINK_MSG_ID_PING:
             if msg.target_system == 0 and msg.target_component == 0:
                 link.send(link.mav.ping_encode(msg.time_usec, msg.seq, src, msg.get_srcComponent()), addr)
+        elif mid == ml.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
+            # no mission storage: an empty mission / fence / rally list, so GCSs finish their sync
+            if self._for_me(msg):
+                link.send(link.mav.mission_count_encode(src, msg.get_srcComponent(), 0, msg.mission_type), addr)
+        elif mid in (ml.MAVLINK_MSG_ID_MISSION_COUNT, ml.MAVLINK_MSG_ID_MISSION_CLEAR_ALL):
+            if self._for_me(msg):
+                result = ml.MAV_MISSION_ACCEPTED if mid == ml.MAVLINK_MSG_ID_MISSION_CLEAR_ALL or msg.count == 0 \
+                    else ml.MAV_MISSION_UNSUPPORTED
+                link.send(link.mav.mission_ack_encode(src, msg.get_srcComponent(), result, msg.mission_type), addr)
         elif mid == ml.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:
                 link.send(link.mav.timesync_encode(int(now * 1e9), msg.ts1), addr)

@@ -29,6 +29,7 @@ API_RATES_HZ: dict[str, float] = {
     "ATTITUDE": 100.0,
     "BATTERY_STATUS": 0.5,
     "HOME_POSITION": 0.5,
+    "GPS_RAW_INT": 1.0,
 }
 GCS_RATES_HZ: dict[str, float] = {
     "HEARTBEAT": 1.0,
@@ -39,6 +40,7 @@ GCS_RATES_HZ: dict[str, float] = {
     "ATTITUDE": 15.0,
     "BATTERY_STATUS": 0.5,
     "HOME_POSITION": 0.5,
+    "GPS_RAW_INT": 1.0,
 }
 BOAT_RATES_HZ: dict[str, float] = {
     "HEARTBEAT": 1.0,
@@ -126,6 +128,17 @@ def global_position_int(node: MavlinkNode, link: Link, now: float) -> Any:
         int(round(rel * 1000)), _cms(vel[1]), _cms(vel[0]), _cms(-vel[2]), hdg)
 
 
+def gps_raw_int(node: MavlinkNode, link: Link, now: float) -> Any:
+    """GPS_RAW_INT: a healthy 3D fix (12 satellites, eph/epv 0.8 m) at the reported position."""
+    p, vel = measured(node)
+    lat, lon, alt = node.ltp.to_geodetic(p[0], p[1], p[2])
+    speed = int(round(math.hypot(vel[0], vel[1]) * 100))
+    cog = int(round(math.degrees(math.atan2(vel[0], vel[1])) * 100)) % 36000 if speed else 65535
+    return link.mav.gps_raw_int_encode(int((now - node.t_boot) * 1e6), ml.GPS_FIX_TYPE_3D_FIX,
+                                       int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                                       80, 80, min(speed, 65534), cog, 12)
+
+
 def attitude(node: MavlinkNode, link: Link, now: float) -> Any:
     """ATTITUDE: tilt along the commanded acceleration, heading from the vehicle yaw."""
     v = node.vehicle
@@ -189,6 +202,7 @@ SENDERS: dict[str, Callable[[MavlinkNode, Link, float], Any]] = {
     "ATTITUDE": attitude,
     "BATTERY_STATUS": battery_status,
     "HOME_POSITION": home_position,
+    "GPS_RAW_INT": gps_raw_int,
 }
 MSG_NAMES: dict[int, str] = {getattr(ml, f"MAVLINK_MSG_ID_{n}"): n for n in SENDERS}
 

@@ -121,6 +121,14 @@ def test_message_interval_ping_and_unknown_command(ground_vehicle):
     assert c.command(512, 242) == 0
     c.expect("HOME_POSITION", 2.0)
     assert c.command(31337) == 3  # UNSUPPORTED
+    # mission sync as QGC / MAVProxy do it on connect: an empty list, a refused upload
+    for mission_type in (0, 1, 2):
+        c.conn.mav.mission_request_list_send(1, 1, mission_type)
+        assert c.expect("MISSION_COUNT", 2.0, lambda m: m.mission_type == mission_type).count == 0
+    c.conn.mav.mission_count_send(1, 1, 3, 0)
+    assert c.expect("MISSION_ACK", 2.0).type == 3  # MAV_MISSION_UNSUPPORTED
+    gps = c.expect("GPS_RAW_INT", 3.0)
+    assert gps.fix_type == 3 and gps.satellites_visible == 12
     c.conn.mav.ping_send(123456, 7, 0, 0)
     pong = c.expect("PING", 2.0, lambda m: m.seq == 7)
     assert pong.time_usec == 123456 and pong.target_system == 245
