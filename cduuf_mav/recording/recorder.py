@@ -233,7 +233,11 @@ class Recorder:
 
     def _drain(self) -> None:
         q = self._q
+        k = 0
         while q:
+            k += 1
+            if k % 64 == 0:
+                time.sleep(0)  # hand the GIL to the control loop between small batches
             item = q.popleft()
             try:
                 if item[0] == _MAV:
