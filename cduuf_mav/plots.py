@@ -113,8 +113,9 @@ def plot_inter_uav_distances(traj: Trajectory, path: Path, d_min_m: float = 1.0,
         ax.plot(traj.t_s[k], dist[k, m], "v", color="red", ms=7)
         ax.annotate(
             f"min {dist[k, m]:.2f} m, UAV {pairs[m][0]}-{pairs[m][1]}, t = {traj.t_s[k]:.2f} s",
-            (traj.t_s[k], dist[k, m]), xytext=(8, -14), textcoords="offset points", fontsize=8, color="red",
+            (traj.t_s[k], dist[k, m]), xytext=(10, 4), textcoords="offset points", fontsize=8, color="red",
         )
+        ax.set_ylim(bottom=0.5 * min(float(dist[k, m]), d_min_m))
     ax.set_xlabel("t (s)")
     ax.set_ylabel("inter-UAV distance |q_ik| (m)")
     ax.grid(alpha=0.3, which="both")
