@@ -1,9 +1,11 @@
 """Several emulated vehicles in one process: one selector loop, one fixed-rate physics clock.
 
 ``Host`` owns the nodes (``sitl.mavlink_node.MavlinkNode``), waits on all their sockets at once,
-steps every vehicle at ``physics_hz`` (default 100 Hz; steps are fixed ``1 / physics_hz`` and the
-loop catches up, at most ``MAX_CATCHUP`` steps at a time, if it falls behind) and sends telemetry
-when due. Run it in the foreground (``run()``) or in a thread (``start()`` / ``stop()``, or as a
+steps every vehicle at ``physics_hz`` (default 100 Hz, fixed steps ``dt = 1 / physics_hz``) and
+sends telemetry when due. Vehicle time is ``sim_t`` = wall time since ``t0``: a late loop catches
+up (``MAX_CATCHUP`` fixed steps, then coarser exact steps), and only a stall longer than
+``MAX_BACKLOG_S`` jumps the clock (counted in ``overruns``), so timeouts such as COM_OF_LOSS_T
+always run on the same clock as the setpoint stamps. Run it in the foreground (``run()``) or in a thread (``start()`` / ``stop()``, or as a
 context manager) from a test.
 
 Convenience constructors: ``uav_config`` (PX4 port convention for instance i), ``start_uavs``,
@@ -29,7 +31,9 @@ from sitl.vehicle import Disturbance, Vehicle
 
 log = logging.getLogger("sitl")
 
-MAX_CATCHUP = 20
+MAX_CATCHUP = 20  # fixed steps done back to back when late ...
+COARSE_STEPS = 5  # ... then steps of up to 5 dt for the rest of a backlog ...
+MAX_BACKLOG_S = 2.0  # ... unless it exceeds 2 s: then the clock jumps (counted in ``overruns``)
 RECV_BURST = 64
 
 DEFAULT_API_REMOTE_BASE = 14540
@@ -128,8 +132,10 @@ class Host:
     # ---- running ----------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> None:
         """Serve until ``stop()`` (or for ``duration_s``). Never raises on vehicle input."""
-        next_step = self.clock()
-        end = math.inf if duration_s is None else next_step + duration_s
+        start = self.clock()
+        self.sim_t = max(self.sim_t, start - self.t0)  # vehicle time = wall time since t0
+        next_step = self.t0 + self.sim_t + self.dt
+        end = math.inf if duration_s is None else start + duration_s
         sel, dt = self.sel, self.dt
         while not self._stop.is_set():
             now = self.clock()
@@ -151,24 +157,39 @@ class Host:
             if now >= next_step:
                 n = 0
                 while now >= next_step and n < MAX_CATCHUP:
-                    self.sim_t += dt
-                    t = self.sim_t
-                    for node in self.nodes:
-                        try:
-                            node.vehicle.step(dt, t)
-                        except Exception:  # noqa: BLE001 - one vehicle's bug must not stop the others
-                            self._fault(node, "physics step")
+                    self._step_all(dt)
                     next_step += dt
                     n += 1
-                    self.steps += 1
-                if now >= next_step:  # too far behind: drop the backlog, keep fixed steps
-                    self.overruns += 1
-                    next_step = now + dt
+                if now >= next_step:
+                    backlog = now - next_step + dt
+                    if backlog <= MAX_BACKLOG_S:
+                        # late (a loaded machine): integrate the rest in coarser steps, still exact
+                        # for constant acceleration and stable for the PD law, so the vehicles'
+                        # time stays on the wall clock
+                        while next_step <= now:
+                            h = min(COARSE_STEPS * dt, now - next_step + dt)
+                            self._step_all(h)
+                            next_step += h
+                    else:  # stalled (suspended?): jump the clock, the vehicles stand still
+                        self.overruns += 1
+                        log.warning("sitl host stalled %.1f s: time jumped, vehicles frozen meanwhile", backlog)
+                        self.sim_t = now - self.t0
+                        next_step = now + dt
                 for node in self.nodes:
                     try:
                         node.send_due(now)
                     except Exception:  # noqa: BLE001
                         self._fault(node, "telemetry")
+
+    def _step_all(self, h: float) -> None:
+        self.sim_t += h
+        t = self.sim_t
+        for node in self.nodes:
+            try:
+                node.vehicle.step(h, t)
+            except Exception:  # noqa: BLE001 - one vehicle's bug must not stop the others
+                self._fault(node, "physics step")
+        self.steps += 1
 
     def _fault(self, node: MavlinkNode, where: str) -> None:
         node.counters["faults"] = node.counters.get("faults", 0) + 1

@@ -33,7 +33,7 @@ def test_fixed_steps_and_seeded_noise():
     host = start_uavs([_cfg(0, disturbance=Disturbance(noise_pos_m=0.5, seed=1)), _cfg(1)])
     try:
         wait_steps(host, 20)
-        assert host.sim_t == pytest.approx(host.steps * host.dt, rel=1e-9)
+        assert host.sim_t == pytest.approx(time.monotonic() - host.t0, abs=0.5)  # vehicle time = wall time
         noisy, clean = host.nodes
         zs = [measured(noisy)[0][2] for _ in range(2000)]
         assert statistics.mean(zs) == pytest.approx(10.0, abs=0.05)
@@ -74,3 +74,43 @@ def test_taken_port_raises_and_releases_the_others():
         probe.close()
     finally:
         s.close()
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _wait(cond, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert cond()
+
+
+def test_late_loop_catches_up_exactly_and_a_stall_jumps_the_clock():
+    from sitl.px4_modes import FlightMode
+    from sitl.vehicle import Setpoint
+
+    clock = FakeClock()
+    host = Host(100.0, clock=clock)
+    node = host.add_uav(_cfg(0, params={"COM_OF_LOSS_T": 60.0}))
+    v = node.vehicle
+    v.on_setpoint(Setpoint(acc=(1.0, 0.0, 0.0)), 0.0)
+    assert v.set_mode(FlightMode.OFFBOARD, 0.0) == 0
+    host.start()
+    try:
+        clock.t += 0.5  # the loop wakes up 0.5 s late: 20 fixed steps, then coarse ones
+        _wait(lambda: host.sim_t >= 0.5 - 1e-9)
+        assert v.pos[0] == pytest.approx(0.5 * 0.5**2, abs=1e-9) and v.vel[0] == pytest.approx(0.5, abs=1e-9)
+        assert host.overruns == 0
+        clock.t += 10.0  # a stall beyond MAX_BACKLOG_S: the clock jumps, the vehicle stands still
+        _wait(lambda: host.overruns == 1)
+        assert host.sim_t == pytest.approx(clock.t - host.t0, abs=0.02)
+        # only the MAX_CATCHUP (20) fixed steps ran before the jump: t = 0.7 s of motion in all
+        assert v.pos[0] == pytest.approx(0.5 * 0.7**2, abs=1e-9)
+    finally:
+        host.stop()
