@@ -95,6 +95,33 @@ def test_live_stops_cleanly_on_sigterm(recording: Path) -> None:
             p.wait(timeout=5)
 
 
+def test_replay_stops_cleanly_on_ctrl_c_and_keeps_what_it_replayed(recording: Path, tmp_path: Path) -> None:
+    """SIGINT ends the replay between ticks (Gurobi never sees it, so no tick is spoilt), writes
+    the results of the ticks replayed so far and exits 130."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    argv = [sys.executable, "-m", "cduuf_mav.cli", "replay", str(recording), "--out", str(out), "--no-figures",
+            "--speed", "0.5"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(3.0)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=20)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5)
+    assert p.returncode == 130, stderr
+    assert "INTERRUPTED" in stdout and "Interrupt request received" not in stdout + stderr
+    r = msgspec.json.decode((out / "summary.json").read_bytes())["replay"]
+    assert r["interrupted"] and 0 < r["ticks"] < 181 and r["identical"]
+
+
 def test_what_if_with_another_configuration_differs(recording: Path, tmp_path: Path) -> None:
     run = run_replay(recording, overrides={"w3_rate": 0.5, "d_min_m": 3.0})
     assert run.report.setpoint_mismatches > 0 and not run.report.identical

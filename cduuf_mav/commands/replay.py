@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +61,35 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """SIGINT / SIGTERM -> a stop flag, polled between ticks. The signals are blocked in this
+    thread and the threads it starts (the solver's) and taken by a ``sigwait`` thread: Gurobi
+    installs its own SIGINT handler while it optimizes, and would swallow Ctrl-C (ending the
+    solve early, which turns that tick into a fallback, while the replay goes on)."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    wake = signal.SIGUSR1
+    sigs = {signal.SIGINT, signal.SIGTERM, wake}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+
+    def waiter() -> None:
+        if signal.sigwait(sigs) != wake:
+            stop.set()
+
+    th = threading.Thread(target=waiter, name="cduuf-replay-signals", daemon=True)
+    th.start()
+    try:
+        yield stop
+    finally:
+        if th.is_alive() and th.ident is not None:
+            signal.pthread_kill(th.ident, wake)
+            th.join(1.0)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _parse_set(items: list[str]) -> dict[str, Any]:
     import tomllib
 
@@ -75,7 +106,7 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _live(args: argparse.Namespace) -> int:
+def _live(args: argparse.Namespace, stop: threading.Event) -> int:
     from cduuf_mav.recording.manifest import MANIFEST, TLOG, read_manifest
     from cduuf_mav.recording.tlog import read_tlog
     from cduuf_mav.replay.live import emit_live, parse_hostport
@@ -97,19 +128,9 @@ def _live(args: argparse.Namespace) -> int:
     if tl.issues:
         print(f"cduuf replay: {'warning: ' if not damaged else ''}{tl.summary()}", file=sys.stderr)
     speed = 0.0 if args.as_fast_as_possible else (1.0 if args.speed is None else args.speed)
-    stop = threading.Event()
-
-    def _term(signum: int, frame: object) -> None:
-        stop.set()
-
-    prev = {s: signal.signal(s, _term) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
-              f"at {'max' if speed <= 0 else f'{speed:g}x'} pace", flush=True)
-        st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid))
-    finally:
-        for s, h in prev.items():
-            signal.signal(s, h)
+    print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
+          f"at {'max' if speed <= 0 else f'{speed:g}x'} pace", flush=True)
+    st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid))
     print(f"sent {st.frames_sent} frames ({st.bytes_sent} bytes) in {st.wall_time_s:.1f} s"
           f"{', interrupted' if st.interrupted else ''}; send errors {st.send_errors}, max lag {st.max_lag_s * 1e3:.1f} ms")
     if st.interrupted:
@@ -138,6 +159,13 @@ def _make_mapping(args: argparse.Namespace) -> int:
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf replay``; returns the exit status."""
     args = build_parser().parse_args(argv)
+    # block the signals before numpy (OpenBLAS) and the solvers start native threads: they
+    # inherit the mask, so no thread of theirs takes Ctrl-C
+    with _stop_on_signals() as stop:
+        return _main(args, stop)
+
+
+def _main(args: argparse.Namespace, interrupted: threading.Event) -> int:
     if args.speed is not None and not args.speed > 0:
         print(f"cduuf replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2
@@ -145,7 +173,7 @@ def main(argv: list[str]) -> int:
         print("cduuf replay: --jobs must be >= 1 and --warmup >= 0", file=sys.stderr)
         return 2
     if args.live:
-        return _live(args)
+        return _live(args, interrupted)
     if args.make_mapping is not None:
         return _make_mapping(args)
     from cduuf_mav.config import ConfigError
@@ -154,12 +182,6 @@ def main(argv: list[str]) -> int:
     from cduuf_mav.replay.tlog_source import MappingError
 
     speed = None if args.as_fast_as_possible else args.speed
-    interrupted = threading.Event()
-
-    def _term(signum: int, frame: object) -> None:
-        interrupted.set()
-
-    prev = {s: signal.signal(s, _term) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         overrides = _parse_set(args.sets)
         run = run_replay(args.recording, config_path=args.config, overrides=overrides, mapping_path=args.mapping,
@@ -172,9 +194,6 @@ def main(argv: list[str]) -> int:
     except (RecordingError, MappingError, ValueError, OSError) as exc:
         print(f"cduuf replay: {exc}", file=sys.stderr)
         return 2
-    finally:
-        for s, h in prev.items():
-            signal.signal(s, h)
     for issue in run.issues:
         print(f"cduuf replay: {'error' if run.damaged else 'warning'}: {issue}", file=sys.stderr)
     s = run.summary()

@@ -186,9 +186,11 @@ def replay_inputs(
                 if t_rec0 is None:
                     t_rec0 = snap.t_s
                 due = t_wall0 + (snap.t_s - t_rec0) / speed
-                lag = due - time.perf_counter()
-                if lag > 0:
-                    time.sleep(lag)
+                while (lag := due - time.perf_counter()) > 0 and not (stop is not None and stop()):
+                    time.sleep(min(lag, 0.1))
+                if stop is not None and stop():
+                    rep.interrupted = True
+                    break
             res = ctl.tick(snap)
             ra = item.recorded_assignment
             rep.comparisons.append(TickComparison(
@@ -223,6 +225,7 @@ def _worker_init() -> None:
 
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # the parent may block it (sigwait)
 
 
 def _replay_chunk(args: tuple[Any, ...]) -> tuple[list[TickComparison], list[TickResult], float]:
