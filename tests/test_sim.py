@@ -152,9 +152,10 @@ def test_run_is_deterministic_per_seed(tmp_path):
 def test_cduuf_sim_writes_the_run_folder(tmp_path, capsys):
     from cduuf_mav.commands.sim import main
 
-    sc = write_scenario(tmp_path, duration=1.0)
+    sc = write_scenario(tmp_path, duration=30.0)
     out = tmp_path / "run"
-    rc = main(["--scenario", str(sc), "--seed", "4", "--out", str(out), "--no-progress", "--set", "dt_s=0.05"])
+    rc = main(["--scenario", str(sc), "--seed", "4", "--out", str(out), "--no-progress", "--set", "dt_s=0.05",
+               "--duration", "1.0"])
     printed = capsys.readouterr().out
     assert rc == 0
     assert "assignment over time" in printed and "min inter-UAV distance" in printed and "switches" in printed
@@ -174,6 +175,7 @@ def test_cduuf_sim_writes_the_run_folder(tmp_path, capsys):
         (["--scenario", "paper-circles", "--set", "no_such_key=1"], "no_such_key"),
         (["--scenario", "paper-circles", "--set", "dt_s=-1"], "dt_s"),
         (["--scenario", "paper-circles", "--set", "novalue"], "key=value"),
+        (["--scenario", "paper-circles", "--duration", "-1"], "--duration"),
     ],
 )
 def test_cduuf_sim_bad_input_is_a_clear_error(argv, needle, capsys, tmp_path):
