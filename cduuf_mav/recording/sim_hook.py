@@ -129,6 +129,45 @@ def _cms(v_mps: float) -> int:
     return max(-32768, min(32767, int(round(v_mps * 100))))
 
 
+class SimRecording:
+    """A recording of one simulated run: call it as ``on_tick``, then :meth:`close`."""
+
+    def __init__(self, recorder: Recorder, hook: SimRecordingHook, dt_s: float) -> None:
+        self.recorder = recorder
+        self.hook = hook
+        self.dt_s = float(dt_s)
+
+    def __call__(self, snap: FleetSnapshot, result: TickResult) -> None:
+        self.hook(snap, result)
+
+    def close(self) -> dict[str, Any]:
+        """Finish the files; returns the recorder's stats."""
+        return self.recorder.close(t_unix_s=self.hook.start + self.hook.ticks * self.dt_s)
+
+
+def open_sim_recording(
+    scenario: Scenario,
+    folder: str | Path,
+    config: Any,
+    seed: int | None = None,
+    *,
+    start_unix_s: float | None = None,
+) -> SimRecording:
+    """Create the recording folder for a ``simulate(scenario, config, seed)`` run; pass the
+    result as (or call it from) ``on_tick`` and close it after the run. Raises
+    :class:`~cduuf_mav.recording.RecordingError` if the folder cannot be used."""
+    start = time.time() if start_unix_s is None else float(start_unix_s)
+    seed_used = scenario.uav_start.default_seed if seed is None else int(seed)
+    try:
+        attach = {"scenario.json": ("application/json", msgspec.json.encode(scenario))}
+    except Exception:  # noqa: BLE001
+        attach = {}
+    rec = Recorder(folder, scenario.name, config, feature_rules=scenario.feature_rules, source="sim",
+                   extra={"seed": seed_used, "datum": list(scenario.datum), "dt_s": float(config.dt_s)},
+                   start_unix_s=start, clock=lambda: start, attachments=attach)
+    return SimRecording(rec, SimRecordingHook(rec, scenario, start), float(config.dt_s))
+
+
 def record_simulation(
     scenario: Scenario,
     folder: str | Path,
@@ -145,18 +184,10 @@ def record_simulation(
     from cduuf_mav.sim import simulate
 
     cfg = config if config is not None else load_config(overrides=scenario.controller)
-    start = time.time() if start_unix_s is None else float(start_unix_s)
     seed_used = scenario.uav_start.default_seed if seed is None else int(seed)
+    recording = open_sim_recording(scenario, folder, cfg, seed_used, start_unix_s=start_unix_s)
     try:
-        attach = {"scenario.json": ("application/json", msgspec.json.encode(scenario))}
-    except Exception:  # noqa: BLE001
-        attach = {}
-    rec = Recorder(folder, scenario.name, cfg, feature_rules=scenario.feature_rules, source="sim",
-                   extra={"seed": seed_used, "datum": list(scenario.datum), "dt_s": float(cfg.dt_s)},
-                   start_unix_s=start, clock=lambda: start, attachments=attach)
-    hook = SimRecordingHook(rec, scenario, start)
-    try:
-        res = simulate(scenario, cfg, seed=seed_used, progress=progress, on_tick=hook)
+        res = simulate(scenario, cfg, seed=seed_used, progress=progress, on_tick=recording)
     finally:
-        stats = rec.close(t_unix_s=start + hook.ticks * float(cfg.dt_s))
+        stats = recording.close()
     return res, stats
