@@ -378,6 +378,7 @@ def test_third_party_tlog_through_a_mapping(tmp_path: Path) -> None:
 def test_live_reemits_recorded_frames_over_udp(recording: Path) -> None:
     tl = read_tlog(recording / "mavlink.tlog")
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # a busy machine must not drop the burst
     rx.bind(("127.0.0.1", LIVE_PORT))
     rx.settimeout(5.0)
     got: list[bytes] = []
