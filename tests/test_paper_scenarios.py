@@ -2,23 +2,26 @@
 invariants from trajectory.csv-level data (the CSV each run writes, read back), not from the
 summary.
 
-Each (scenario, seed) is flown once, in parallel worker processes, by a module-scoped fixture;
-every assertion below reuses those runs.
+Each (scenario, seed) is flown once by a real ``cduuf sim`` process (two at a time) in a
+module-scoped fixture; every assertion below reuses those runs.
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import os
+import signal
+import subprocess
+import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cduuf_mav.features import compatibility
-from cduuf_mav.results import read_trajectory_csv, write_trajectory_csv
+from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 
 pytestmark = pytest.mark.timeout(600)
@@ -31,19 +34,12 @@ FINAL_WINDOW_S = 2.0  # the landing error is the max over the final 2 s (NOTES: 
 LANDING_TOL_M = 0.1
 FAILURE_T_S = 3.0  # USV-6's charging failure in paper-sinusoid
 D_MIN_M = 1.0
+RUN_TIMEOUT_S = 400.0  # one run; about 10-30 s on a loaded 2-core machine
 
 
-def _fly(job: tuple[str, int, str]) -> tuple[str, int, str, float]:
-    """Worker: fly one (scenario, seed), write its trajectory.csv, return the path and wall time."""
-    from cduuf_mav.sim import simulate
-
-    name, seed, folder = job
-    t0 = time.perf_counter()
-    res = simulate(load_scenario(name), seed=seed, progress=False)
-    wall = time.perf_counter() - t0
-    path = Path(folder) / f"{name}-seed{seed}.csv"
-    write_trajectory_csv(path, res.trajectory)
-    return name, seed, str(path), wall
+def _cmd(name: str, seed: int, out: Path) -> list[str]:
+    return [sys.executable, "-m", "cduuf_mav.cli", "sim", "--scenario", name, "--seed", str(seed),
+            "--out", str(out), "--no-progress", "--no-figures"]
 
 
 class _Runs(dict):
@@ -55,15 +51,35 @@ class _Runs(dict):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """{(scenario, seed): (Trajectory read back from its CSV, wall time s)}."""
+    """{(scenario, seed): (Trajectory read back from the run's trajectory.csv, wall time s)}.
+
+    Each run is a real ``cduuf sim`` process (two at a time), so the assertions read exactly
+    what the command writes."""
     folder = tmp_path_factory.mktemp("paper_runs")
-    jobs = [(n, s, str(folder)) for n in LANDED for s in SEEDS]
-    jobs += [(NOCBF, NOCBF_SEED, str(folder)), ("paper-sinusoid", NOCBF_SEED, str(folder))]
+    jobs = [(n, s) for n in LANDED for s in SEEDS]
+    jobs += [(NOCBF, NOCBF_SEED), ("paper-sinusoid", NOCBF_SEED)]
     workers = max(1, min(2, os.cpu_count() or 1))
+    pending = list(jobs)
+    running: list[tuple[tuple[str, int], subprocess.Popen, float]] = []
     out = _Runs()
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for name, seed, path, wall in pool.map(_fly, jobs):
-            out[(name, seed)] = (read_trajectory_csv(path), wall)
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                name, seed = pending.pop(0)
+                proc = subprocess.Popen(_cmd(name, seed, folder / f"{name}-seed{seed}"), stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, start_new_session=True)
+                running.append(((name, seed), proc, time.monotonic()))
+            key, proc, t0 = running.pop(0)
+            text, _ = proc.communicate(timeout=RUN_TIMEOUT_S)
+            assert proc.returncode == 0, text.decode()[-2000:]
+            run_dir = folder / f"{key[0]}-seed{key[1]}"
+            wall = json.loads((run_dir / "summary.json").read_text())["wall_time_s"]
+            out[key] = (read_trajectory_csv(run_dir / "trajectory.csv"), wall)
+    finally:
+        for _, proc, _ in running:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
     for (name, seed), (tr, wall) in sorted(out.items()):
         print(f"{name} seed {seed}: {tr.n_ticks} ticks, {wall:.1f} s wall")
     return out
