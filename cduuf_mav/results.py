@@ -355,7 +355,9 @@ def summarize(
     ``min_distance`` (``{distance_m, t_s, pair}``), ``first_below_d_min`` (``{t_s, pair,
     distance_m}`` or None), ``ticks_below_d_min``, ``max_uavs_per_usv`` and ``one_uav_per_usv``,
     ``final_usv_compatible`` (per UAV, None when features are unknown),
-    ``incompatible_assignment_ticks`` and ``first_incompatible_assignment``, and from the tick
+    ``incompatible_assignment_ticks`` and ``first_incompatible_assignment``, ``min_altitude_m``
+    and ``min_altitude_t_s`` (per UAV, ENU z) and ``first_below_surface`` (first tick a UAV is
+    lower than ``-landing_threshold_m``: the double integrator has no floor), and from the tick
     diagnostics: ``backend``, ``status_counts``, ``infeasible_ticks``, ``fallback_ticks``,
     ``solve_wall_ms`` and ``solver_ms`` (median, p95, max).
     """
@@ -421,6 +423,18 @@ def summarize(
         out["min_distance"] = None
         out["first_below_d_min"] = None
         out["ticks_below_d_min"] = 0
+    # altitude: the double integrator has no floor, so a UAV can pass below the sea surface
+    z = traj.uav_position_enu_m[:, :, 2]
+    zf = np.where(np.isfinite(z), z, np.inf)
+    out["min_altitude_m"] = [float(v) if np.isfinite(v) else None for v in zf.min(axis=0)]
+    out["min_altitude_t_s"] = [float(t[k]) for k in zf.argmin(axis=0)]
+    under = np.flatnonzero((zf < -landing_threshold_m).any(axis=1))
+    if len(under):
+        k0 = int(under[0])
+        i0 = int(np.argmin(zf[k0]))
+        out["first_below_surface"] = {"t_s": float(t[k0]), "uav": traj.uav_ids[i0], "z_m": float(zf[k0, i0])}
+    else:
+        out["first_below_surface"] = None
     # one UAV per USV
     most = 0
     for k in range(T):
@@ -499,6 +513,14 @@ def format_summary(s: dict[str, Any]) -> str:
         "no pair closer than D_min" if not fb
         else f"first pair closer than D_min: UAV {fb['pair'][0]}-{fb['pair'][1]} at t = {fb['t_s']:.2f} s ({fb['distance_m']:.3f} m); {s['ticks_below_d_min']} ticks below"
     )
+    if s.get("min_altitude_m"):
+        alts = [(v, i, tt) for v, i, tt in zip(s["min_altitude_m"], ids, s["min_altitude_t_s"]) if v is not None]
+        if alts:
+            v, i, tt = min(alts)
+            fb_s = s.get("first_below_surface")
+            note = (f"; below the sea surface (z < -{s['landing_threshold_m']} m) first at t = {fb_s['t_s']:.2f} s (UAV{fb_s['uav']})"
+                    if fb_s else "")
+            lines.append(f"lowest UAV altitude {v:.3f} m (UAV{i} at t = {tt:.2f} s){note}")
     lines.append(f"at most one UAV per USV: {s['one_uav_per_usv']}")
     if s.get("final_usv_compatible") is not None:
         lines.append(

@@ -99,6 +99,9 @@ def test_summarize_known_answers():
     assert s["first_below_d_min"] == {"t_s": 2.0, "pair": [1, 2], "distance_m": pytest.approx(0.5)}
     assert s["ticks_below_d_min"] == 1
     assert s["one_uav_per_usv"] is True and s["max_uavs_per_usv"] == 1
+    assert s["min_altitude_m"] == pytest.approx([0.05, 0.05])
+    assert s["min_altitude_t_s"] == [2.0, 1.0]
+    assert s["first_below_surface"] is None
     # UAV2 (0.8 m) on USV1 (0.5 m) at t = 0, and on USV2 (0.1 m) from t = 3
     assert s["incompatible_assignment_ticks"] == 3
     assert s["first_incompatible_assignment"] == {"t_s": 0.0, "uav": 2, "usv": 1}
@@ -149,3 +152,12 @@ def test_summarize_ignores_unknown_positions():
     s = summarize(traj)
     assert s["min_distance"]["distance_m"] == pytest.approx(0.5)
     assert s["landing_time_s"] == [4.0, 3.0]
+
+
+def test_summarize_reports_a_uav_below_the_sea_surface():
+    traj = hand_made()
+    traj.uav_position_enu_m[2, 1, 2] = -0.5
+    traj.uav_position_enu_m[3, 0, 2] = -0.8
+    s = summarize(traj)
+    assert s["min_altitude_m"] == pytest.approx([-0.8, -0.5])
+    assert s["first_below_surface"] == {"t_s": 2.0, "uav": 2, "z_m": pytest.approx(-0.5)}
