@@ -70,6 +70,8 @@ def add_link_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--time-limit", type=_positive, default=None, metavar="S",
                     help="end the mission at this mission time (default: the scenario's duration_s)")
     ap.add_argument("--fleet", default="default", help="Zenoh fleet name (default: default)")
+    ap.add_argument("--no-align", action="store_true",
+                    help="do not shift the ticks' phase to just after the UAV telemetry arrives (docs/gcs.md)")
     ap.add_argument("--no-record", action="store_true", help="do not write the recording (tlog + MCAP)")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
 
@@ -177,7 +179,7 @@ def main(argv: list[str]) -> int:
         stale=StaleRules(uav_lost_after_s=args.uav_lost),
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
-        require_vehicle_features=args.scenario is None,
+        require_vehicle_features=args.scenario is None, align_to_telemetry=not args.no_align,
     )
     printer = _Printer(args.events)
     recorder = None

@@ -170,6 +170,8 @@ def main(argv: list[str]) -> int:
         gcs_argv += ["--set", item]
     if args.no_record:
         gcs_argv.append("--no-record")
+    if args.no_align:
+        gcs_argv.append("--no-align")
     if args.no_figures:
         gcs_argv.append("--no-figures")
 

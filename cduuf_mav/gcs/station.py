@@ -47,6 +47,12 @@ from cduuf_mav.zenoh_config import ZenohOptions
 log = logging.getLogger(__name__)
 
 EventSink = Callable[[dict[str, Any]], None]
+ALIGN_WINDOW = 5
+"""Ticks over which the newest sample's age at tick start is measured (median) before a phase shift."""
+ALIGN_TARGET_S = 0.003
+"""Aimed-for age of the newest UAV sample when a tick starts (s): a margin for arrival jitter."""
+ALIGN_TOLERANCE_S = 0.0015
+"""No shift while the median age is within the target +- this (s)."""
 LINKS = ("pymavlink", "mavsdk")
 
 
@@ -57,7 +63,10 @@ class GcsError(RuntimeError):
 @dataclass(frozen=True)
 class GcsSettings:
     """Options of a ground-station run. Rates in Hz, times in s (mission clock for
-    ``time_limit_s``; None = the scenario's ``duration_s``)."""
+    ``time_limit_s``; None = the scenario's ``duration_s``). ``align_to_telemetry``: keep the
+    rate fixed but shift the schedule's phase so ticks start just after UAV telemetry arrives.
+    ``require_vehicle_features``: refuse to start when a UAV does not give its ``LF_*``
+    parameters (explicit fleets, no scenario values to fall back on)."""
 
     link: str = "pymavlink"
     rate_hz: float = 25.0
@@ -75,6 +84,7 @@ class GcsSettings:
     hold_stream_s: float = 1.0
     progress_period_s: float = 0.5
     switch_interval_s: float = 0.0005
+    align_to_telemetry: bool = True
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
@@ -352,6 +362,8 @@ class GroundStation:
         self._emit("started", epoch_unix_s=epoch, rate_hz=s.rate_hz, time_limit_s=limit)
         t_start = time.perf_counter()
         k = 0
+        waits: list[float] = []
+        self.phase_shifts = 0
         while True:
             scheduled = t_start + k * period
             delay = scheduled - time.perf_counter()
@@ -401,6 +413,17 @@ class GroundStation:
                     last_accel[i] = 0.0
             d = result.diagnostics
             timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s)))
+            if s.align_to_telemetry:
+                # Phase-lock the fixed-rate schedule to the telemetry: when the newest sample is
+                # consistently older than the target at tick start, move the schedule earlier by
+                # the excess, so ticks fire just after the samples arrive (the rate is unchanged).
+                waits.append(t0 - newest)
+                if len(waits) >= ALIGN_WINDOW:
+                    w = float(np.median(waits))
+                    waits.clear()
+                    if abs(w - ALIGN_TARGET_S) > ALIGN_TOLERANCE_S and w < period:
+                        t_start -= w - ALIGN_TARGET_S  # earlier when samples wait, later when they are about to come
+                        self.phase_shifts += 1
             # ---- bookkeeping (after the sends: not on the latency path) ----
             if d.fallback:
                 fallback_counts[d.status] = fallback_counts.get(d.status, 0) + 1
