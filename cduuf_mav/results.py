@@ -19,6 +19,7 @@ import csv
 import itertools
 import json
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -273,8 +274,8 @@ def read_trajectory_csv(
     if not rows or rows[0][:1] != ["t"]:
         raise ValueError(f"{path}: not a trajectory.csv (first column must be `t`)")
     header = rows[0]
-    uav_ids = tuple(int(c[3:-2]) for c in header if c.startswith("uav") and c.endswith("_x"))
-    usv_ids = tuple(int(c[3:-2]) for c in header if c.startswith("usv") and c.endswith("_x"))
+    uav_ids = tuple(int(m.group(1)) for c in header if (m := re.fullmatch(r"uav(\d+)_x", c)))
+    usv_ids = tuple(int(m.group(1)) for c in header if (m := re.fullmatch(r"usv(\d+)_x", c)))
     feature_names: tuple[str, ...] = ()
     if usv_ids:
         pre = f"usv{usv_ids[0]}_"

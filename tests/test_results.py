@@ -7,6 +7,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cduuf_mav.fleet import FeatureRule, TickDiagnostics
 from cduuf_mav.results import (
@@ -161,3 +163,25 @@ def test_summarize_reports_a_uav_below_the_sea_surface():
     s = summarize(traj)
     assert s["min_altitude_m"] == pytest.approx([-0.8, -0.5])
     assert s["first_below_surface"] == {"t_s": 2.0, "uav": 2, "z_m": pytest.approx(-0.5)}
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n_a=st.integers(1, 4), n_s=st.integers(1, 4), n_t=st.integers(1, 6), seed=st.integers(0, 2**32 - 1),
+    names=st.lists(st.sampled_from(["a_x", "b_y", "size_m", "energy_wh"]) | st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True).filter(lambda s: s not in ("x", "y", "z")),
+                   min_size=0, max_size=3, unique=True),
+)
+def test_csv_round_trip_property(tmp_path_factory, n_a, n_s, n_t, seed, names):
+    """Any recorded trajectory comes back bit for bit (floats written with repr)."""
+    rng = np.random.default_rng(seed)
+    rec = TrajectoryRecorder(range(1, n_a + 1), range(1, n_s + 1), names)
+    for k in range(n_t):
+        assign = [int(v) if v else None for v in rng.integers(0, n_s + 1, n_a)]
+        rec.record(k * 0.1 + rng.random() * 1e-3, rng.normal(size=(n_a, 3)) * 1e3, rng.normal(size=(n_a, 3)),
+                   assign, rng.normal(size=(n_s, 3)) * 1e2, rng.normal(size=(n_s, len(names))))
+    traj = rec.trajectory()
+    p = write_trajectory_csv(tmp_path_factory.mktemp("rt") / "trajectory.csv", traj)
+    back = read_trajectory_csv(p)
+    assert back.feature_names == tuple(names) and back.ticks is None
+    for name in ("t_s", "uav_position_enu_m", "uav_velocity_enu_mps", "assignment", "usv_position_enu_m", "usv_features"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(traj, name), err_msg=name)
