@@ -90,12 +90,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(ti.inputs)} ticks, {nf} frames in {t_map:.3f} s = {nf / t_map:,.0f} frames/s")
 
     cfg = recorded_config(rec.manifest, overrides={"backend": args.backend})
+    cpu0 = time.process_time()
     rep = replay_inputs(rec.inputs, cfg, rec.feature_rules, rec.n_uav, rec.n_usv)
+    cpu = time.process_time() - cpu0
     walls = [r.diagnostics.wall_time_s for r in rep.results]
     solver = [r.diagnostics.solver_time_s for r in rep.results]
     print(f"replay through Controller ({rep.backend}): {n} ticks in {rep.wall_time_s:.2f} s = "
           f"{n / rep.wall_time_s:,.1f} ticks/s = {dur / rep.wall_time_s:.1f}x real time ({dur:.1f} s recorded)")
     print(f"  per tick wall: {_stats_ms(walls)}; solver: {_stats_ms(solver)}")
+    print(f"  CPU time of this process: {cpu:.2f} s = {cpu / n * 1e3:.2f} ms/tick -> {dur / cpu:.1f}x real time per "
+          f"CPU second (less sensitive to other jobs on the machine than the wall-clock figure)")
     overhead = rep.wall_time_s - float(np.sum(walls))
     print(f"  replay overhead outside Controller.tick: {overhead / n * 1e3:.3f} ms/tick")
     total = t_load + t_tlog + rep.wall_time_s
