@@ -109,7 +109,9 @@ class _Writer:
 
 class PymavlinkLink(VehicleLink):
     """One UAV over pymavlink. ``listen_port``: the local UDP port the autopilot sends to;
-    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out."""
+    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out. ``gate``: a lock
+    the receiver holds while it processes a datagram (arrival is stamped before it); a control
+    loop holding it keeps the receivers off the GIL while it reads states and sends setpoints."""
 
     name = "pymavlink"
 
@@ -124,8 +126,10 @@ class PymavlinkLink(VehicleLink):
         source_system: int = 245,
         source_component: int = 190,
         telemetry_rate_hz: float = 50.0,
+        gate: threading.Lock | None = None,
     ) -> None:
         super().__init__(uav_id, accel_limit_mps2)
+        self.gate = gate
         self.host, self.listen_port = host, int(listen_port)
         self.sysid = int(sysid if sysid is not None else uav_id)
         self.compid = 1
@@ -197,7 +201,7 @@ class PymavlinkLink(VehicleLink):
     # ---- receiving ---------------------------------------------------------------------------
     def _rx_loop(self) -> None:
         assert self._sock is not None and self._mav is not None
-        sock, mav = self._sock, self._mav
+        sock = self._sock
         while not self._stop.is_set():
             try:
                 data, addr = sock.recvfrom(65535)
@@ -210,24 +214,32 @@ class PymavlinkLink(VehicleLink):
                 continue
             t_mono = time.perf_counter()
             t_unix = time.time()
-            if self.frame_hook is not None and self._from_vehicle(addr):
-                try:
-                    self.frame_hook("in", data, self.sysid, t_unix)
-                except Exception:  # noqa: BLE001
-                    pass
-            if _unhandled_single_frame(data):
-                if data[5] == self.sysid:
-                    self._touch(t_mono)
+            gate = self.gate
+            if gate is None:
+                self._process(data, addr, t_mono, t_unix)
                 continue
+            with gate:
+                self._process(data, addr, t_mono, t_unix)
+
+    def _process(self, data: bytes, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        if self.frame_hook is not None and self._from_vehicle(addr):
             try:
-                msgs = mav.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
+                self.frame_hook("in", data, self.sysid, t_unix)
+            except Exception:  # noqa: BLE001
+                pass
+        if _unhandled_single_frame(data):
+            if data[5] == self.sysid:
+                self._touch(t_mono)
+            return
+        try:
+            msgs = self._mav.parse_buffer(data) or []  # type: ignore[union-attr]
+        except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
+            return
+        for msg in msgs:
+            try:
+                self._handle(msg, addr, t_mono, t_unix)
+            except Exception:  # noqa: BLE001
                 continue
-            for msg in msgs:
-                try:
-                    self._handle(msg, addr, t_mono, t_unix)
-                except Exception:  # noqa: BLE001
-                    continue
 
     def _from_vehicle(self, addr: tuple[str, int]) -> bool:
         w = self._writer
