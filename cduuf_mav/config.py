@@ -7,9 +7,11 @@ Two profiles:
   delta_max = 1e4, D_min = 1 m), with the open choices of the literal reproduction in
   ``paper/NOTES.md`` (P = [[0.5 I, I], [I, 3 I]], W3 = 0.5 V, 0.02 s period), no matched-slack
   cap and no hysteresis.
-- ``default`` (the project default): the same paper parameters plus the documented refinements
-  that make the fleet land (see ``docs/controller.md``): an explicit cap on the matched slack
-  (``matched_slack_cap``), a faster, saturating W3 and (17d) scaled by 1/kappa.
+- ``default`` (the project default): the same paper parameters and rows plus the documented
+  refinements that make the fleet land (see ``docs/controller.md``): a priced matched slack
+  (``matched_slack_weight``, (17d'')), a W3 with rate 1.0 near the USV and the literal 0.5 far
+  away (``w3_form = "blended"``) with P = [[0.6 I, I], [I, 1.8 I]] so that rate is reachable,
+  and the equivalent reformulations ``scale_17d`` and ``cbf_rhs_clip``.
 
 ``load_config(path, overrides)`` starts from the chosen profile's values, then applies the
 file's keys, then the overrides; unknown keys, wrong shapes, negative limits and a P that is
@@ -74,7 +76,7 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     w3_sat_v: float = 5.0
     # --- refinements beside the literal model (inf / 0 / False = literal) ----------------
     matched_slack_cap: float = float("inf")
-    matched_slack_weight: float = 1e5
+    matched_slack_weight: float = 1e6
     scale_17d: bool = True
     cbf_rhs_clip: bool = True
     hysteresis_rel: float = 0.0

@@ -19,7 +19,7 @@ def test_literal_profile_is_the_paper():
 def test_default_profile():
     c = load_config()
     assert c == default_config() == ControllerConfig().validate()
-    assert c.profile == "default" and c.matched_slack_weight == pytest.approx(c.l_slack * c.kappa**2)
+    assert c.profile == "default" and c.matched_slack_weight == pytest.approx(10 * c.l_slack * c.kappa**2)
     assert c.backend == "auto" and c.cbf_enabled and c.dt_s == 0.02
 
 

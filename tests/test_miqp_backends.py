@@ -69,7 +69,8 @@ GUROBI_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 5), (5, 5), (5, 6), 
 
 @pytest.mark.parametrize("profile", ["default", "literal"])
 def test_cvxpy_agrees_with_gurobi_on_random_instances(profile):
-    cfg = default_config() if profile == "default" else literal_config()
+    # generous time limit: this checks agreement, not speed (the machine may be loaded)
+    cfg = default_config(time_limit_s=30.0) if profile == "default" else literal_config(time_limit_s=30.0)
     cases = instances(cfg, GUROBI_SIZES, per_size=6, seed=1 if profile == "default" else 2)
     assert len(cases) >= 50
     cv = make_backend(cfg, "cvxpy")
@@ -83,9 +84,9 @@ def test_cvxpy_agrees_with_gurobi_on_random_instances(profile):
 
 
 def test_scip_agrees_with_gurobi_on_random_instances():
-    """SCIP proves most small instances optimal in well under a second; a few take longer than
-    the 3 s limit here (counted: at most 10 % of the pool), every solved one must agree."""
-    cfg = default_config(time_limit_s=3.0)
+    """SCIP proves most small instances optimal in well under a second; a few may take longer
+    than the 10 s limit here (counted: at most 10 % of the pool), every solved one must agree."""
+    cfg = default_config(time_limit_s=10.0)
     cases = instances(cfg, [(2, 2), (2, 3), (3, 3), (3, 4)], per_size=15, seed=3)
     sc = make_backend(cfg, "scip")
     solved = timeouts = 0

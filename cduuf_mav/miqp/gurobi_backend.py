@@ -40,6 +40,8 @@ class GurobiBackend:
         self.cfg = config
         self._shape: tuple | None = None
         self._m_key: bytes | None = None
+        self._start: list[float] | None = None
+        self.mip_start = True
         self.builds = 0
         try:
             self.env = gp.Env(empty=True)
@@ -119,6 +121,7 @@ class GurobiBackend:
         self.model = m
         self._shape = self._shape_key(prob)
         self._m_key = None
+        self._start = None
         self.builds += 1
 
     @staticmethod
@@ -188,6 +191,8 @@ class GurobiBackend:
             vals = fix.ravel().tolist()
             m.setAttr("LB", self.al_flat, vals)
             m.setAttr("UB", self.al_flat, vals)
+        elif self._start is not None:  # MIP start: the previous tick's assignment
+            m.setAttr("Start", self.al_flat, self._start)
         t_upd = time.perf_counter() - t0
         try:
             m.optimize()
@@ -202,6 +207,8 @@ class GurobiBackend:
             u = np.array(m.getAttr("X", self.u_flat)).reshape(prob.n_a, 3)
             d = np.array(m.getAttr("X", [v for row in self.d for v in row])).reshape(prob.n_a, prob.n_s)
             al = np.array(m.getAttr("X", self.al_flat)).reshape(prob.n_s, prob.n_a)
+            if fixed_assignment is None and self.mip_start:
+                self._start = np.round(al).ravel().tolist()
             return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.ObjVal),
                             solver_time_s=runtime, extra=extra)
         if st in (GRB.INFEASIBLE, GRB.INF_OR_UNBD):

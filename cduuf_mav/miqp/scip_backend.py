@@ -66,7 +66,10 @@ class ScipBackend:
             return t
         self.tu = [[epi(v, f"tu_{i}_{a}") for a, v in enumerate(row)] for i, row in enumerate(self.u)]
         self.td = [[epi(v, f"td_{i}_{j}") for j, v in enumerate(row)] for i, row in enumerate(self.d)]
-        self.ts = [epi(v, f"ts_{i}") for i, v in enumerate(self.s)]
+        # the heavily priced matched slack: t >= (sqrt(w) s)^2 with cost 1, so that the epigraph's
+        # feasibility tolerance is not multiplied by w = 1e6 in the objective
+        rw = float(np.sqrt(prob.w_match))
+        self.ts = [epi(rw * v, f"ts_{i}") for i, v in enumerate(self.s)]
         self.clf = [[m.addCons(scip.quicksum(0.0 * v for v in self.u[i]) - self.d[i][j] <= 0.0, name=f"clf_{i}_{j}")
                      for j in range(n_s)] for i in range(n_a)]
         self.cbf = []
@@ -100,7 +103,7 @@ class ScipBackend:
     @staticmethod
     def _shape_key(prob: TickProblem) -> tuple:
         return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-                prob.kappa, prob.delta_max, prob.has_soft_cap)
+                prob.kappa, prob.delta_max, prob.has_soft_cap, prob.w_match)
 
     def _update(self, prob: TickProblem, fixed: np.ndarray | None) -> None:
         m = self.model
@@ -139,7 +142,7 @@ class ScipBackend:
         if key != self._m_key:
             obj = scip.quicksum(t for row in self.tu for t in row)
             obj += scip.quicksum(prob.l_slack * self.td[i][j] for i in range(n_a) for j in range(n_s) if prob.m[j, i])
-            obj += scip.quicksum(prob.w_match * t for t in self.ts)
+            obj += scip.quicksum(self.ts)
             obj += scip.quicksum(prob.c_assign * self.al[j][i] for j in range(n_s) for i in range(n_a) if not prob.m[j, i])
             m.setObjective(obj, "minimize")
             self._m_key = key

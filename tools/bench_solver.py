@@ -1,0 +1,114 @@
+"""Per-tick wall time of the control tick on each MIQP backend (a benchmark, not a test).
+
+Records the fleet snapshots of one closed-loop run of a paper scenario (5 UAVs x 6 USVs by
+default; gurobi in the loop), then replays the same snapshots through a fresh Controller on each
+backend and prints, per backend: tick wall time (median, p95, max), the solver's own reported
+runtime, and the share of the tick spent outside the solver (problem set-up, model update,
+switch checks' overhead, Python). SCIP and cvxpy are slower, so they replay every k-th snapshot
+(``--max-ticks``).
+
+    python tools/bench_solver.py [--scenario paper-sinusoid] [--seed 0] [--profile default]
+                                 [--backends gurobi,scip,cvxpy] [--max-ticks 1501,120,300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from cduuf_mav.config import load_config
+from cduuf_mav.controller import Controller
+from cduuf_mav.fleet import FleetSnapshot
+from cduuf_mav.scenario import load_scenario
+
+
+def record(scenario: str, seed: int, profile: str, duration: float | None) -> tuple[list[FleetSnapshot], object, object]:
+    """Fly the scenario once (gurobi) and return every tick's snapshot."""
+    sc = load_scenario(scenario)
+    cfg = load_config(overrides={**sc.controller, "profile": profile, "backend": "gurobi"})
+    n_a, n_s = len(sc.uavs), len(sc.usvs)
+    ctl = Controller(cfg, sc.feature_rules, n_a, n_s)
+    q, p = sc.uav_initial_states(seed)
+    fa = sc.uav_feature_matrix()
+    xi = np.array([u.accel_limit_mps2 for u in sc.uavs])
+    snaps = []
+    steps = int(round((duration or sc.duration_s) / cfg.dt_s))
+    for k in range(steps + 1):
+        t = k * cfg.dt_s
+        eta, nu, tau = sc.usv_states(t)
+        snap = FleetSnapshot(
+            t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
+            uav_features=fa, uav_accel_limit_mps2=xi, usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta,
+            usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau, usv_features=sc.usv_feature_matrix(t),
+            usv_available=~sc.usv_silent(t),
+        )
+        snaps.append(snap)
+        u = ctl.tick(snap).accel_enu_mps2
+        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
+    return snaps, sc, cfg
+
+
+def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip_start: bool = True) -> dict:
+    """Replay ``snaps`` (every k-th, at most ``max_ticks``) through a Controller on ``backend``."""
+    cfg_b = load_config(overrides={**{k: getattr(cfg, k) for k in cfg.__struct_fields__}, "backend": backend})
+    ctl = Controller(cfg_b, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    stride = max(1, int(np.ceil(len(snaps) / max_ticks)))
+    chosen = snaps[::stride][:max_ticks]
+    if hasattr(ctl._backend, "mip_start"):
+        ctl._backend.mip_start = mip_start
+    ctl.tick(chosen[0])  # the first tick builds the model: reported apart
+    build = []
+    t0 = time.perf_counter()
+    ctl2 = Controller(cfg_b, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    ctl2.tick(chosen[0])
+    build.append(time.perf_counter() - t0)
+    wall, solver, setup, statuses = [], [], [], {}
+    for snap in chosen[1:]:
+        t1 = time.perf_counter()
+        ctl.problem(snap)
+        setup.append(time.perf_counter() - t1)
+        r = ctl.tick(snap)
+        wall.append(r.diagnostics.wall_time_s)
+        solver.append(r.diagnostics.solver_time_s)
+        statuses[r.diagnostics.status] = statuses.get(r.diagnostics.status, 0) + 1
+    w, s = np.array(wall) * 1e3, np.array(solver) * 1e3
+    return dict(backend=ctl.backend_name, ticks=len(wall), stride=stride, first_tick_ms=build[0] * 1e3,
+                median=np.median(w), p95=np.percentile(w, 95), max=w.max(), solver_median=np.median(s),
+                solver_p95=np.percentile(s, 95), outside_share=1.0 - s.sum() / w.sum(),
+                setup_median=np.median(setup) * 1e3, statuses=statuses, switches=ctl.counters.get("switches", 0),
+                switch_checks=ctl.counters.get("switch_checks", 0))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="paper-sinusoid")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--profile", default="default", choices=["default", "literal"])
+    ap.add_argument("--duration", type=float, default=None, help="override the scenario's duration_s")
+    ap.add_argument("--backends", default="gurobi,scip,cvxpy")
+    ap.add_argument("--max-ticks", default="1501,120,300", help="per backend, same order as --backends")
+    ap.add_argument("--no-mip-start", action="store_true", help="gurobi: no MIP start from the previous tick")
+    args = ap.parse_args(argv)
+    backends = args.backends.split(",")
+    limits = [int(x) for x in args.max_ticks.split(",")]
+    limits += [limits[-1]] * (len(backends) - len(limits))
+    snaps, sc, cfg = record(args.scenario, args.seed, args.profile, args.duration)
+    print(f"{args.scenario} seed {args.seed} profile {args.profile}: {snaps[0].n_uav} UAVs x {snaps[0].n_usv} USVs, "
+          f"{len(snaps)} recorded ticks (dt {cfg.dt_s} s)")
+    print(f"{'backend':8} {'ticks':>5} {'first':>8} {'median':>8} {'p95':>8} {'max':>8} {'solver med':>10} "
+          f"{'solver p95':>10} {'outside':>8} {'setup':>6}  (ms; outside = share of tick wall time not in the solver)")
+    for b, lim in zip(backends, limits):
+        r = bench(b, snaps, sc, cfg, lim, mip_start=not args.no_mip_start)
+        print(f"{r['backend']:8} {r['ticks']:5d} {r['first_tick_ms']:8.1f} {r['median']:8.2f} {r['p95']:8.2f} "
+              f"{r['max']:8.1f} {r['solver_median']:10.2f} {r['solver_p95']:10.2f} {r['outside_share']:8.1%} "
+              f"{r['setup_median']:6.2f}  every {r['stride']}th tick; {r['statuses']}; switches {r['switches']}, "
+              f"switch checks {r['switch_checks']}")
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
