@@ -183,9 +183,8 @@ def snapshot_to_dict(snap: FleetSnapshot, tick: int) -> dict[str, Any]:
 
 
 def _arr(x: Any, shape: tuple[int, ...]) -> np.ndarray:
-    a = np.array([[np.nan if v is None else v for v in row] for row in x] if len(shape) == 2 else
-                 [np.nan if v is None else v for v in x], dtype=float)
-    return a.reshape(shape)
+    """Nested lists -> float array of ``shape``; ``None`` (a recorded non-finite) becomes NaN."""
+    return np.array(x, dtype=float).reshape(shape)
 
 
 def snapshot_from_dict(d: Mapping[str, Any]) -> FleetSnapshot:
