@@ -460,10 +460,10 @@ class GroundStation:
                 reason = "time limit"
                 break
         self._end_mission()
-        self._emit("end", reason=reason, landed=len(detector.down), ticks=k, min_distance_m=min_dist,
+        self._emit("end", reason=reason, landed=len(detector.down), ticks=len(timings), min_distance_m=min_dist,
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
-                          fallback_counts, sorted(lost_ever), k)
+                          fallback_counts, sorted(lost_ever), len(timings))
 
     def _brake(self, snap: FleetSnapshot, exc: Exception) -> TickResult:
         """The safe command if ``Controller.tick`` ever raised: brake every UAV within its limit."""
