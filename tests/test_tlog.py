@@ -190,3 +190,42 @@ def test_a_clock_step_of_days_is_a_jump_and_a_bad_length_near_the_end_is_corrupt
     res = read_tlog(path)
     assert not res.truncated and res.corrupt
     assert len(res.frames) == 29 and res.frames[-1].data == fr[29]
+
+
+def test_reader_never_raises_on_damaged_bytes(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Random flips, cuts and insertions: the reader returns, and every frame it returns is whole
+    and CRC-valid (fuzzed with hypothesis)."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    fr = _frames(25, sysid=2) + _frames(25, sysid=3)
+    good = b"".join(struct.pack(">Q", T0_US + k * 10_000) + b for k, b in enumerate(fr))
+    folder = tmp_path_factory.mktemp("fuzz")
+
+    edit = st.tuples(st.sampled_from(["flip", "cut", "insert", "delete"]), st.integers(0, len(good) - 1),
+                     st.binary(min_size=1, max_size=40))
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(st.lists(edit, min_size=1, max_size=6))
+    def check(edits: list[tuple[str, int, bytes]]) -> None:
+        data = bytearray(good)
+        for kind, at, blob in edits:
+            at = min(at, max(0, len(data) - 1))
+            if kind == "flip" and data:
+                data[at] ^= blob[0] or 1
+            elif kind == "cut":
+                data = data[:at]
+            elif kind == "insert":
+                data[at:at] = blob
+            elif kind == "delete":
+                del data[at : at + len(blob)]
+        path = folder / "f.tlog"
+        path.write_bytes(bytes(data))
+        res = read_tlog(path)
+        assert res.bytes_used <= len(data)
+        for f in res.frames:
+            assert crc_ok(f.data) in (True, None)
+            assert f.data in bytes(data)
+        assert len(res.frames) <= len(fr)
+
+    check()
