@@ -22,7 +22,8 @@ from LOCAL_POSITION_NED / GLOBAL_POSITION_INT at --tick-hz. --live re-emits the 
 frames over UDP at recorded pace instead (for QGroundControl / MAVProxy on --udp).
 
 Exit status: 0 replayed; 1 with --check and decisions differ; 2 bad input; 3 the recording was
-damaged (truncated / corrupt) and only the readable part was replayed."""
+damaged (truncated / corrupt) and only the readable part was replayed; 130 stopped by Ctrl-C or
+SIGTERM (the ticks replayed so far are written)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,7 +198,9 @@ def _main(args: argparse.Namespace, interrupted: threading.Event) -> int:
     for issue in run.issues:
         print(f"cduuf replay: {'error' if run.damaged else 'warning'}: {issue}", file=sys.stderr)
     s = run.summary()
-    out = args.out if args.out is not None else Path("runs") / f"replay-{Path(args.recording).resolve().name}"
+    src = Path(args.recording).resolve()
+    name = src.parent.name if src.name == "recording" else src.stem
+    out = args.out if args.out is not None else Path("runs") / f"replay-{name}"
     paths = write_outputs(run, out, figures=not args.no_figures)
     sp = s["setpoint_diff_mps2"]
     print(f"replayed {s['ticks']} ticks ({s['recorded_duration_s']:.1f} s recorded) of {run.source} on {s['backend']}"
