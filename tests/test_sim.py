@@ -176,12 +176,15 @@ def test_cduuf_sim_writes_the_run_folder(tmp_path, capsys):
         (["--scenario", "paper-circles", "--set", "dt_s=-1"], "dt_s"),
         (["--scenario", "paper-circles", "--set", "novalue"], "key=value"),
         (["--scenario", "paper-circles", "--duration", "-1"], "--duration"),
+        (["--scenario", "paper-circles", "--out", "{tmp}/afile/run"], "not a directory"),
     ],
 )
 def test_cduuf_sim_bad_input_is_a_clear_error(argv, needle, capsys, tmp_path):
     from cduuf_mav.commands.sim import main
 
-    rc = main(argv + ["--out", str(tmp_path / "x"), "--no-progress"])
+    (tmp_path / "afile").write_text("")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    rc = main(argv + ([] if "--out" in argv else ["--out", str(tmp_path / "x")]) + ["--no-progress"])
     assert rc == 2
     assert needle in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

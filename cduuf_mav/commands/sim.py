@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -68,6 +69,19 @@ def _stop_on_signals() -> Iterator[threading.Event]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+def _unwritable(out: Path) -> str | None:
+    """Why the run folder ``out`` could not be created or written, or None (checked before the
+    run, so a bad --out fails at once)."""
+    p = out.absolute()
+    while not p.exists():
+        p = p.parent
+    if not p.is_dir():
+        return f"{p} is not a directory"
+    if not os.access(p, os.W_OK | os.X_OK):
+        return f"{p} is not writable"
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cduuf sim", description=DESCRIPTION,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -115,6 +129,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         return 2
     seed = scenario.uav_start.default_seed if args.seed is None else args.seed
     out = args.out if args.out is not None else Path("runs") / f"sim-{scenario.name}-seed{seed}"
+    problem = _unwritable(out)
+    if problem:
+        print(f"cduuf sim: cannot write the run folder {out}: {problem}", file=sys.stderr)
+        return 2
 
     def check_stop(snap: object, result: object) -> None:
         if stop.is_set():
@@ -127,8 +145,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         print("cduuf sim: interrupted, nothing written", file=sys.stderr)
         return 130
     summary = res.summary()
-    paths = write_run(out, res.trajectory, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
-                      title=f"{scenario.name} seed {seed}")
+    try:
+        paths = write_run(out, res.trajectory, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
+                          title=f"{scenario.name} seed {seed}")
+    except OSError as exc:
+        print(f"cduuf sim: cannot write the run folder {out}: {exc}", file=sys.stderr)
+        return 1
     print(f"scenario {scenario.name}  seed {seed}  profile {config.profile}  cbf {config.cbf_enabled}"
           f"  dt {config.dt_s} s  wall {res.wall_time_s:.1f} s")
     print(format_summary(summary))
