@@ -278,5 +278,11 @@ def main(argv: list[str]) -> int:
         print(summary_text)
         print(f"run folder: {out}")
     elif status != 130:
+        try:
+            tail = [ln for ln in (logs / "gcs.log").read_text(errors="replace").splitlines() if ln.strip()][-5:]
+        except OSError:
+            tail = []
+        for ln in tail:
+            print(f"  gcs: {ln}", file=sys.stderr)
         print(f"cduuf up: no summary; see the logs in {logs}", file=sys.stderr)
     return status
