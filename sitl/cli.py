@@ -174,7 +174,8 @@ def main(argv: list[str]) -> int:
         log.info("UAV instance %d sysid %d: api %s:%d -> %s:%d%s", cfg.instance, 1 + cfg.instance,
                  *lk[0].local, *lk[0].remote,
                  f", gcs {lk[1].local[1]} -> {lk[1].remote[0]}:{lk[1].remote[1]}" if len(lk) > 1 else "")
-    signal.signal(signal.SIGTERM, lambda *_: host.request_stop())
+    for sig in (signal.SIGTERM, signal.SIGINT):  # SIGINT too: a shell may have left it ignored
+        signal.signal(sig, lambda *_: host.request_stop())
     try:
         host.run(args.duration)
     except KeyboardInterrupt:

@@ -125,3 +125,17 @@ def test_scenario_features_limits_and_options_reach_the_configs():
         assert dict(c.features) == u.features and c.accel_limit_mps2 == u.accel_limit_mps2
         assert c.position_enu_m[2] == 0.0 and c.params == {"COM_OF_LOSS_T": 0.4}
         assert c.disturbance.wind_acc_mps2 == (0.1, 0.0, 0.0) and c.datum == tuple(sc.datum)
+
+
+def test_cli_stops_cleanly_on_sigint():
+    c = Client(API_REMOTE + 20, sysid=21)
+    p = _spawn("--instance", "20", "--api-remote-base", str(API_REMOTE), "--api-local-base", str(API_LOCAL),
+               "--gcs-port", "0")
+    try:
+        c.expect("HEARTBEAT", 10.0)
+        p.send_signal(signal.SIGINT)
+        assert p.wait(10) == 0
+        assert "Traceback" not in p.stderr.read()
+    finally:
+        _kill(p)
+        c.close()
