@@ -119,13 +119,13 @@ class RunOutcome:
 
 
 def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
-              frame_hook: Any = None, gate: threading.Lock | None = None) -> VehicleLink:
+              frame_hook: Any = None) -> VehicleLink:
     """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
-    ``host:port``. ``gate``: see :class:`~cduuf_mav.vehicle_link.pymavlink_link.PymavlinkLink`."""
+    ``host:port``."""
     if kind == "pymavlink":
         from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
 
-        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook, gate=gate)
+        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook)
     if kind == "mavsdk":
         from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
 
@@ -186,7 +186,6 @@ class GroundStation:
         self.param_sources: dict[int, dict[str, tuple[float, str]]] = {}
         self.stop_event = threading.Event()
         self._closed = False
-        self._gate = threading.Lock()  # held while reading states and sending: receivers wait (docs/gcs.md)
 
     # ---- events -------------------------------------------------------------------------------
     def _emit(self, event: str, **fields: Any) -> None:
@@ -222,7 +221,7 @@ class GroundStation:
                 (rec.mavlink_in if direction == "in" else rec.mavlink_out)(data, sysid, t)
         self.publisher = GcsPublisher(self.session, s.fleet)
         self.links = [
-            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook, self._gate)
+            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook)
             for uid in self.uav_ids
         ]
         self._emit("connecting", link=s.link, ports=[s.api_port_base + k for k in range(self.n_uav)])
@@ -382,20 +381,19 @@ class GroundStation:
             t0 = time.perf_counter()
             now_unix = time.time()
             t_mission = now_unix - epoch
-            # ---- snapshot (receivers gated off) ----
-            with self._gate:
-                inputs = []
-                newest = -math.inf
-                for i, ln in enumerate(self.links):
-                    smp = ln.latest_sample()
-                    st = ln.status()
-                    if smp is None:
-                        raise GcsError(f"UAV {ln.uav_id}: no state sample ever received")
-                    newest = max(newest, smp.t_recv_mono_s)
-                    inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], float(self.uav_limits[i]), st.offboard))
-                fv = self.fleet_view.snapshot(now_unix)
-                snap, _ages = build_snapshot(t_mission, now_unix, self.uav_ids, inputs, self.uav_features,
-                                             self.uav_limits, fv, s.stale)
+            # ---- snapshot ----
+            inputs = []
+            newest = -math.inf
+            for i, ln in enumerate(self.links):
+                smp = ln.latest_sample()
+                st = ln.status()
+                if smp is None:
+                    raise GcsError(f"UAV {ln.uav_id}: no state sample ever received")
+                newest = max(newest, smp.t_recv_mono_s)
+                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], float(self.uav_limits[i]), st.offboard))
+            fv = self.fleet_view.snapshot(now_unix)
+            snap, _ages = build_snapshot(t_mission, now_unix, self.uav_ids, inputs, self.uav_features,
+                                         self.uav_limits, fv, s.stale)
             t1 = time.perf_counter()
             # ---- solve ----
             try:
@@ -405,15 +403,14 @@ class GroundStation:
             t2 = time.perf_counter()
             # ---- send ----
             acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(self.n_uav, 3)
-            with self._gate:
-                t3 = t2
-                for i, ln in enumerate(self.links):
-                    if snap.uav_controlled[i]:
-                        a = np.clip(np.nan_to_num(acc[i]), -self.uav_limits[i], self.uav_limits[i])
-                        t3 = ln.send_accel_enu(a)
-                        last_accel[i] = a
-                    else:
-                        last_accel[i] = 0.0
+            t3 = t2
+            for i, ln in enumerate(self.links):
+                if snap.uav_controlled[i]:
+                    a = np.clip(np.nan_to_num(acc[i]), -self.uav_limits[i], self.uav_limits[i])
+                    t3 = ln.send_accel_enu(a)
+                    last_accel[i] = a
+                else:
+                    last_accel[i] = 0.0
             d = result.diagnostics
             timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s)))
             if s.align_to_telemetry:

@@ -109,9 +109,7 @@ class _Writer:
 
 class PymavlinkLink(VehicleLink):
     """One UAV over pymavlink. ``listen_port``: the local UDP port the autopilot sends to;
-    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out. ``gate``: a lock
-    the receiver holds while it processes a datagram (arrival is stamped before it); a control
-    loop holding it keeps the receivers off the GIL while it reads states and sends setpoints."""
+    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out."""
 
     name = "pymavlink"
 
@@ -126,10 +124,8 @@ class PymavlinkLink(VehicleLink):
         source_system: int = 245,
         source_component: int = 190,
         telemetry_rate_hz: float = 50.0,
-        gate: threading.Lock | None = None,
     ) -> None:
         super().__init__(uav_id, accel_limit_mps2)
-        self.gate = gate
         self.host, self.listen_port = host, int(listen_port)
         self.sysid = int(sysid if sysid is not None else uav_id)
         self.compid = 1
@@ -214,12 +210,7 @@ class PymavlinkLink(VehicleLink):
                 continue
             t_mono = time.perf_counter()
             t_unix = time.time()
-            gate = self.gate
-            if gate is None:
-                self._process(data, addr, t_mono, t_unix)
-                continue
-            with gate:
-                self._process(data, addr, t_mono, t_unix)
+            self._process(data, addr, t_mono, t_unix)
 
     def _process(self, data: bytes, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
         if self.frame_hook is not None and self._from_vehicle(addr):
