@@ -65,7 +65,7 @@ def _stop(p: subprocess.Popen) -> None:
 
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
-        align: bool = True) -> dict:
+        align: bool = True, switch_interval_s: float = 0.0005) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -81,7 +81,8 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     usv = None
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
-                           linger_s=1e9, align_to_telemetry=align)  # fly the whole time limit
+                           linger_s=1e9, align_to_telemetry=align,
+                           switch_interval_s=switch_interval_s)  # fly the whole time limit
     recorder = None
     if record:
         from cduuf_mav.recording import Recorder
@@ -113,7 +114,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     period = 1.0 / rate_hz
     gcs_proc = (built - start) + model + (sent - solved)
     res = {
-        "scenario": scenario_name, "recording": record, "align": align, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -145,15 +146,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="mission seconds (default: the scenario's duration)")
     ap.add_argument("--record", action="store_true", help="record (tlog + MCAP) as cduuf gcs does by default")
     ap.add_argument("--no-align", action="store_true", help="do not phase-align the ticks to the telemetry")
+    ap.add_argument("--switch-interval", type=float, default=0.0005, metavar="S",
+                    help="interpreter thread switch interval during the loop (default 0.0005; Python's is 0.005)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
-    res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align)
+    res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
-          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts)")
+          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),
