@@ -82,6 +82,9 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     hysteresis_rel: float = 0.0
     verify_switches: bool = True
     cbf_enabled: bool = True
+    surface_barrier: bool = True
+    surface_z_m: float = -0.05
+    surface_gamma_per_s: float = 1.0
     # --- control tick ----------------------------------------------------------------------
     dt_s: float = 0.02
     backend: Backend = "auto"
@@ -111,7 +114,7 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight"):
+        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight", "surface_gamma_per_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -153,6 +156,7 @@ _LITERAL: dict[str, Any] = {
     "scale_17d": False,
     "cbf_rhs_clip": False,
     "hysteresis_rel": 0.0,
+    "surface_barrier": False,
 }
 
 

@@ -46,6 +46,20 @@ from cduuf_mav.miqp.problem import Solution, TickProblem
 log = logging.getLogger(__name__)
 
 
+def surface_lower_bound(q: np.ndarray, p: np.ndarray, xi: np.ndarray, z_floor: float, gamma: float) -> np.ndarray:
+    """Lower bound on u_z (m/s^2) from the surface barrier h = 2 xi (z - z_floor) - v_z^2 (the
+    paper's (15) with the sea surface as the obstacle, D_min = 0), h-dot >= -gamma h, applied
+    while descending (v_z < 0): u_z >= xi - gamma h / (2 |v_z|), clipped to [-xi, xi] so the
+    row can always be met. A linear gamma lets the UAV settle on the surface exponentially
+    (|v_z| <= gamma (z - z_floor)); the paper's eps h^3 would stall it centimetres above."""
+    vz = p[:, 2]
+    h = 2.0 * xi * (q[:, 2] - z_floor) - vz**2
+    desc = vz < -1e-9
+    lb = np.full(len(vz), -np.inf)
+    lb[desc] = xi[desc] - gamma * h[desc] / (2.0 * -vz[desc])
+    return np.clip(lb, -xi, xi)
+
+
 class InvalidInput(ValueError):
     """A snapshot the controller cannot use (shape or non-finite value)."""
 
@@ -165,6 +179,8 @@ class Controller:
             available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
             matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
             w_match=cfg.matched_slack_weight,
+            u_lb_z=surface_lower_bound(qa, pa, xi, cfg.surface_z_m, cfg.surface_gamma_per_s)
+            if cfg.surface_barrier else None,
         )
 
     # ---- the tick --------------------------------------------------------------------------------

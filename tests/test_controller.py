@@ -229,7 +229,7 @@ def _fly(sc, cfg, seed, duration=None):
     q, p = sc.uav_initial_states(seed)
     dt = cfg.dt_s
     steps = int(round((duration or sc.duration_s) / dt))
-    errs, statuses, mind = [], set(), np.inf
+    errs, statuses, mind, minz = [], set(), np.inf, np.inf
     for k in range(steps + 1):
         t = k * dt
         snap = scenario_snapshot(sc, t, q, p)
@@ -242,9 +242,11 @@ def _fly(sc, cfg, seed, duration=None):
         errs.append([np.linalg.norm(q[i] - snap.usv_position_enu_m[a - 1]) for i, a in enumerate(r.assignment)])
         d = np.linalg.norm(q[:, None] - q[None], axis=2)
         mind = min(mind, np.min(d[np.triu_indices(len(q), 1)]))
+        minz = min(minz, float(np.min(q[:, 2])))
         u = r.accel_enu_mps2
         q, p = q + p * dt + 0.5 * u * dt * dt, p + u * dt
     final = np.max(np.array(errs)[-int(2.0 / dt):], axis=0)  # max over the final 2 s
+    _fly.minz = minz
     return final, mind, statuses, ctl.counters
 
 
@@ -257,6 +259,7 @@ def test_default_profile_lands(name):
     assert np.max(final) < 0.05, final
     assert mind > cfg.d_min_m
     assert counters["switches"] <= 6
+    assert _fly.minz >= cfg.surface_z_m - 1e-3  # the surface barrier: nobody dives under the sea
 
 
 def test_literal_profile_shows_the_papers_plateau(sin):
@@ -265,3 +268,32 @@ def test_literal_profile_shows_the_papers_plateau(sin):
     final, mind, statuses, _ = _fly(sin, literal_config(), seed=0, duration=25.0)
     assert statuses == {"optimal"} and mind > 1.0
     assert 0.5 < final[4] < 1.2
+
+
+def test_surface_barrier_bound():
+    from cduuf_mav.controller import surface_lower_bound
+
+    xi = np.full(4, 10.0)
+    q = np.array([[0, 0, 25.0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 0.2]])
+    p = np.array([[0, 0, -5.0], [0, 0, -4.0], [0, 0, 2.0], [0, 0, -0.1]])
+    lb = surface_lower_bound(q, p, xi, 0.0, 1.0)
+    assert lb[0] == -10.0  # far up: no bound
+    # h = 2*10*1 - 16 = 4; u_z >= 10 - 4/8 = 9.5: brake almost fully
+    assert lb[1] == pytest.approx(9.5)
+    assert lb[2] == -10.0  # climbing: no bound
+    assert lb[3] == pytest.approx(10 - (4 - 0.01) / 0.2)  # gentle: -9.95 (h-dot >= -h allows it)
+    # the controller applies it: a UAV falling fast just above the surface must brake
+    ctl = Controller(default_config(), PAPER_FEATURES, 1, 1)
+    snap = FleetSnapshot(
+        t_s=0.0, uav_ids=(1,), uav_position_enu_m=np.array([[3.0, 0, 1.0]]),
+        uav_velocity_enu_mps=np.array([[0.0, 0, -4.0]]), uav_features=np.array([[0.3, 70]]),
+        uav_accel_limit_mps2=np.array([10.0]), usv_ids=(1,), usv_position_enu_m=np.zeros((1, 3)),
+        usv_velocity_enu_mps=np.zeros((1, 3)), usv_accel_enu_mps2=np.zeros((1, 3)),
+        usv_features=np.array([[1.0, 200]]),
+    )
+    r = ctl.tick(snap)
+    h = 2 * 10 * (1.0 + 0.05) - 16
+    assert r.diagnostics.status == "optimal"
+    assert r.accel_enu_mps2[0, 2] >= 10 - h / 8 - 1e-6
+    lit = Controller(literal_config(), PAPER_FEATURES, 1, 1).problem(snap)
+    assert lit.u_lb_z is None  # not in the literal profile

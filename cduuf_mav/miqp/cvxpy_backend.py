@@ -50,13 +50,15 @@ class CvxpyBackend:
         alpha = cp.Variable((n_s, n_a), boolean=True, name="alpha")
         self.B = [cp.Parameter((n_s, 3), name=f"b{i}") for i in range(n_a)]
         self.clf_rhs = cp.Parameter((n_a, n_s), name="clf_rhs")
-        self.xi = cp.Parameter((n_a, 3), nonneg=True, name="xi")
+        self.ub = cp.Parameter((n_a, 3), name="u_ub")
+        self.lb = cp.Parameter((n_a, 3), name="u_lb")
         self.ctl = cp.Parameter(n_a, name="controlled")
         self.avail = cp.Parameter((n_s, n_a), nonneg=True, name="available")
         self.pi = cp.Parameter((n_s, n_a), nonneg=True, name="pi")
         self.sqrt_m = cp.Parameter((n_a, n_s), nonneg=True, name="sqrt_lM")
         cons = [
-            cp.abs(u) <= self.xi,  # (17g)
+            u <= self.ub,  # (17g), and the surface barrier's bound on u_z
+            u >= self.lb,
             delta <= dm,  # (17h)
             cp.sum(alpha, axis=0) == self.ctl,  # (17e)
             cp.sum(alpha, axis=1) <= 1,  # (17f)
@@ -116,7 +118,7 @@ class CvxpyBackend:
         for i in range(prob.n_a):
             self.B[i].value = prob.clf_b[i]
         self.clf_rhs.value = prob.clf_rhs
-        self.xi.value = np.repeat(np.where(prob.controlled, prob.xi, 0.0)[:, None], 3, axis=1)
+        self.lb.value, self.ub.value = prob.u_bounds()
         self.ctl.value = prob.controlled.astype(float)
         self.avail.value = np.repeat(prob.available.astype(float)[:, None], prob.n_a, axis=1)
         self.pi.value = prob.pi.astype(float)

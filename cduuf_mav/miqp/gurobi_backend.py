@@ -133,10 +133,9 @@ class GurobiBackend:
     def _update(self, prob: TickProblem) -> None:
         m = self.model
         n_a, n_s = prob.n_a, prob.n_s
-        xi = np.where(prob.controlled, prob.xi, 0.0)
-        ub = np.repeat(xi, 3)
-        m.setAttr("LB", self.u_flat, (-ub).tolist())
-        m.setAttr("UB", self.u_flat, ub.tolist())
+        lb, ub = prob.u_bounds()
+        m.setAttr("LB", self.u_flat, lb.ravel().tolist())
+        m.setAttr("UB", self.u_flat, ub.ravel().tolist())
         b = prob.clf_b
         for i in range(n_a):
             ui = self.u[i]

@@ -49,6 +49,7 @@ class TickProblem:
     scale_17d: bool = False
     cbf_enabled: bool = True
     w_match: float = 0.0
+    u_lb_z: np.ndarray | None = None  # (n_a,) lower bound on u_z (surface barrier), None = -xi
 
     @property
     def n_a(self) -> int:
@@ -74,6 +75,16 @@ class TickProblem:
     def has_soft_cap(self) -> bool:
         return self.w_match > 0
 
+    def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lb, ub), each (n_a, 3): |u| <= xi (17g), 0 for uncontrolled UAVs, and the surface
+        barrier's lower bound on u_z where given (always within [-xi, xi])."""
+        xi = np.where(self.controlled, self.xi, 0.0)
+        ub = np.repeat(xi[:, None], 3, axis=1)
+        lb = -ub.copy()
+        if self.u_lb_z is not None:
+            lb[:, 2] = np.clip(np.where(self.controlled, self.u_lb_z, 0.0), -xi, xi)
+        return lb, ub
+
     def n_variables(self) -> int:
         """3 n_a + 2 n_a n_s (+ n_a with the priced matched slack), as counted by the
         size-limited gurobipy licence."""
@@ -97,11 +108,10 @@ class TickProblem:
         """Largest violation of (17b)-(17h) at the point, in the rows' own units (17d unscaled
         divided by kappa, i.e. in slack units); alpha must be 0/1 (rounded by the caller)."""
         viol = [0.0]
-        xi = self.xi[:, None]
-        viol.append(float(np.max(np.abs(u) - xi)))
+        lb, ub = self.u_bounds()
+        viol.append(float(np.max(u - ub)))
+        viol.append(float(np.max(lb - u)))
         ctl = self.controlled
-        if np.any(~ctl):
-            viol.append(float(np.max(np.abs(u[~ctl]))))
         viol.append(float(np.max(-delta)))
         viol.append(float(np.max(delta - self.delta_max)))
         lhs = np.einsum("ija,ia->ij", self.clf_b, u) - delta

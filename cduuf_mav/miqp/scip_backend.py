@@ -109,11 +109,11 @@ class ScipBackend:
         m = self.model
         m.freeTransform()
         n_a, n_s = prob.n_a, prob.n_s
-        xi = np.where(prob.controlled, prob.xi, 0.0)
+        lb, ub = prob.u_bounds()
         for i in range(n_a):
             for a in range(3):
-                m.chgVarLb(self.u[i][a], -float(xi[i]))
-                m.chgVarUb(self.u[i][a], float(xi[i]))
+                m.chgVarLb(self.u[i][a], float(lb[i, a]))
+                m.chgVarUb(self.u[i][a], float(ub[i, a]))
             for j in range(n_s):
                 c = self.clf[i][j]
                 for a in range(3):
