@@ -141,3 +141,19 @@ def test_touchdown_not_on_an_unavailable_usv_or_when_uncontrolled():
     assert det.update(_td_snap(0.0, 0.0, available=False), (1,)) == []
     assert det.update(_td_snap(0.1, 0.0, controlled=False), (1,)) == []
     assert len(det.update(_td_snap(0.2, 0.0), (1,))) == 1
+
+
+def test_phase_aligner_moves_the_schedule_towards_the_target_age():
+    from cduuf_mav.gcs.station import PhaseAligner
+
+    al = PhaseAligner(window=5, target_s=0.003, tolerance_s=0.0015)
+    # samples 12 ms old at tick start: after a full window, shift 9 ms earlier
+    assert [al.update(0.012, 0.04) for _ in range(4)] == [0.0] * 4
+    assert al.update(0.012, 0.04) == pytest.approx(0.009)
+    # within tolerance: no shift
+    assert sum(al.update(0.0035, 0.04) for _ in range(5)) == 0.0
+    # about to come (0.5 ms old): shift later (negative)
+    assert sum(al.update(0.0005, 0.04) for _ in range(5)) == pytest.approx(-0.0025)
+    # an age beyond a period means no telemetry at all: never chase it
+    assert sum(al.update(0.5, 0.04) for _ in range(5)) == 0.0
+    assert al.shifts == 2

@@ -118,6 +118,32 @@ class RunOutcome:
     ticks: int
 
 
+@dataclass
+class PhaseAligner:
+    """Phase-locks a fixed-rate schedule to the telemetry: feed it, every tick, the age of the
+    newest UAV sample at tick start; every ``window`` ticks, when the median age is off
+    ``target_s`` by more than ``tolerance_s`` (and below a period), it returns the shift (s) to
+    subtract from the schedule's origin (positive: earlier, when samples wait; negative: later,
+    when they are about to come). The rate is unchanged."""
+
+    window: int = ALIGN_WINDOW
+    target_s: float = ALIGN_TARGET_S
+    tolerance_s: float = ALIGN_TOLERANCE_S
+    shifts: int = 0
+    _ages: list[float] = field(default_factory=list)
+
+    def update(self, age_s: float, period_s: float) -> float:
+        self._ages.append(age_s)
+        if len(self._ages) < self.window:
+            return 0.0
+        w = float(np.median(self._ages))
+        self._ages.clear()
+        if abs(w - self.target_s) > self.tolerance_s and w < period_s:
+            self.shifts += 1
+            return w - self.target_s
+        return 0.0
+
+
 def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
               frame_hook: Any = None) -> VehicleLink:
     """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
@@ -362,7 +388,7 @@ class GroundStation:
         self._emit("started", epoch_unix_s=epoch, rate_hz=s.rate_hz, time_limit_s=limit)
         t_start = time.perf_counter()
         k = 0
-        waits: list[float] = []
+        aligner = PhaseAligner() if s.align_to_telemetry else None
         self.phase_shifts = 0
         while True:
             scheduled = t_start + k * period
@@ -413,17 +439,8 @@ class GroundStation:
                     last_accel[i] = 0.0
             d = result.diagnostics
             timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s)))
-            if s.align_to_telemetry:
-                # Phase-lock the fixed-rate schedule to the telemetry: when the newest sample is
-                # consistently older than the target at tick start, move the schedule earlier by
-                # the excess, so ticks fire just after the samples arrive (the rate is unchanged).
-                waits.append(t0 - newest)
-                if len(waits) >= ALIGN_WINDOW:
-                    w = float(np.median(waits))
-                    waits.clear()
-                    if abs(w - ALIGN_TARGET_S) > ALIGN_TOLERANCE_S and w < period:
-                        t_start -= w - ALIGN_TARGET_S  # earlier when samples wait, later when they are about to come
-                        self.phase_shifts += 1
+            if aligner is not None:
+                t_start -= aligner.update(t0 - newest, period)
             # ---- bookkeeping (after the sends: not on the latency path) ----
             if d.fallback:
                 fallback_counts[d.status] = fallback_counts.get(d.status, 0) + 1
@@ -456,6 +473,7 @@ class GroundStation:
             if t_mission >= limit:
                 reason = "time limit"
                 break
+        self.phase_shifts = 0 if aligner is None else aligner.shifts
         self._end_mission()
         self._emit("end", reason=reason, landed=len(detector.down), ticks=len(timings), min_distance_m=min_dist,
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
