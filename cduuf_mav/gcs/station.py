@@ -63,7 +63,8 @@ class GcsError(RuntimeError):
 @dataclass(frozen=True)
 class GcsSettings:
     """Options of a ground-station run. Rates in Hz, times in s (mission clock for
-    ``time_limit_s``; None = the scenario's ``duration_s``). ``align_to_telemetry``: keep the
+    ``time_limit_s``; None = the scenario's ``duration_s``, counted from the ground station's
+    start when the USVs started more than 1 s before it). ``align_to_telemetry``: keep the
     rate fixed but shift the schedule's phase so ticks start just after UAV telemetry arrives.
     ``require_vehicle_features``: refuse to start when a UAV does not give its ``LF_*``
     parameters (explicit fleets, no scenario values to fall back on)."""
@@ -375,7 +376,10 @@ class GroundStation:
             self._emit("end", reason="stopped", landed=0, ticks=0, min_distance_m=math.inf, touchdowns={})
             return RunOutcome("stopped", {}, recorder, [], math.inf, self.param_sources, {}, [], 0)
         period = 1.0 / s.rate_hz
-        limit = s.time_limit_s if s.time_limit_s is not None else self.scenario.duration_s
+        limit = s.time_limit_s
+        if limit is None:  # the scenario's duration, counted from our start if the USVs began earlier
+            t_now = time.time() - epoch
+            limit = self.scenario.duration_s + (t_now if t_now > 1.0 else 0.0)
         detector = TouchdownDetector(s.touchdown)
         timings: list[TickTiming] = []
         fallback_counts: dict[str, int] = {}
