@@ -235,3 +235,45 @@ def test_px4_custom_modes():
     assert mode_from_do_set_mode(129, 4, 3) is FlightMode.HOLD
     assert mode_from_do_set_mode(0, 6, 0) is None
     assert mode_from_do_set_mode(math.nan, 6, 0) is None
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_any_float = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_action = st.one_of(
+    st.tuples(st.just("sp"), st.integers(0, 4095), st.tuples(_any_float, _any_float, _any_float),
+              st.tuples(_any_float, _any_float, _any_float), st.tuples(_any_float, _any_float, _any_float), _any_float),
+    st.tuples(st.just("mode"), st.sampled_from(list(FlightMode))),
+    st.tuples(st.just("arm"), st.booleans(), st.booleans()),
+    st.tuples(st.just("takeoff"), _any_float),
+    st.tuples(st.just("step"), st.integers(1, 50)),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(_action, min_size=1, max_size=40))
+def test_no_input_sequence_makes_the_state_non_finite_or_exceeds_xi(actions):
+    v = make(pos=(0.0, 0.0, 5.0), acc_max=4.0)
+    t = 0.0
+    for act in actions:
+        kind = act[0]
+        if kind == "sp":
+            try:
+                v.on_setpoint(setpoint_from_ned(act[1], act[2], act[3], act[4], act[5]), t)
+            except SetpointError:
+                pass
+        elif kind == "mode":
+            v.set_mode(act[1], t)
+        elif kind == "arm":
+            v.arm(act[1], act[2], t)
+        elif kind == "takeoff":
+            v.takeoff(act[1], t)
+        else:
+            for _ in range(act[1]):
+                t += DT
+                v.step(DT, t)
+                if v.armed:  # (a force-disarmed vehicle falls at g, which is not a command)
+                    assert all(abs(a) <= 4.0 for a in v.acc)
+        assert all(math.isfinite(x) for x in v.pos + v.vel + v.acc)
+        assert v.pos[2] >= 0.0 and math.isfinite(v.battery.remaining_wh)
