@@ -65,8 +65,8 @@ class ParamStore:
             if len(pname) > 16:
                 raise ParamError(f"feature {name!r}: parameter name {pname!r} is longer than 16 chars")
             self._values[pname] = (float(value), REAL32)
-        for name, value in (overrides or {}).items():
-            self.set(name, float(value), create=True)
+        for name, value in (overrides or {}).items():  # unknown names are typos: rejected
+            self.set(name, float(value))
         self._names = list(self._values)
         self._index = {n: i for i, n in enumerate(self._names)}
 
@@ -108,11 +108,12 @@ class ParamStore:
             raise ParamError("COM_OF_LOSS_T must be in (0, 60] s")
         if name.startswith("LF_") and value < 0.0:
             raise ParamError(f"{name}: landing features must be >= 0")
+        is_new = name not in self._values
         typ = self._values.get(name, (0.0, REAL32))[1]
         if typ == INT32:
             value = float(round(value))
         self._values[name] = (value, typ)
-        if create and name not in getattr(self, "_index", {name: 0}):
+        if is_new:  # appended: existing indices never move
             self._names.append(name)
             self._index[name] = len(self._names) - 1
         return [name]

@@ -69,6 +69,9 @@ def test_cli_rejects_bad_options_clearly():
         (["--scenario", "no-such-scenario"], "unknown scenario"),
         (["--scenario", "paper-circles", "--instance", "4", "--count", "3"], "do not exist"),
         (["--count", "0"], "count >= 1"),
+        (["--param", "COM_OF_LOS_T=0.5"], "unknown parameter"),
+        (["--accel-limit", "-1"], "acceleration limit"),
+        (["--physics-hz", "0"], "physics_hz"),
         (["--gcs-local-base", "70000"], "port out of range"),
     ]
     for args, msg in cases:

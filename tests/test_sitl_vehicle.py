@@ -225,6 +225,11 @@ def test_params_contract_and_validation():
         ps.set("NO_SUCH_PARAM", 1.0)
     with pytest.raises(ParamError):
         ParamStore(1, {"a_very_long_feature_name": 1.0})
+    with pytest.raises(ParamError, match="unknown parameter"):
+        ParamStore(1, {}, {"COM_OF_LOS_T": 0.5})  # a typo is not a new parameter
+    n = len(ps)
+    ps.set("MY_NEW", 2.0, create=True)
+    assert len(ps) == n + 1 and ps.entry("MY_NEW") == (2.0, 9, n) and ps.name_at(n) == "MY_NEW"
 
 
 def test_px4_custom_modes():
