@@ -75,6 +75,19 @@ def processes_mentioning(token: str) -> list[int]:
     return out
 
 
+def describe(pids: list[int]) -> str:
+    """``pid: command line`` of each live pid (for assertion messages)."""
+    out = []
+    for pid in pids:
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            stat = Path(f"/proc/{pid}/stat").read_text().split()
+            out.append(f"{pid} (state {stat[2]}, ppid {stat[3]}, pgid {stat[4]}): {cmd[:160]}")
+        except OSError:
+            out.append(f"{pid}: gone")
+    return "; ".join(out)
+
+
 def wait_gone(token: str, timeout_s: float = 5.0) -> list[int]:
     """Wait until no process mentions ``token``; returns those left after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
