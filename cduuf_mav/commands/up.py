@@ -270,7 +270,12 @@ def main(argv: list[str]) -> int:
         status = 1
     finally:
         for c in reversed(children):
-            c.stop()
+            try:
+                c.stop()
+            except BaseException as exc:  # noqa: BLE001 - never leave the other children behind
+                print(f"cduuf up: stopping {c.name}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        for c in children:  # whatever happened above: nothing of ours survives
+            c.send_signal(signal.SIGKILL)
         for s, h in prev.items():
             signal.signal(s, h)
     if summary_text is not None:
