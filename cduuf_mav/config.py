@@ -79,7 +79,7 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     matched_slack_weight: float = 1e6
     scale_17d: bool = True
     cbf_rhs_clip: bool = True
-    hysteresis_rel: float = 0.0
+    hysteresis_rel: float = 0.05
     verify_switches: bool = True
     cbf_enabled: bool = True
     surface_barrier: bool = True

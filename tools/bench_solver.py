@@ -51,9 +51,13 @@ def record(scenario: str, seed: int, profile: str, duration: float | None) -> tu
     return snaps, sc, cfg
 
 
-def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip_start: bool = True) -> dict:
+def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip_start: bool = True,
+          time_limit: float | None = None) -> dict:
     """Replay ``snaps`` (every k-th, at most ``max_ticks``) through a Controller on ``backend``."""
-    cfg_b = load_config(overrides={**{k: getattr(cfg, k) for k in cfg.__struct_fields__}, "backend": backend})
+    over = {**{k: getattr(cfg, k) for k in cfg.__struct_fields__}, "backend": backend}
+    if time_limit is not None:
+        over["time_limit_s"] = time_limit
+    cfg_b = load_config(overrides=over)
     ctl = Controller(cfg_b, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
     stride = max(1, int(np.ceil(len(snaps) / max_ticks)))
     chosen = snaps[::stride][:max_ticks]
@@ -91,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backends", default="gurobi,scip,cvxpy")
     ap.add_argument("--max-ticks", default="1501,120,300", help="per backend, same order as --backends")
     ap.add_argument("--no-mip-start", action="store_true", help="gurobi: no MIP start from the previous tick")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="override time_limit_s for the replay (SCIP needs more than the default 0.5 s)")
     args = ap.parse_args(argv)
     backends = args.backends.split(",")
     limits = [int(x) for x in args.max_ticks.split(",")]
@@ -101,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'backend':8} {'ticks':>5} {'first':>8} {'median':>8} {'p95':>8} {'max':>8} {'solver med':>10} "
           f"{'solver p95':>10} {'outside':>8} {'setup':>6}  (ms; outside = share of tick wall time not in the solver)")
     for b, lim in zip(backends, limits):
-        r = bench(b, snaps, sc, cfg, lim, mip_start=not args.no_mip_start)
+        r = bench(b, snaps, sc, cfg, lim, mip_start=not args.no_mip_start, time_limit=args.time_limit)
         print(f"{r['backend']:8} {r['ticks']:5d} {r['first_tick_ms']:8.1f} {r['median']:8.2f} {r['p95']:8.2f} "
               f"{r['max']:8.1f} {r['solver_median']:10.2f} {r['solver_p95']:10.2f} {r['outside_share']:8.1%} "
               f"{r['setup_median']:6.2f}  every {r['stride']}th tick; {r['statuses']}; switches {r['switches']}, "
