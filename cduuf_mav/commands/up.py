@@ -239,7 +239,10 @@ def main(argv: list[str]) -> int:
                     print(f"cduuf up: ground station ready (backend {ev.get('backend')}); USV emulators started (pid {usv.pid})",
                           file=sys.stderr)
                 elif kind == "progress" and not args.quiet:
-                    text = _progress_line(ev, n_uav)
+                    try:
+                        text = _progress_line(ev, n_uav)
+                    except (KeyError, TypeError, ValueError):
+                        continue  # a progress line we cannot read is not worth stopping for
                     if tty:
                         sys.stderr.write("\r" + text + "\x1b[K")
                         sys.stderr.flush()
@@ -247,7 +250,7 @@ def main(argv: list[str]) -> int:
                         print(text, file=sys.stderr, flush=True)
                         last_print = time.monotonic()
                 elif kind == "touchdown" and not args.quiet:
-                    msg = f"UAV {ev['uav']} down on USV {ev['usv']} at t = {ev['t_s']:.2f} s"
+                    msg = f"UAV {ev.get('uav')} down on USV {ev.get('usv')} at t = {float(ev.get('t_s', 0.0)):.2f} s"
                     print(("\r\x1b[K" if tty else "") + msg, file=sys.stderr, flush=True)
                 elif kind == "end":
                     if tty:
