@@ -85,7 +85,7 @@ def runs(tmp_path_factory):
     return out
 
 
-CASES = [(n, s) for n in LANDED for s in SEEDS]
+CASES = [(n, s) for n in LANDED for s in SEEDS] + [("paper-sinusoid", NOCBF_SEED)]  # every CBF run
 
 
 def _final_window_errors(tr) -> np.ndarray:
@@ -128,7 +128,7 @@ def test_at_most_one_uav_per_usv_at_every_tick(runs, name, seed):
         assert len(used) == len(set(used.tolist())), f"t = {tr.t_s[k]}: assignment {row.tolist()}"
 
 
-@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("seed", (*SEEDS, NOCBF_SEED))
 def test_no_uav_on_usv6_after_its_failure(runs, seed):
     tr, _ = runs[("paper-sinusoid", seed)]
     after = tr.t_s >= FAILURE_T_S
