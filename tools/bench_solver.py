@@ -8,7 +8,7 @@ switch checks' overhead, Python). SCIP and cvxpy are slower, so they replay ever
 (``--max-ticks``).
 
     python tools/bench_solver.py [--scenario paper-sinusoid] [--seed 0] [--profile default]
-                                 [--backends gurobi,scip,cvxpy] [--max-ticks 1501,120,300]
+                                 [--backends gurobi,scip,cvxpy] [--max-ticks 1501,40,150] [--time-limit 30]
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", default="default", choices=["default", "literal"])
     ap.add_argument("--duration", type=float, default=None, help="override the scenario's duration_s")
     ap.add_argument("--backends", default="gurobi,scip,cvxpy")
-    ap.add_argument("--max-ticks", default="1501,120,300", help="per backend, same order as --backends")
+    ap.add_argument("--max-ticks", default="1501,40,150", help="per backend, same order as --backends")
     ap.add_argument("--no-mip-start", action="store_true", help="gurobi: no MIP start from the previous tick")
     ap.add_argument("--time-limit", type=float, default=None,
                     help="override time_limit_s for the replay (SCIP needs more than the default 0.5 s)")
