@@ -76,11 +76,14 @@ class Trajectory:
         """(T, n_a) distance |q_i - eta_j| (m, 3D) to the USV assigned at that tick; NaN if none."""
         col = {sid: k for k, sid in enumerate(self.usv_ids)}
         err = np.full(self.assignment.shape, np.nan)
+        if self.n_ticks == 0 or not self.usv_ids:
+            return err
+        idx = np.vectorize(lambda a: col.get(int(a), -1), otypes=[int])(self.assignment)
+        rows = np.arange(self.n_ticks)
         for i in range(len(self.uav_ids)):
-            for k in range(self.n_ticks):
-                j = col.get(int(self.assignment[k, i]))
-                if j is not None:
-                    err[k, i] = np.linalg.norm(self.uav_position_enu_m[k, i] - self.usv_position_enu_m[k, j])
+            ok = idx[:, i] >= 0
+            eta = self.usv_position_enu_m[rows[ok], idx[ok, i]]
+            err[ok, i] = np.linalg.norm(self.uav_position_enu_m[ok, i] - eta, axis=1)
         return err
 
     def pair_distances_m(self) -> tuple[list[tuple[int, int]], np.ndarray]:
