@@ -38,7 +38,9 @@ class FleetSnapshot:
     the controller's feature rules. ``usv_available[j]`` False removes USV j from the candidate
     set for this tick (stale, silent); ``uav_controlled[i]`` False keeps UAV i as an obstacle the
     others avoid but gives it no command (link lost). ``usv_accel_enu_mps2`` is zero where a USV
-    does not publish its acceleration (tau_j = 0, see paper/NOTES.md).
+    does not publish its acceleration (tau_j = 0, see paper/NOTES.md). ``uav_margin_m[i]`` (m,
+    >= 0, default 0) widens every separation involving UAV i: the CBF (15) of pair (i, k) uses
+    D_min + margin_i + margin_k (the ground station grows it for a UAV whose link is lost).
     """
 
     t_s: float
@@ -54,8 +56,11 @@ class FleetSnapshot:
     usv_features: np.ndarray
     usv_available: np.ndarray = field(default=None)  # type: ignore[assignment]
     uav_controlled: np.ndarray = field(default=None)  # type: ignore[assignment]
+    uav_margin_m: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
+        if self.uav_margin_m is None:
+            object.__setattr__(self, "uav_margin_m", np.zeros(len(self.uav_ids)))
         if self.usv_available is None:
             object.__setattr__(self, "usv_available", np.ones(len(self.usv_ids), dtype=bool))
         if self.uav_controlled is None:
