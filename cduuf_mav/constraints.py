@@ -92,8 +92,9 @@ def clf_rows(
     return ClfRows(b=b, rhs=-drift - w3, v=v, w3=w3)
 
 
-def h_value(q: np.ndarray, p: np.ndarray, xi_sum: np.ndarray | float, d_min: float) -> np.ndarray:
-    """h of eq. (15) for relative positions ``q`` and velocities ``p`` (..., 3)."""
+def h_value(q: np.ndarray, p: np.ndarray, xi_sum: np.ndarray | float, d_min: np.ndarray | float) -> np.ndarray:
+    """h of eq. (15) for relative positions ``q`` and velocities ``p`` (..., 3); ``d_min`` (m)
+    a scalar or one separation per pair."""
     dist = np.linalg.norm(q, axis=-1)
     pbar = np.einsum("...a,...a->...", q, p) / np.maximum(dist, 1e-12)
     return 2.0 * np.asarray(xi_sum) * (dist - d_min) - pbar**2
@@ -106,8 +107,10 @@ def cbf_rows(
     d_min: float,
     eps: float,
     clip: bool = False,
+    margin: np.ndarray | None = None,
 ) -> CbfRows:
-    """(17c) in linear form for every unordered UAV pair. With ``clip`` the right side is capped
+    """(17c) in linear form for every unordered UAV pair. ``margin`` ((n_a,) m >= 0, default 0)
+    widens pair (i, k)'s separation to d_min + margin_i + margin_k in h (15). With ``clip`` the right side is capped
     at |g|_1 (xi_i + xi_k) + 1: above that bound the row cannot bind for any |u| <= xi, so the
     feasible set is unchanged, but the row no longer carries coefficients near eps h^3 ~ 1e9."""
     n = uav_pos.shape[0]
@@ -122,7 +125,8 @@ def cbf_rows(
     nvec = np.where(dist[:, None] > 1e-9, q / safe[:, None], np.array([0.0, 0.0, 1.0]))
     pbar = np.einsum("pa,pa->p", nvec, p)
     xi_sum = xi[pairs[:, 0]] + xi[pairs[:, 1]]
-    h = 2.0 * xi_sum * (dist - d_min) - pbar**2
+    sep = d_min if margin is None else d_min + margin[pairs[:, 0]] + margin[pairs[:, 1]]
+    h = 2.0 * xi_sum * (dist - sep) - pbar**2
     p2 = np.einsum("pa,pa->p", p, p)
     g = 2.0 * pbar[:, None] * nvec
     rhs = 2.0 * xi_sum * pbar - 2.0 * pbar * (p2 - pbar**2) / safe + eps * h**3

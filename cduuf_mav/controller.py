@@ -118,7 +118,7 @@ class Controller:
             "uav_position_enu_m": (n_a, 3), "uav_velocity_enu_mps": (n_a, 3), "uav_features": (n_a, n_f),
             "uav_accel_limit_mps2": (n_a,), "usv_position_enu_m": (n_s, 3), "usv_velocity_enu_mps": (n_s, 3),
             "usv_accel_enu_mps2": (n_s, 3), "usv_features": (n_s, n_f), "usv_available": (n_s,),
-            "uav_controlled": (n_a,),
+            "uav_controlled": (n_a,), "uav_margin_m": (n_a,),
         }
         for name, shape in shapes.items():
             arr = np.asarray(getattr(snap, name))
@@ -136,6 +136,9 @@ class Controller:
         xi = np.asarray(snap.uav_accel_limit_mps2, dtype=float)
         if not np.all(np.isfinite(xi[ctl]) & (xi[ctl] > 0)):
             raise InvalidInput("uav_accel_limit_mps2: must be finite and > 0")
+        margin = np.asarray(snap.uav_margin_m, dtype=float)
+        if not np.all(np.isfinite(margin) & (margin >= 0)):
+            raise InvalidInput("uav_margin_m: must be finite and >= 0 (m)")
         if np.any(np.isnan(np.asarray(snap.uav_features, dtype=float)[ctl])):
             raise InvalidInput("uav_features: NaN for a controlled UAV")
         for name in ("usv_position_enu_m", "usv_velocity_enu_mps", "usv_accel_enu_mps2"):
@@ -166,7 +169,9 @@ class Controller:
         b[off] = 0.0
         rhs[off] = 0.0
         # an uncontrolled UAV cannot be made to brake: xi_k = 0 in its pairs' h (15)
-        cbf = cbf_rows(qa, pa, np.where(ctl, xi, 0.0), cfg.d_min_m, cfg.eps, clip=cfg.cbf_rhs_clip)
+        # a per-UAV margin widens pair (i, k)'s separation to D_min + margin_i + margin_k
+        cbf = cbf_rows(qa, pa, np.where(ctl, xi, 0.0), cfg.d_min_m, cfg.eps, clip=cfg.cbf_rhs_clip,
+                       margin=np.asarray(snap.uav_margin_m, dtype=float))
         g, crhs = cbf.g.copy(), cbf.rhs.copy()
         finite = np.all(np.isfinite(snap.uav_position_enu_m), axis=1) & np.all(np.isfinite(snap.uav_velocity_enu_mps), axis=1)
         if cbf.pairs.size:

@@ -89,3 +89,33 @@ def test_cbf_clip_keeps_the_feasible_set():
         du = u[raw.pairs[:, 0]] - u[raw.pairs[:, 1]]
         lhs = np.einsum("pa,pa->p", raw.g, du)
         np.testing.assert_array_equal(lhs <= raw.rhs, lhs <= clipped.rhs)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_cbf_row_with_per_uav_margin_matches_finite_difference(seed):
+    """uav_margin_m: pair (i, k)'s h uses D_min + margin_i + margin_k; the row is still h-dot."""
+    rng = np.random.default_rng(300 + seed)
+    n_a = 4
+    q = rng.normal(scale=5, size=(n_a, 3))
+    pv = rng.normal(scale=3, size=(n_a, 3))
+    u = rng.uniform(-10, 10, size=(n_a, 3))
+    xi = rng.uniform(5, 10, size=n_a)
+    margin = rng.uniform(0, 3, size=n_a)
+    eps, dmin = 0.5, 1.0
+    rows = cbf_rows(q, pv, xi, dmin, eps, clip=False, margin=margin)
+    plain = cbf_rows(q, pv, xi, dmin, eps, clip=False)
+    h = 1e-5
+    for p, (i, k) in enumerate(rows.pairs):
+        sep = dmin + margin[i] + margin[k]
+
+        def h_at(s):
+            qq = q[i] - q[k] + (pv[i] - pv[k]) * s + 0.5 * (u[i] - u[k]) * s * s
+            pp = pv[i] - pv[k] + (u[i] - u[k]) * s
+            return h_value(qq, pp, xi[i] + xi[k], sep)
+        assert rows.h[p] == pytest.approx(h_at(0.0))
+        assert rows.h[p] == pytest.approx(plain.h[p] - 2 * (xi[i] + xi[k]) * (margin[i] + margin[k]))
+        hdot_fd = (h_at(h) - h_at(-h)) / (2 * h)
+        hdot_row = rows.rhs[p] - eps * rows.h[p] ** 3 - rows.g[p] @ (u[i] - u[k])
+        scale = 1.0 + abs(rows.g[p] @ (u[i] - u[k])) + abs(rows.h[p]) * (xi[i] + xi[k])
+        assert hdot_row == pytest.approx(hdot_fd, abs=1e-6 * scale)
+    np.testing.assert_array_equal(cbf_rows(q, pv, xi, dmin, eps, margin=np.zeros(n_a)).rhs, plain.rhs)

@@ -297,3 +297,76 @@ def test_surface_barrier_bound():
     assert r.accel_enu_mps2[0, 2] >= 10 - h / 8 - 1e-6
     lit = Controller(literal_config(), PAPER_FEATURES, 1, 1).problem(snap)
     assert lit.u_lb_z is None  # not in the literal profile
+
+
+def _closed_loop_min_separation(sc, margin, duration_s=10.0, seed=0):
+    """Fly ``sc`` with per-UAV margins; return each pair's minimum distance (n_a, n_a) and the statuses."""
+    cfg = default_config()
+    n_a, n_s = len(sc.uavs), len(sc.usvs)
+    ctl = _ctl(sc, cfg)
+    q, p = sc.uav_initial_states(seed)
+    dmin = np.full((n_a, n_a), np.inf)
+    statuses = set()
+    for k in range(int(round(duration_s / cfg.dt_s))):
+        snap = dataclasses.replace(scenario_snapshot(sc, k * cfg.dt_s, q, p), uav_margin_m=np.asarray(margin, float))
+        r = ctl.tick(snap)
+        statuses.add(r.diagnostics.status)
+        u = r.accel_enu_mps2
+        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
+        dmin = np.minimum(dmin, np.linalg.norm(q[:, None] - q[None], axis=2))
+    return dmin, statuses
+
+
+def test_uav_margin_widens_the_separation_in_closed_loop(sin):
+    """paper-sinusoid seed 0 comes to 1.32 m with no margin; margins of 0.4 m each (1.8 m per
+    pair), or 1 m on UAV 5 alone (2 m for its pairs, 1 m for the others), are kept."""
+    iu = np.triu_indices(5, 1)
+    plain, _ = _closed_loop_min_separation(sin, np.zeros(5))
+    assert plain[iu].min() < 1.5  # the margins below bind
+    for margin in (np.full(5, 0.4), np.array([0.0, 0, 0, 0, 1.0])):
+        dmin, statuses = _closed_loop_min_separation(sin, margin)
+        assert statuses == {"optimal"}
+        need = 1.0 + margin[:, None] + margin[None, :]
+        assert np.all(dmin[iu] >= need[iu] - 1e-3), (dmin[iu], need[iu])
+
+
+@pytest.mark.parametrize("bad", [np.array([0.0, np.nan]), np.array([0.0, -0.1]), np.array([np.inf, 0.0]),
+                                 np.zeros(3)])
+def test_bad_uav_margin_is_invalid_input(bad):
+    ctl = Controller(default_config(), PAPER_FEATURES, 2, 2)
+    snap = _obstacle_snapshot(margin=bad)
+    r = ctl.tick(snap)
+    assert r.diagnostics.status == "invalid_input" and "uav_margin_m" in r.diagnostics.message
+    assert np.all(np.isfinite(r.accel_enu_mps2))
+
+
+def _obstacle_snapshot(margin=None, gap_m=4.0):
+    """UAV 2 (uncontrolled) ``gap_m`` east of UAV 1, closing at 3 m/s; both USVs to the west."""
+    return FleetSnapshot(
+        t_s=0.0, uav_ids=(1, 2), uav_position_enu_m=np.array([[0.0, 0, 20], [gap_m, 0, 20]]),
+        uav_velocity_enu_mps=np.array([[0.0, 0, 0], [-3.0, 0, 0]]), uav_features=np.array([[0.3, 70], [0.3, 70]]),
+        uav_accel_limit_mps2=np.array([10.0, 10.0]), usv_ids=(1, 2),
+        usv_position_enu_m=np.array([[-30.0, 0, 0], [-30.0, 10, 0]]), usv_velocity_enu_mps=np.zeros((2, 3)),
+        usv_accel_enu_mps2=np.zeros((2, 3)), usv_features=np.array([[1.0, 200], [1.0, 200]]),
+        uav_controlled=np.array([True, False]), uav_margin_m=margin,
+    )
+
+
+@pytest.mark.parametrize("backend", ["gurobi", "cvxpy", "scip"])
+def test_uav_margin_reaches_every_backend(backend):
+    """The uncontrolled UAV 2 closes on UAV 1 (1.6 m apart, 3 m/s); a 0.1 m margin on UAV 2
+    tightens the CBF row (h 3 -> 1), and each backend's answer meets the widened row, which the
+    answer without the margin breaks."""
+    cfg = default_config(backend=backend, time_limit_s=20.0)
+    ctl = Controller(cfg, PAPER_FEATURES, 2, 2)
+    base = ctl.tick(_obstacle_snapshot(gap_m=1.6))
+    snap = _obstacle_snapshot(margin=np.array([0.0, 0.1]), gap_m=1.6)
+    prob = ctl.problem(snap)
+    r = ctl.tick(snap)
+    assert base.diagnostics.status == r.diagnostics.status == "optimal"
+    assert ctl.backend_name == backend
+    g, rhs = prob.cbf_g[0], prob.cbf_rhs[0]
+    assert rhs < ctl.problem(_obstacle_snapshot(gap_m=1.6)).cbf_rhs[0] - 10
+    u1 = r.accel_enu_mps2[0]
+    assert g @ u1 <= rhs + 1e-5
+    assert g @ base.accel_enu_mps2[0] > rhs + 1e-3  # the answer without the margin breaks the widened row
