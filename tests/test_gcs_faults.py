@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from cduuf_mav.features import compatibility
+from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.usv_schema import GcsAssignment, GcsDiagnostics, decode, gcs_assignment_key, gcs_diagnostics_key
 from cduuf_mav.zenoh_config import ZenohOptions, open_session
@@ -64,15 +65,17 @@ def _landed_ok(sc, tds: dict[int, dict], uavs: list[int]) -> None:
 
 
 def test_killed_uav_emulator_others_still_land(tmp_path):
-    """UAV 3 runs in its own emulator process, killed (SIGKILL) at mission time 6 s."""
-    port, fleet, victim = 22500, "t5faultkill", 3
+    """UAV 4 runs in its own emulator process, killed (SIGKILL) at mission time 6 s, about 1.3 s
+    before UAV 5 passes closest to where it was (1.3-1.7 m in unfaulted runs): the lost UAV's
+    growing margin has to keep UAV 5 farther off than D_min alone would."""
+    port, fleet, victim = 22500, "t5faultkill", 4
     zen = f"tcp/127.0.0.1:{port + 40}"
     out = tmp_path / "run"
     sc = load_scenario("paper-sinusoid")
     procs: list[Proc] = []
     session = None
     try:
-        for inst, count in ((0, 2), (2, 1), (3, 2)):  # UAVs 1-2, 3, 4-5
+        for inst, count in ((0, 3), (3, 1), (4, 1)):  # UAVs 1-3, 4, 5
             procs.append(Proc(["sitl", "--scenario", "paper-sinusoid", "--instance", str(inst), "--count", str(count),
                                "--api-remote-base", str(port), "--api-local-base", str(port + 20), "--gcs-port", "0",
                                "--log-level", "WARNING"], tmp_path / f"sitl{inst}.log"))
@@ -100,8 +103,8 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
         procs.append(Proc(["usv", "--scenario", "paper-sinusoid", "--fleet", fleet, "--epoch", repr(time.time()),
                            "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log"))
         _next(q, lambda e: e["event"] == "progress" and e["t_s"] >= 6.0, 30, "mission time 6 s")
-        procs[1].kill()  # UAV 3's emulator dies mid-flight
-        ev = _next(q, lambda e: e["event"] == "progress" and victim in e["lost"], 5, "UAV 3 reported lost")
+        procs[1].kill()  # UAV 4's emulator dies mid-flight
+        ev = _next(q, lambda e: e["event"] == "progress" and victim in e["lost"], 5, "UAV 4 reported lost")
         assert ev["t_s"] < 8.0
         end = _next(q, lambda e: e["event"] == "end", 40, "mission end")
         assert end["reason"] == "all down"
@@ -115,7 +118,7 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
     assert not wait_gone(fleet, 10.0)
     s = json.loads((out / "summary.json").read_text())
     tds = {int(u): v for u, v in s["gcs"]["touchdowns"].items()}
-    _landed_ok(sc, tds, [1, 2, 4, 5])
+    _landed_ok(sc, tds, [1, 2, 3, 5])
     assert victim in s["gcs"]["lost_uavs"]
     # the assignment and diagnostics were published on Zenoh every tick, valid, naming the lost UAV
     assert not got["bad"]
@@ -126,6 +129,36 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
     assert not any(m.lost_uavs for m in got["diagnostics"] if m.t_s < 5.0)
     # nobody came closer than D_min, the lost UAV's propagated position included
     assert s["first_below_d_min"] is None and s["min_distance"]["distance_m"] >= 1.0
+    _check_lost_margin(out, victim, d_min=1.0, cap=s["gcs"]["lost_margin_rule"]["cap_m"])
+
+
+def _check_lost_margin(out: Path, victim: int, d_min: float, cap: float) -> None:
+    """The lost UAV's margin grows from 0 to the cap while it is lost, only it gets one, and the
+    others keep D_min + its margin from its estimated position (the widened CBF, 2 cm of
+    discretisation slack) and D_min + half the cap from its true last position (its last sample
+    before the kill: the emulator froze there)."""
+    traj = read_trajectory_csv(out / "trajectory.csv")
+    rows = np.loadtxt(out / "vehicles.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert rows.shape[0] == traj.n_ticks
+    np.testing.assert_allclose(rows[:, 0], traj.t_s, atol=1e-9)
+    ctl, margin = rows[:, 1::2].astype(bool), rows[:, 2::2]
+    v = victim - 1
+    lost = ~ctl[:, v]
+    assert lost.any() and not lost[: int(np.argmax(lost))].any()
+    first = int(np.argmax(lost))
+    assert lost[first:].all(), "the killed UAV came back"
+    others = [k for k in range(ctl.shape[1]) if k != v]
+    assert (margin[:, others] == 0).all() and (margin[:first, v] == 0).all()
+    m = margin[first:, v]
+    assert m[0] > 0 and (np.diff(m) >= -1e-12).all() and m[-1] == pytest.approx(cap)
+    q = traj.uav_position_enu_m
+    d_est = np.linalg.norm(q[first:, others] - q[first:, v][:, None, :], axis=2).min(axis=1)
+    worst = int(np.argmin(d_est - m))
+    assert d_est[worst] >= d_min + m[worst] - 0.02, (
+        f"t {traj.t_s[first + worst]:.2f} s: {d_est[worst]:.3f} m from the lost UAV's estimate, margin {m[worst]:.3f} m")
+    true_last = q[first - 1, v]
+    d_true = np.linalg.norm(q[first:, others] - true_last, axis=2).min()
+    assert d_true >= d_min + 0.5 * cap, f"{d_true:.3f} m from the lost UAV's last position"
 
 
 def _silent_scenario(tmp_path: Path, silent_usv: int, t_s: float) -> Path:

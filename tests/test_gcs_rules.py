@@ -12,6 +12,7 @@ from cduuf_mav.gcs.snapshot import (
     UavInput,
     braking_state,
     build_snapshot,
+    lost_margin_m,
     mission_epoch_unix_s,
 )
 from cduuf_mav.gcs.touchdown import TouchdownDetector, TouchdownRules
@@ -81,6 +82,29 @@ def test_lost_uav_is_an_obstacle_braking_to_a_stop():
     # UAV 1 brakes at 10 m/s^2 from 4 m/s: stops after 0.4 s and 0.8 m, then holds
     np.testing.assert_allclose(snap.uav_position_enu_m[0], [0.8, 0.0, 20.0], atol=1e-9)
     np.testing.assert_allclose(snap.uav_velocity_enu_mps[0], 0.0, atol=1e-12)
+
+
+def test_lost_uav_margin_grows_with_sample_age_up_to_the_cap():
+    r = StaleRules(uav_lost_after_s=0.5, lost_margin_speed_mps=0.3, lost_margin_accel_mps2=2.0, lost_margin_cap_m=1.0)
+    ages = np.linspace(0.0, 3.0, 61)
+    m = np.array([lost_margin_m(a, r) for a in ages])
+    np.testing.assert_allclose(m[ages <= 0.5], 0.3 * ages[ages <= 0.5] + ages[ages <= 0.5] ** 2)
+    assert (np.diff(m) >= 0).all() and m[-1] == 1.0 and m.max() == 1.0
+    assert lost_margin_m(0.6, r) == pytest.approx(0.3 * 0.6 + 0.36)
+    assert lost_margin_m(float("inf"), r) == 1.0 and lost_margin_m(-1.0, r) == 0.0
+    assert lost_margin_m(5.0, StaleRules(lost_margin_cap_m=0.0)) == 0.0
+    # in the snapshot: only the lost UAVs get it (stale sample 0.6 s, dead link with a fresh one)
+    fv = _view()
+    ins = [UavInput(_sample(1, NOW - 0.6, (0, 0, 20)), True, np.zeros(3), 10.0),
+           UavInput(_sample(2, NOW - 0.02, (5, 5, 20)), True, np.zeros(3), 10.0)]
+    snap, _ = _build(ins, fv, r)
+    np.testing.assert_allclose(snap.uav_margin_m, [0.3 * 0.6 + 0.36, 0.0], atol=1e-6)
+    ins[1] = UavInput(_sample(2, NOW - 0.1, (5, 5, 20)), False, np.zeros(3), 10.0)
+    snap, _ = _build(ins, fv, r)
+    np.testing.assert_allclose(snap.uav_margin_m, [0.3 * 0.6 + 0.36, 0.3 * 0.1 + 0.01], atol=1e-6)
+    ins = [UavInput(_sample(1, NOW, (1, 2, 3)), True, np.zeros(3), 10.0, in_offboard=False), ins[0]]
+    snap, _ = _build(ins, fv, r)
+    assert snap.uav_margin_m[0] == 0.0  # heard, not in offboard: measured state, no margin
 
 
 def test_uav_not_in_offboard_is_uncontrolled_at_its_measured_state():

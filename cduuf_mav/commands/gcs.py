@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = ap.add_argument_group("rules (docs/gcs.md)")
     r.add_argument("--usv-stale", type=_positive, default=0.5, metavar="S", help="a USV sample older than this is stale (default 0.5 s)")
     r.add_argument("--uav-lost", type=_positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
+    r.add_argument("--lost-margin-cap", type=float, default=1.0, metavar="M",
+                   help="a lost UAV's growing separation margin stops at this (default 1 m; 0 disables)")
     r.add_argument("--touchdown-error", type=_positive, default=0.3, metavar="M", help="touchdown: landing error under (default 0.3 m)")
     r.add_argument("--touchdown-speed", type=_positive, default=0.5, metavar="MPS", help="touchdown: relative speed under (default 0.5 m/s)")
     r.add_argument("--touchdown-hold", type=float, default=0.5, metavar="S", help="touchdown: for this long (default 0.5 s)")
@@ -145,7 +147,7 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.gcs.snapshot import StaleRules
-    from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, explicit_fleet, summary_extras
+    from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, explicit_fleet, summary_extras, write_vehicles_csv
     from cduuf_mav.gcs.touchdown import TouchdownRules
     from cduuf_mav.results import format_summary, summarize, write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
@@ -165,8 +167,8 @@ def main(argv: list[str]) -> int:
         config = load_config(args.config, {**scenario.controller, **parse_set(args.sets)})
         check_fleet(args.fleet)
         zopts = options_from_args(args)
-        if args.touchdown_hold < 0 or args.linger < 0:
-            raise ValueError("--touchdown-hold and --linger must be >= 0")
+        if args.touchdown_hold < 0 or args.linger < 0 or not args.lost_margin_cap >= 0:
+            raise ValueError("--touchdown-hold, --linger and --lost-margin-cap must be >= 0")
         if args.api_port_base + len(scenario.uavs) - 1 > 65535:
             raise ValueError("--api-port-base too high for the fleet")
     except (ScenarioError, ConfigError, ZenohConfigError, GcsError, ValueError) as exc:
@@ -176,7 +178,7 @@ def main(argv: list[str]) -> int:
     settings = GcsSettings(
         link=args.link, rate_hz=args.rate_hz, host=args.host, api_port_base=args.api_port_base, fleet=args.fleet,
         zenoh=zopts, time_limit_s=args.time_limit, linger_s=args.linger, usv_stale_s=args.usv_stale,
-        stale=StaleRules(uav_lost_after_s=args.uav_lost),
+        stale=StaleRules(uav_lost_after_s=args.uav_lost, lost_margin_cap_m=args.lost_margin_cap),
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
         require_vehicle_features=args.scenario is None, align_to_telemetry=not args.no_align,
@@ -233,6 +235,7 @@ def main(argv: list[str]) -> int:
                **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids)}
     paths = write_run(out, traj, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
                       title=f"{scenario.name} over {args.link}")
+    write_vehicles_csv(Path(out) / "vehicles.csv", station.uav_ids, outcome.vehicle_rows)
     text = format_summary(summary)
     tds = outcome.touchdowns
     td_line = "touchdowns: " + ("  ".join(f"UAV{u}->USV{tds[u].usv_id} at {tds[u].t_s:.2f} s" for u in sorted(tds)) or "none")

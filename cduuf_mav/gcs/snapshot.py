@@ -18,6 +18,13 @@ Rules (documented in docs/gcs.md):
   (``uav_controlled`` False) at the state its autopilot's offboard-loss failsafe produces: from
   the last sample, brake at its acceleration limit to a stop, then hold (PX4: COM_OF_LOSS_T, then
   Hold). A UAV never heard at all cannot be placed: the ground station refuses to start without it.
+- Growing margin of a lost UAV: the braking estimate is only as good as its inputs, so the lost
+  UAV's separation is widened (``FleetSnapshot.uav_margin_m``; the CBF of pair (i, k) uses
+  D_min + margin_i + margin_k) by a bound on the estimate's position error, which grows with the
+  age a of its newest sample: margin = min(cap, v_err * a + 0.5 * a_err * a^2), v_err bounding the
+  error of the sampled velocity, a_err the error of the assumed deceleration (the real failsafe
+  starts only after COM_OF_LOSS_T and brakes jerk-limited, not at once at xi). Controlled UAVs,
+  and UAVs heard but not in offboard (measured state), get 0.
 """
 
 from __future__ import annotations
@@ -39,6 +46,17 @@ class StaleRules:
 
     uav_lost_after_s: float = 0.5
     max_propagation_s: float = 0.25
+    lost_margin_speed_mps: float = 0.3
+    lost_margin_accel_mps2: float = 2.0
+    lost_margin_cap_m: float = 1.0
+
+
+def lost_margin_m(age_s: float, rules: StaleRules) -> float:
+    """Separation margin (m, >= 0) of a lost UAV whose newest sample is ``age_s`` old:
+    min(cap, v_err * age + 0.5 * a_err * age^2) (docs/gcs.md, *Lost UAV*)."""
+    a = max(float(age_s), 0.0) if math.isfinite(age_s) else math.inf
+    grow = rules.lost_margin_speed_mps * a + 0.5 * rules.lost_margin_accel_mps2 * a * a
+    return float(min(rules.lost_margin_cap_m, grow))
 
 
 @dataclass(frozen=True)
@@ -107,6 +125,8 @@ def build_snapshot(
     sample ages (s). ``fleet`` is a :class:`cduuf_mav.fleet_view.FleetViewSnapshot` taken at
     ``now_unix_s`` (rows = USV ids, features in the controller's feature order)."""
     q, p, controlled, age = uav_rows(uavs, now_unix_s, rules)
+    margin = np.array([lost_margin_m(a, rules) if (not u.link_alive or a > rules.uav_lost_after_s) else 0.0
+                       for u, a in zip(uavs, age)])
     f = fleet
     usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)  # type: ignore[attr-defined]
     dt = np.clip(usv_age, 0.0, rules.max_propagation_s)[:, None]
@@ -128,6 +148,7 @@ def build_snapshot(
         usv_features=feats,
         usv_available=np.asarray(f.available, dtype=bool).copy(),  # type: ignore[attr-defined]
         uav_controlled=controlled,
+        uav_margin_m=margin,
     )
     return snap, age
 

@@ -117,6 +117,8 @@ class RunOutcome:
     fallback_counts: dict[str, int]
     lost_uavs: list[int]
     ticks: int
+    vehicle_rows: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    """per tick: mission time (s), uav_controlled (n_a,) bool, uav_margin_m (n_a,) m."""
 
 
 @dataclass
@@ -386,6 +388,7 @@ class GroundStation:
         last_accel = np.zeros((self.n_uav, 3))
         min_dist = math.inf
         lost_ever: set[int] = set()
+        vehicle_rows: list[tuple[float, np.ndarray, np.ndarray]] = []
         all_down_since: float | None = None
         next_progress = 0.0
         reason = "time limit"
@@ -455,6 +458,7 @@ class GroundStation:
                                    {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
                                    t3 - t0)
             recorder.record_tick(snap, result)
+            vehicle_rows.append((t_mission, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy()))
             if self.recorder is not None:
                 self.recorder.decision(snap, result, now_unix)
             min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
@@ -482,7 +486,7 @@ class GroundStation:
         self._emit("end", reason=reason, landed=len(detector.down), ticks=len(timings), min_distance_m=min_dist,
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
-                          fallback_counts, sorted(lost_ever), len(timings))
+                          fallback_counts, sorted(lost_ever), len(timings), vehicle_rows)
 
     def _brake(self, snap: FleetSnapshot, exc: Exception) -> TickResult:
         """The safe command if ``Controller.tick`` ever raised: brake every UAV within its limit."""
@@ -533,6 +537,19 @@ def _quiet(fn: Callable[..., Any], *args: Any) -> None:
         log.debug("ignored during teardown: %s", exc)
 
 
+def write_vehicles_csv(path: Path, uav_ids: Sequence[int], rows: Sequence[tuple[float, np.ndarray, np.ndarray]]) -> Path:
+    """``vehicles.csv``: per tick (rows as in trajectory.csv), mission time ``t`` (s) and per UAV
+    ``uav<i>_controlled`` (0/1) and ``uav<i>_margin_m`` (the lost-UAV separation margin, m)."""
+    import csv
+
+    with Path(path).open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t"] + [f"uav{i}_{c}" for i in uav_ids for c in ("controlled", "margin_m")])
+        for t, ctl, m in rows:
+            w.writerow([repr(float(t))] + [v for c, x in zip(ctl, m) for v in (int(bool(c)), repr(float(x)))])
+    return Path(path)
+
+
 def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence[int]) -> dict[str, Any]:
     """The ground-station facts added to summary.json beside :func:`cduuf_mav.results.summarize`."""
     tds = outcome.touchdowns
@@ -548,6 +565,11 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "lost_uavs": outcome.lost_uavs,
             "fallback_counts": outcome.fallback_counts,
             "param_sources": {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in outcome.param_sources.items()},
+            "lost_margin_rule": {"speed_mps": settings.stale.lost_margin_speed_mps,
+                                 "accel_mps2": settings.stale.lost_margin_accel_mps2,
+                                 "cap_m": settings.stale.lost_margin_cap_m},
+            "max_margin_m": {str(u): float(max((r[2][k] for r in outcome.vehicle_rows), default=0.0))
+                             for k, u in enumerate(uav_ids)},
             "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
                                 "hold_s": settings.touchdown.hold_s},
         }
