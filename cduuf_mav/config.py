@@ -80,6 +80,10 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     scale_17d: bool = True
     cbf_rhs_clip: bool = True
     hysteresis_rel: float = 0.05
+    # alpha[j, i] fixed to 0 where M[j, i] = 0 and UAV i has a compatible available USV (the
+    # priced C form otherwise); when no such assignment is feasible the priced model's command
+    # is sent and the previous assignment is kept (see docs/controller.md)
+    hard_compatibility: bool = True
     verify_switches: bool = True
     cbf_enabled: bool = True
     surface_barrier: bool = True
@@ -124,6 +128,12 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             raise ConfigError(f"kappa must be > 1 (paper: kappa > 1), got {self.kappa!r}")
         if self.threads < 1:
             raise ConfigError(f"threads must be >= 1, got {self.threads!r}")
+        # the matched slack is at most delta_max / kappa ((17d)); its price must stay below C so
+        # that it never competes with the compatibility term (17a)
+        if self.matched_slack_weight * (self.delta_max / self.kappa) ** 2 >= self.c_assign:
+            raise ConfigError("matched_slack_weight * (delta_max / kappa)^2 must be < c_assign (the matched-slack "
+                              f"price could exceed C): {self.matched_slack_weight!r} * "
+                              f"({self.delta_max!r} / {self.kappa!r})^2 >= {self.c_assign!r}")
         if not self.matched_slack_cap >= 0:  # inf = no cap (literal); NaN fails too
             raise ConfigError(f"matched_slack_cap must be >= 0 (inf = no cap), got {self.matched_slack_cap!r}")
         for name in ("p1", "p2", "p3"):
@@ -156,6 +166,7 @@ _LITERAL: dict[str, Any] = {
     "scale_17d": False,
     "cbf_rhs_clip": False,
     "hysteresis_rel": 0.0,
+    "hard_compatibility": False,
     "surface_barrier": False,
 }
 

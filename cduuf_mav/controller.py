@@ -29,6 +29,7 @@ its QP solution are used. This catches solvers reporting OPTIMAL for a non-optim
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import Counter
@@ -179,8 +180,12 @@ class Controller:
             drop |= ~(ctl[cbf.pairs[:, 0]] | ctl[cbf.pairs[:, 1]])  # nobody to command
             g[drop] = 0.0
             crhs[drop] = 1.0
+        forbid = None
+        if cfg.hard_compatibility:
+            # alpha[j, i] = 0 where M[j, i] = 0, for a controlled UAV with a compatible available USV
+            forbid = (m == 0) & (ctl & (m.sum(axis=0) > 0))[None, :]
         return TickProblem(
-            m=m, clf_b=b, clf_rhs=rhs, cbf_pairs=cbf.pairs, cbf_g=g, cbf_rhs=crhs, xi=xi, controlled=ctl,
+            forbid=forbid, m=m, clf_b=b, clf_rhs=rhs, cbf_pairs=cbf.pairs, cbf_g=g, cbf_rhs=crhs, xi=xi, controlled=ctl,
             available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
             matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
             w_match=cfg.matched_slack_weight,
@@ -202,6 +207,16 @@ class Controller:
             prob = self.problem(snap)
             sol = self._solve(prob)
             solver_time += sol.solver_time_s
+            compat_relaxed = False
+            if prob.forbid is not None and np.any(prob.forbid) and (
+                    sol.status == "infeasible" or (sol.ok and np.any(sol.alpha[prob.forbid] > 0.5))):
+                # no compatible assignment is feasible (or the backend ignored forbid): solve the
+                # priced form; its command meets every row, but its incompatible assignment is not
+                # reported nor kept (the previous one is)
+                prob = dataclasses.replace(prob, forbid=None)
+                sol = self._solve(prob)
+                solver_time += sol.solver_time_s
+                compat_relaxed = sol.ok
             if not sol.ok:
                 return self._fallback(snap, sol.status, sol.message, t0, solver_time)  # type: ignore[arg-type]
             viol = prob.max_violation(sol.u, sol.delta, sol.alpha)
@@ -212,6 +227,19 @@ class Controller:
             prev = self._prev
             switched = False
             message = ""
+            if compat_relaxed:
+                self.counters["compat_relaxed"] += 1
+                self.counters["optimal"] += 1
+                message = ("no compatible assignment feasible: command of the priced model, previous assignment kept "
+                           f"(priced model chose {self._ids(snap, new)})")
+                log.info(message)
+                u = np.clip(np.where(prob.controlled[:, None], sol.u, 0.0), -prob.xi[:, None], prob.xi[:, None])
+                return TickResult(
+                    accel_enu_mps2=u, assignment=self._ids(snap, prev),
+                    diagnostics=TickDiagnostics(
+                        status="optimal", backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
+                        solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=False,
+                        message=message, counters=dict(self.counters)))
             if prev is not None and not np.array_equal(new, prev):
                 usable = bool(np.all((prev >= 0) == prob.controlled)) and bool(
                     np.all(prob.available[prev[prev >= 0]])

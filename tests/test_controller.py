@@ -370,3 +370,69 @@ def test_uav_margin_reaches_every_backend(backend):
     u1 = r.accel_enu_mps2[0]
     assert g @ u1 <= rhs + 1e-5
     assert g @ base.accel_enu_mps2[0] > rhs + 1e-3  # the answer without the margin breaks the widened row
+
+
+def _delayed_loop(sc, cfg, until_s, delay_ticks=3, seed=0, on_tick=None):
+    """paper-sinusoid flown with the commands applied ``delay_ticks`` late (a slow link): the CBF
+    pair UAV 4-5 enters h < 0 near 6.8 s and no compatible assignment is feasible for a tick."""
+    ctl = _ctl(sc, cfg)
+    q, p = sc.uav_initial_states(seed)
+    pend = [np.zeros((5, 3))] * delay_ticks
+    for k in range(int(round(until_s / cfg.dt_s))):
+        snap = scenario_snapshot(sc, k * cfg.dt_s, q, p)
+        snap = dataclasses.replace(snap, usv_available=~sc.usv_silent(snap.t_s))
+        r = ctl.tick(snap)
+        if on_tick is not None:
+            on_tick(ctl, snap, r)
+        pend.append(r.accel_enu_mps2)
+        u = pend.pop(0)
+        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
+    return ctl, q, p
+
+
+def _incompatible_picks(ctl, snap, r, out):
+    m = ctl.problem(snap).m
+    for i, j in enumerate(r.assignment):
+        if r.diagnostics.status == "optimal" and j is not None and m[j - 1, i] == 0 and m[:, i].any():
+            out.append((snap.t_s, i + 1, j, r.diagnostics.message))
+
+
+def test_hard_compatibility_never_reports_an_incompatible_usv(sin):
+    """The priced form (hard_compatibility off) assigns UAV 4 to the failed USV 6 at 6.84 s
+    ('previous assignment's QP infeasible'): the CBF of the UAV 4-5 pair (h < 0 after the late
+    commands) leaves no compatible assignment whose matched CLF slack fits (17d)'s 0.1. With it
+    on, the command is the priced model's (it meets every row) and the previous assignment is
+    kept; random perturbations of that state never report an incompatible USV either."""
+    priced, hard = [], []
+    cfg_priced = default_config(hard_compatibility=False)
+    _delayed_loop(sin, cfg_priced, 7.0, on_tick=lambda c, s, r: _incompatible_picks(c, s, r, priced))
+    assert priced and priced[0][1:3] == (4, 6) and "QP infeasible" in priced[0][3]
+    ctl, q, p = _delayed_loop(sin, default_config(), 6.84, on_tick=lambda c, s, r: _incompatible_picks(c, s, r, hard))
+    assert not hard
+    rng = np.random.default_rng(5)
+    relaxed = 0
+    for _ in range(15):
+        snap = scenario_snapshot(sin, 6.84, q + rng.normal(scale=0.05, size=q.shape), p + rng.normal(scale=0.1, size=q.shape))
+        snap = dataclasses.replace(snap, usv_available=~sin.usv_silent(6.84))
+        before = ctl.counters["compat_relaxed"]
+        r = ctl.tick(snap)
+        _incompatible_picks(ctl, snap, r, hard)
+        relaxed += ctl.counters["compat_relaxed"] - before
+        if r.diagnostics.status == "optimal":
+            lb, ub = ctl.problem(snap).u_bounds()
+            assert np.all(r.accel_enu_mps2 <= ub + 1e-9) and np.all(r.accel_enu_mps2 >= lb - 1e-9)
+    assert not hard
+    assert relaxed > 0  # the perturbed states do reach the path
+
+
+def test_literal_profile_keeps_the_priced_compatibility():
+    cfg = literal_config()
+    assert cfg.hard_compatibility is False
+    ctl = Controller(cfg, PAPER_FEATURES, 2, 2)
+    assert ctl.problem(_obstacle_snapshot()).forbid is None
+
+
+def test_matched_slack_price_must_stay_below_c():
+    from cduuf_mav.config import ConfigError
+    with pytest.raises(ConfigError, match="matched_slack_weight"):
+        default_config(matched_slack_weight=1e7)

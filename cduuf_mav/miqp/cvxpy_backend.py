@@ -120,7 +120,10 @@ class CvxpyBackend:
         self.clf_rhs.value = prob.clf_rhs
         self.lb.value, self.ub.value = prob.u_bounds()
         self.ctl.value = prob.controlled.astype(float)
-        self.avail.value = np.repeat(prob.available.astype(float)[:, None], prob.n_a, axis=1)
+        avail = np.repeat(prob.available.astype(float)[:, None], prob.n_a, axis=1)
+        if prob.forbid is not None:
+            avail = avail * ~np.asarray(prob.forbid, dtype=bool)
+        self.avail.value = avail
         self.pi.value = prob.pi.astype(float)
         self.sqrt_m.value = np.sqrt(prob.l_slack * prob.m.T.astype(float))
         if prob.n_pairs:

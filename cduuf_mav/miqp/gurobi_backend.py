@@ -156,6 +156,8 @@ class GurobiBackend:
             m.setAttr("RHS", self.cbf, prob.cbf_rhs[: len(self.cbf)].tolist())
         m.setAttr("RHS", self.assign_rows, prob.controlled.astype(float).tolist())
         self._alpha_ub = np.repeat(prob.available.astype(float), n_a)  # (j, i) order
+        if prob.forbid is not None:
+            self._alpha_ub = self._alpha_ub * ~np.asarray(prob.forbid, dtype=bool).ravel()
         m.setAttr("LB", self.al_flat, [0.0] * len(self.al_flat))
         m.setAttr("UB", self.al_flat, self._alpha_ub.tolist())
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()

@@ -19,6 +19,8 @@ Rows:
         absent, and no s variables, when w_match = 0)
   (17e) sum_j alpha[j, i] = 1 for a controlled UAV (0 for an uncontrolled one)
   (17f) sum_i alpha[j, i] <= 1; alpha[j, :] = 0 for an unavailable USV
+  hard compatibility (refinement): alpha[j, i] = 0 where ``forbid[j, i]`` (gurobi and cvxpy
+        honour it; a backend that does not is caught by ``max_violation``)
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class TickProblem:
     cbf_enabled: bool = True
     w_match: float = 0.0
     u_lb_z: np.ndarray | None = None  # (n_a,) lower bound on u_z (surface barrier), None = -xi
+    forbid: np.ndarray | None = None  # (n_s, n_a) bool: alpha[j, i] fixed to 0 (hard compatibility)
 
     @property
     def n_a(self) -> int:
@@ -136,6 +139,8 @@ class TickProblem:
         viol.append(float(np.max(alpha.sum(axis=1) - 1)))
         if np.any(~self.available):
             viol.append(float(np.max(alpha[~self.available])))
+        if self.forbid is not None and np.any(self.forbid):
+            viol.append(float(np.max(alpha[self.forbid])))
         return max(viol)
 
 
