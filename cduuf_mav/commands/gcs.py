@@ -99,8 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--uav-lost", type=_positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
     r.add_argument("--lost-margin-cap", type=float, default=1.0, metavar="M",
                    help="a lost UAV's growing separation margin stops at this (default 1 m; 0 disables)")
-    r.add_argument("--touchdown-error", type=_positive, default=0.3, metavar="M", help="touchdown: landing error under (default 0.3 m)")
-    r.add_argument("--touchdown-speed", type=_positive, default=0.5, metavar="MPS", help="touchdown: relative speed under (default 0.5 m/s)")
+    r.add_argument("--touchdown-error", type=_positive, default=0.1, metavar="M", help="touchdown: landing error under (default 0.1 m)")
+    r.add_argument("--touchdown-speed", type=_positive, default=0.25, metavar="MPS", help="touchdown: relative speed under (default 0.25 m/s)")
     r.add_argument("--touchdown-hold", type=float, default=0.5, metavar="S", help="touchdown: for this long (default 0.5 s)")
     r.add_argument("--linger", type=float, default=1.0, metavar="S", help="keep tracking this long once all are down (default 1 s)")
     ap.add_argument("--events", choices=("text", "json"), default="text",

@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--qgc-port", type=_port, default=None,
                    help="also stream each UAV's GCS link to this port (e.g. 14550 for QGroundControl; default off)")
     p.add_argument("--zenoh-port", type=_port, default=7447, help="loopback TCP port the ground station's Zenoh listens on (default 7447)")
+    ap.add_argument("--touchdown-error", type=float, default=None, metavar="M",
+                    help="passed to cduuf gcs: touchdown landing error under (default: cduuf gcs's)")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S", help="ground station must be ready within this (default 60 s)")
     ap.add_argument("--quiet", action="store_true", help="no live progress line")
     return ap
@@ -163,7 +165,7 @@ def main(argv: list[str]) -> int:
     gcs_argv = py + ["gcs", *sc_arg, "--out", str(out), "--events", "json", "--link", args.link,
                      "--rate-hz", str(args.rate_hz), "--api-port-base", str(args.api_port_base), "--fleet", args.fleet,
                      "--zenoh-listen", zen, "--zenoh-connect", zen]
-    for opt, val in (("--config", args.config), ("--time-limit", args.time_limit)):
+    for opt, val in (("--config", args.config), ("--time-limit", args.time_limit), ("--touchdown-error", args.touchdown_error)):
         if val is not None:
             gcs_argv += [opt, str(val)]
     for item in args.sets:

@@ -22,8 +22,8 @@ from cduuf_mav.fleet import FleetSnapshot
 class TouchdownRules:
     """Thresholds: landing error (m, 3D), relative speed (m/s), hold time (s)."""
 
-    error_m: float = 0.3
-    speed_mps: float = 0.5
+    error_m: float = 0.1
+    speed_mps: float = 0.25
     hold_s: float = 0.5
 
 
