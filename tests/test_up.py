@@ -16,13 +16,15 @@ import numpy as np
 import pytest
 
 from cduuf_mav.features import compatibility
+from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 from gcs_procs import describe, read_assignments, run_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 
 MISSION_LIMIT_S = 25.0
-"""Stated time: every UAV is down on its USV before the scenario's 25 s of mission time."""
+"""Stated time: every UAV is down on its USV (within 0.1 m) before the scenario's 25 s of mission
+time (measured: the last at 19.6-20.0 s over either link)."""
 WALL_LIMIT_S = 100.0
 """The whole ``cduuf up`` (start-up, mission, landing, shutdown) must finish within this."""
 
@@ -46,6 +48,9 @@ def check_paper_sinusoid(out: Path, scenario_name: str = "paper-sinusoid", faile
     tds = {int(u): v for u, v in g["touchdowns"].items()}
     assert sorted(tds) == list(range(1, len(sc.uavs) + 1)), f"not every UAV landed: {tds}"
     assert max(v["t_s"] for v in tds.values()) < MISSION_LIMIT_S
+    # the deck-landing thresholds (docs/gcs.md): down means within 10 cm of the deck
+    assert g["touchdown_rules"]["error_m"] == 0.1 and g["touchdown_rules"]["speed_mps"] == 0.25
+    assert all(v["error_m"] <= 0.1 for v in tds.values()), tds
     # each on a compatible USV (features in force at its touchdown), at most one UAV per USV
     uav_f = sc.uav_feature_matrix()
     for u, v in tds.items():
@@ -60,11 +65,18 @@ def check_paper_sinusoid(out: Path, scenario_name: str = "paper-sinusoid", faile
         assert failed_usv not in {v["usv"] for v in tds.values()}
         t, a = read_assignments(out)
         assert (a[t < failure_t_s] == failed_usv).any(), "scenario should use the USV before its failure"
-        late = t > failure_t_s + 0.5  # the feature change reaches the GCS within a sample period
-        # The paper's (17a) prices an incompatible USV (C = 1e5) rather than forbidding it, so the
-        # core may pick one for a tick when every compatible choice is worse (seen once: a single
-        # tick at t = 7.08 s, "previous assignment's QP infeasible"). Required: nobody lands there,
-        # no UAV stays on it, and such ticks are rare.
+        # The window is measured from the first tick whose snapshot carries the USV's new features
+        # (trajectory.csv records the features each tick was given), not from the scenario's t:
+        # under load the sample with the change can arrive a few ticks late, which says nothing
+        # about the controller. Delivery is bounded separately.
+        traj = read_trajectory_csv(out / "trajectory.csv")
+        np.testing.assert_allclose(traj.t_s, t)
+        f = traj.usv_features[:, traj.usv_ids.index(failed_usv), :]
+        changed = (f != f[0]).any(axis=1) & (t >= failure_t_s - 0.1)
+        assert changed.any(), "the USV's feature change never reached the ground station"
+        t_seen = float(t[int(np.argmax(changed))])
+        assert t_seen - failure_t_s < 1.0, f"the feature change reached the ground station only at t = {t_seen:.2f} s"
+        late = t >= t_seen  # the controller re-decides every tick: from that tick on, no UAV on it
         on_failed = (a[late] == failed_usv).any(axis=1)
         assert on_failed.sum() <= max(2, 0.01 * late.sum()), f"{on_failed.sum()} ticks on the failed USV"
         assert not on_failed[t[late] > t[-1] - 5.0].any(), "a UAV is on the failed USV in the last 5 s"
