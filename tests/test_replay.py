@@ -60,6 +60,18 @@ def test_replay_reproduces_recorded_decisions(recording: Path, tmp_path: Path) -
     assert summary["n_ticks"] == n and summary["final_assignment"] is not None
 
 
+def test_cduuf_sim_record_option(tmp_path: Path) -> None:
+    from cduuf_mav.commands import sim as sim_cmd
+
+    rec = tmp_path / "rec"
+    argv = ["--scenario", "paper-circles", "--duration", "1", "--no-figures", "--no-progress",
+            "--out", str(tmp_path / "run"), "--record", str(rec)]
+    assert sim_cmd.main(argv) == 0
+    run = run_replay(rec)
+    assert run.report.n_ticks == 51 and run.report.identical and run.issues == []
+    assert sim_cmd.main(argv) == 2  # the folder holds a recording already: refused before the run
+
+
 def test_parallel_replay_in_chunks_equals_sequential(recording: Path) -> None:
     seq = run_replay(recording).report
     par = run_replay(recording, jobs=3, warmup_ticks=5).report

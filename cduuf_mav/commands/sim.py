@@ -96,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario's duration_s")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
+    ap.add_argument("--record", type=Path, default=None, metavar="DIR",
+                    help="also record the run (manifest.json, mavlink.tlog, fleet.mcap) into DIR, for cduuf replay")
     return ap
 
 
@@ -134,7 +136,20 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         print(f"cduuf sim: cannot write the run folder {out}: {problem}", file=sys.stderr)
         return 2
 
+    recording = None
+    if args.record is not None:
+        from cduuf_mav.recording import RecordingError
+        from cduuf_mav.recording.sim_hook import open_sim_recording
+
+        try:
+            recording = open_sim_recording(scenario, args.record, config, seed)
+        except RecordingError as exc:
+            print(f"cduuf sim: {exc}", file=sys.stderr)
+            return 2
+
     def check_stop(snap: object, result: object) -> None:
+        if recording is not None:
+            recording(snap, result)  # type: ignore[arg-type]
         if stop.is_set():
             raise _Stopped
 
@@ -144,6 +159,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     except (_Stopped, KeyboardInterrupt):
         print("cduuf sim: interrupted, nothing written", file=sys.stderr)
         return 130
+    finally:
+        if recording is not None:
+            recording.close()
     summary = res.summary()
     try:
         paths = write_run(out, res.trajectory, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
