@@ -213,6 +213,7 @@ class Controller:
                 # no compatible assignment is feasible (or the backend ignored forbid): solve the
                 # priced form; its command meets every row, but its incompatible assignment is not
                 # reported nor kept (the previous one is)
+                forbid = prob.forbid
                 prob = dataclasses.replace(prob, forbid=None)
                 sol = self._solve(prob)
                 solver_time += sol.solver_time_s
@@ -234,8 +235,13 @@ class Controller:
                            f"(priced model chose {self._ids(snap, new)})")
                 log.info(message)
                 u = np.clip(np.where(prob.controlled[:, None], sol.u, 0.0), -prob.xi[:, None], prob.xi[:, None])
+                if prev is None:  # nothing to keep: report the priced one without its incompatible pairs
+                    shown = np.where(new >= 0, new, 0)
+                    report = self._ids(snap, np.where((new >= 0) & ~forbid[shown, np.arange(len(new))], new, -1))
+                else:
+                    report = self._ids(snap, prev)
                 return TickResult(
-                    accel_enu_mps2=u, assignment=self._ids(snap, prev),
+                    accel_enu_mps2=u, assignment=report,
                     diagnostics=TickDiagnostics(
                         status="optimal", backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
                         solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=False,

@@ -144,7 +144,13 @@ def test_uncontrolled_uav_and_unavailable_usv(sin):
     assert r.diagnostics.status == "optimal"
     assert r.assignment[2] is None and np.all(r.accel_enu_mps2[2] == 0)
     assert 5 not in r.assignment
-    assert len({a for a in r.assignment if a}) == 4
+    # UAV 5 fits only USV 5 (unavailable) and USV 6, and no assignment with UAV 5 on USV 6 is
+    # feasible on this first tick: hard compatibility reports it unassigned rather than on an
+    # incompatible USV (the priced form put it on USV 1); the other three are assigned
+    assert len({a for a in r.assignment if a}) == 3 and r.assignment[4] is None
+    assert r.diagnostics.counters["compat_relaxed"] == 1
+    r2 = Controller(default_config(hard_compatibility=False), sin.feature_rules, 5, 6).tick(snap)
+    assert len({a for a in r2.assignment if a}) == 4 and r2.assignment[4] == 1  # the old answer
 
 
 def test_uncontrolled_uav_stays_an_obstacle():
