@@ -37,6 +37,7 @@ class ScipBackend:
         self._m_key: bytes | None = None
         self.model = None
         self.builds = 0
+        self._prev: np.ndarray | None = None
 
     def _build(self, prob: TickProblem) -> None:
         cfg = self.cfg
@@ -57,7 +58,10 @@ class ScipBackend:
         self.u = [[m.addVar(lb=-1.0, ub=1.0, name=f"u_{i}_{a}") for a in range(3)] for i in range(n_a)]
         self.d = [[m.addVar(lb=0.0, ub=dm, name=f"d_{i}_{j}") for j in range(n_s)] for i in range(n_a)]
         self.al = [[m.addVar(vtype="B", name=f"a_{j}_{i}") for i in range(n_a)] for j in range(n_s)]
-        self.s = [m.addVar(lb=0.0, ub=dm, name=f"s_{i}") for i in range(n_a)] if prob.has_soft_cap else []
+        # s_i is only ever pushed up to the matched slack, which (17d) bounds by dmax / kappa when
+        # there are two USVs or more: that bound is exact and keeps w s^2 O(1e4), not O(1e14)
+        s_ub = dm / prob.kappa if n_s >= 2 else dm
+        self.s = [m.addVar(lb=0.0, ub=s_ub, name=f"s_{i}") for i in range(n_a)] if prob.has_soft_cap else []
         # separable epigraphs t >= x^2 (one per quadratic variable): SCIP's tangent cuts on
         # univariate squares close the gap far faster than one cut family on a sum of squares
         def epi(v, name):
@@ -65,7 +69,8 @@ class ScipBackend:
             m.addCons(v * v <= t)
             return t
         self.tu = [[epi(v, f"tu_{i}_{a}") for a, v in enumerate(row)] for i, row in enumerate(self.u)]
-        self.td = [[epi(v, f"td_{i}_{j}") for j, v in enumerate(row)] for i, row in enumerate(self.d)]
+        rl = float(np.sqrt(prob.l_slack))
+        self.td = [[epi(rl * v, f"td_{i}_{j}") for j, v in enumerate(row)] for i, row in enumerate(self.d)]
         # the heavily priced matched slack: t >= (sqrt(w) s)^2 with cost 1, so that the epigraph's
         # feasibility tolerance is not multiplied by w = 1e6 in the objective
         rw = float(np.sqrt(prob.w_match))
@@ -103,7 +108,7 @@ class ScipBackend:
     @staticmethod
     def _shape_key(prob: TickProblem) -> tuple:
         return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-                prob.kappa, prob.delta_max, prob.has_soft_cap, prob.w_match)
+                prob.kappa, prob.delta_max, prob.has_soft_cap, prob.w_match, prob.l_slack)
 
     def _update(self, prob: TickProblem, fixed: np.ndarray | None) -> None:
         m = self.model
@@ -141,21 +146,53 @@ class ScipBackend:
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
         if key != self._m_key:
             obj = scip.quicksum(t for row in self.tu for t in row)
-            obj += scip.quicksum(prob.l_slack * self.td[i][j] for i in range(n_a) for j in range(n_s) if prob.m[j, i])
+            obj += scip.quicksum(self.td[i][j] for i in range(n_a) for j in range(n_s) if prob.m[j, i])
             obj += scip.quicksum(self.ts)
             obj += scip.quicksum(prob.c_assign * self.al[j][i] for j in range(n_s) for i in range(n_a) if not prob.m[j, i])
             m.setObjective(obj, "minimize")
             self._m_key = key
 
+    def _settings(self, mode: str) -> None:
+        P = scip.SCIP_PARAMSETTING
+        m = self.model
+        m.setPresolve(P.OFF)
+        if mode == "warm":
+            m.setHeuristics(P.OFF)
+            m.setSeparating(P.OFF)
+        else:
+            m.setHeuristics(P.DEFAULT)
+            m.setSeparating(P.DEFAULT)
+
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
         """Solve (17), or the fixed-assignment QP when ``fixed_assignment`` is given."""
         if self._shape != self._shape_key(prob):
             self._build(prob)
+            self._prev = None
+        t_inc = 0.0
         try:
+            warm = False
+            if fixed_assignment is None and self._prev is not None:
+                # incumbent: the convex QP of the previous tick's assignment, on a quarter of the
+                # time limit; SCIP keeps its solution across freeTransform()
+                self._settings("cold")
+                self._update(prob, self._prev)
+                self.model.setParam("limits/time", 0.25 * self.cfg.time_limit_s)
+                self.model.optimize()
+                t_inc = float(self.model.getSolvingTime())
+                warm = self.model.getNSols() > 0
+            self._settings("warm" if warm else "cold")
             self._update(prob, fixed_assignment)
+            self.model.setParam("limits/time", max(self.cfg.time_limit_s - t_inc, 0.05 * self.cfg.time_limit_s))
             self.model.optimize()
         except Exception as exc:  # noqa: BLE001 - SCIP errors surface as generic exceptions
             return Solution(status="error", message=f"scip: {exc}")
+        sol = self._result(prob)
+        sol.solver_time_s += t_inc
+        if fixed_assignment is None and sol.ok:
+            self._prev = sol.assignment()
+        return sol
+
+    def _result(self, prob: TickProblem) -> Solution:
         m = self.model
         st = m.getStatus()
         t = float(m.getSolvingTime())
