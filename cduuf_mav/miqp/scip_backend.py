@@ -2,11 +2,16 @@
 
 Each tick the transformed problem is freed and coefficients, right-hand sides and bounds are
 changed in place (``chgCoefLinear``, ``chgRhs``, ``chgVarLb``/``chgVarUb``). SCIP takes a
-linear objective, so each square in (17a) gets an epigraph variable t >= x^2 and the objective
-is linear in t and alpha; a change of M changes objective coefficients only. Feasibility and integrality tolerances are the configuration's
-(tight by default, so SCIP and gurobi agree; at SCIP's defaults the big-M rows (17d) were seen
-broken by up to 1e-2, paper/NOTES.md).
-"""
+linear objective, so each square in (17a) gets an epigraph variable t >= (c x)^2 in objective
+units (c = 1, sqrt(l), sqrt(w_match)) and the objective is linear in t and alpha; a change of M
+changes objective coefficients only. s_i is bounded by dmax / kappa (exact: (17d) bounds the
+matched slack by that). Presolve is off (on some ticks it alone ran past the time limit).
+Per tick, when a previous assignment exists, its convex QP is solved first (a quarter of the
+time limit) and SCIP keeps that point across ``freeTransform()`` as the incumbent; the MIQP is
+then solved with heuristics and separators off (with the incumbent they only cost time).
+Feasibility and integrality tolerances are the configuration's (tight by default, so SCIP and
+gurobi agree; at SCIP's defaults the big-M rows (17d) were seen broken by up to 1e-2,
+paper/NOTES.md)."""
 
 from __future__ import annotations
 
