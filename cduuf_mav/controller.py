@@ -61,6 +61,11 @@ def surface_lower_bound(q: np.ndarray, p: np.ndarray, xi: np.ndarray, z_floor: f
     return np.clip(lb, -xi, xi)
 
 
+def _finite(x: np.ndarray, **kw: float) -> np.ndarray:
+    """``np.nan_to_num(x, **kw)``, without its cost when ``x`` is already finite."""
+    return x if np.isfinite(x).all() else np.nan_to_num(x, **kw)
+
+
 class InvalidInput(ValueError):
     """A snapshot the controller cannot use (shape or non-finite value)."""
 
@@ -75,6 +80,8 @@ class Controller:
         self.n_usv = int(n_usv)
         self.counters: Counter[str] = Counter()
         self._prev: np.ndarray | None = None  # (n_a,) 0-based USV per UAV, -1 none
+        self._m_key: bytes | None = None  # features of the cached M
+        self._m_cache: np.ndarray | None = None
         self._backend = None
         self._backend_error = ""
         self._open_backend(config.backend)
@@ -153,15 +160,23 @@ class Controller:
         cfg = self.config
         ctl = np.asarray(snap.uav_controlled, dtype=bool)
         avail = np.asarray(snap.usv_available, dtype=bool)
-        qa = np.nan_to_num(np.asarray(snap.uav_position_enu_m, dtype=float))
-        pa = np.nan_to_num(np.asarray(snap.uav_velocity_enu_mps, dtype=float))
-        qs = np.where(avail[:, None], np.asarray(snap.usv_position_enu_m, dtype=float), 0.0)
-        vs = np.where(avail[:, None], np.asarray(snap.usv_velocity_enu_mps, dtype=float), 0.0)
-        ts = np.where(avail[:, None], np.asarray(snap.usv_accel_enu_mps2, dtype=float), 0.0)
-        xi = np.nan_to_num(np.asarray(snap.uav_accel_limit_mps2, dtype=float), nan=0.0, posinf=0.0)
-        m = compatibility(np.nan_to_num(snap.uav_features, nan=np.inf), np.nan_to_num(snap.usv_features, nan=-np.inf),
-                          self.rules)
-        m = m * avail[:, None]  # an unavailable USV leaves the problem: no slack cost, alpha = 0
+        qa = _finite(np.asarray(snap.uav_position_enu_m, dtype=float))
+        pa = _finite(np.asarray(snap.uav_velocity_enu_mps, dtype=float))
+        if avail.all():
+            qs = np.asarray(snap.usv_position_enu_m, dtype=float)
+            vs = np.asarray(snap.usv_velocity_enu_mps, dtype=float)
+            ts = np.asarray(snap.usv_accel_enu_mps2, dtype=float)
+        else:
+            qs = np.where(avail[:, None], np.asarray(snap.usv_position_enu_m, dtype=float), 0.0)
+            vs = np.where(avail[:, None], np.asarray(snap.usv_velocity_enu_mps, dtype=float), 0.0)
+            ts = np.where(avail[:, None], np.asarray(snap.usv_accel_enu_mps2, dtype=float), 0.0)
+        xi = _finite(np.asarray(snap.uav_accel_limit_mps2, dtype=float), nan=0.0, posinf=0.0)
+        fa, fs = np.asarray(snap.uav_features, dtype=float), np.asarray(snap.usv_features, dtype=float)
+        key = fa.tobytes() + fs.tobytes()
+        if key != self._m_key:  # M only changes with a feature event: cached
+            self._m_cache = compatibility(_finite(fa, nan=np.inf), _finite(fs, nan=-np.inf), self.rules)
+            self._m_key = key
+        m = self._m_cache * avail[:, None]  # an unavailable USV leaves the problem: no slack cost, alpha = 0
         clf = clf_rows(qa, pa, qs, vs, ts, self._p1, self._p2, self._p3, cfg.w3_form, cfg.w3_rate, cfg.w3_sat_v,
                        cfg.w3_rate_far)
         b = clf.b.copy()

@@ -79,10 +79,12 @@ def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip
         solver.append(r.diagnostics.solver_time_s)
         statuses[r.diagnostics.status] = statuses.get(r.diagnostics.status, 0) + 1
     w, s = np.array(wall) * 1e3, np.array(solver) * 1e3
+    ns = w - s  # everything but the solver's own runtime (set-up, model update, check, Python)
     return dict(backend=ctl.backend_name, ticks=len(wall), stride=stride, first_tick_ms=build[0] * 1e3,
                 median=np.median(w), p95=np.percentile(w, 95), max=w.max(), solver_median=np.median(s),
                 solver_p95=np.percentile(s, 95), outside_share=1.0 - s.sum() / w.sum(),
-                setup_median=np.median(setup) * 1e3, statuses=statuses, switches=ctl.counters.get("switches", 0),
+                setup_median=np.median(setup) * 1e3, ns_median=np.median(ns), ns_p95=np.percentile(ns, 95),
+                ns_max=ns.max(), statuses=statuses, switches=ctl.counters.get("switches", 0),
                 switch_checks=ctl.counters.get("switch_checks", 0))
 
 
@@ -105,12 +107,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.scenario} seed {args.seed} profile {args.profile}: {snaps[0].n_uav} UAVs x {snaps[0].n_usv} USVs, "
           f"{len(snaps)} recorded ticks (dt {cfg.dt_s} s)")
     print(f"{'backend':8} {'ticks':>5} {'first':>8} {'median':>8} {'p95':>8} {'max':>8} {'solver med':>10} "
-          f"{'solver p95':>10} {'outside':>8} {'setup':>6}  (ms; outside = share of tick wall time not in the solver)")
+          f"{'solver p95':>10} {'outside':>8} {'setup':>6} {'non-solver med/p95/max':>22}  (ms; outside = share of "
+          f"tick wall time not in the solver; non-solver = tick wall time minus the solver's runtime)")
     for b, lim in zip(backends, limits):
         r = bench(b, snaps, sc, cfg, lim, mip_start=not args.no_mip_start, time_limit=args.time_limit)
         print(f"{r['backend']:8} {r['ticks']:5d} {r['first_tick_ms']:8.1f} {r['median']:8.2f} {r['p95']:8.2f} "
               f"{r['max']:8.1f} {r['solver_median']:10.2f} {r['solver_p95']:10.2f} {r['outside_share']:8.1%} "
-              f"{r['setup_median']:6.2f}  every {r['stride']}th tick; {r['statuses']}; switches {r['switches']}, "
+              f"{r['setup_median']:6.2f} {r['ns_median']:6.2f} /{r['ns_p95']:6.2f} /{r['ns_max']:6.1f}  every {r['stride']}th tick; {r['statuses']}; switches {r['switches']}, "
               f"switch checks {r['switch_checks']}")
         sys.stdout.flush()
     return 0

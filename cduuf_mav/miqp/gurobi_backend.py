@@ -77,6 +77,8 @@ class GurobiBackend:
         self.al = [[m.addVar(vtype=GRB.BINARY, name=f"a[{j},{i}]") for i in range(n_a)] for j in range(n_s)]
         self.u_flat = [v for row in self.u for v in row]
         self.al_flat = [v for row in self.al for v in row]  # (j, i) order
+        self.d_flat = [v for row in self.d for v in row]
+        self.x_flat = self.u_flat + self.d_flat + self.al_flat
         # (17b): b @ u_i - delta_ij <= rhs
         self.clf = [[m.addLConstr(gp.LinExpr([0.0] * 3, self.u[i]) - self.d[i][j], GRB.LESS_EQUAL, 0.0)
                      for j in range(n_s)] for i in range(n_a)]
@@ -117,11 +119,19 @@ class GurobiBackend:
                             for i in range(n_a)]
         for j in range(n_s):
             m.addLConstr(gp.quicksum(self.al[j][i] for i in range(n_a)), GRB.LESS_EQUAL, 1.0)
+        # flat (row, var) lists for the per-tick coefficient updates, in clf_b / cbf_g order
+        self._clf_cv_c = [self.clf[i][j] for i in range(n_a) for j in range(n_s) for _ in range(3)]
+        self._clf_cv_v = [self.u[i][a] for i in range(n_a) for j in range(n_s) for a in range(3)]
+        self._cbf_cv_c = [c for c in self.cbf for _ in range(6)]
+        self._cbf_cv_v = [v for p in range(n_p) for v in self.u[int(prob.cbf_pairs[p, 0])] + self.u[int(prob.cbf_pairs[p, 1])]]
         m.update()
         self.model = m
         self._shape = self._shape_key(prob)
         self._m_key = None
         self._start = None
+        self._last_ctl = None
+        self._last_alpha_ub = None
+        self._alpha_dirty = True
         self.builds += 1
 
     @staticmethod
@@ -136,30 +146,31 @@ class GurobiBackend:
         lb, ub = prob.u_bounds()
         m.setAttr("LB", self.u_flat, lb.ravel().tolist())
         m.setAttr("UB", self.u_flat, ub.ravel().tolist())
-        b = prob.clf_b
-        for i in range(n_a):
-            ui = self.u[i]
-            for j in range(n_s):
-                c = self.clf[i][j]
-                bij = b[i, j]
-                m.chgCoeff(c, ui[0], float(bij[0]))
-                m.chgCoeff(c, ui[1], float(bij[1]))
-                m.chgCoeff(c, ui[2], float(bij[2]))
+        # gurobipy has no batched chgCoeff: one flat loop over precomputed (row, var) pairs
+        chg = m.chgCoeff
+        for c, v, val in zip(self._clf_cv_c, self._clf_cv_v, prob.clf_b.ravel().tolist()):
+            chg(c, v, val)
         m.setAttr("RHS", self.clf_flat, prob.clf_rhs.ravel().tolist())
-        for p, c in enumerate(self.cbf):
-            i, k = self.cbf_pairs[p]
-            g = prob.cbf_g[p]
-            for a in range(3):
-                m.chgCoeff(c, self.u[i][a], float(g[a]))
-                m.chgCoeff(c, self.u[k][a], float(-g[a]))
+        if self.cbf:
+            g = prob.cbf_g[: len(self.cbf)]
+            vals = np.concatenate([g, -g], axis=1).ravel().tolist()  # (p, [u_i; u_k]) order
+            for c, v, val in zip(self._cbf_cv_c, self._cbf_cv_v, vals):
+                chg(c, v, val)
         if self.cbf:
             m.setAttr("RHS", self.cbf, prob.cbf_rhs[: len(self.cbf)].tolist())
-        m.setAttr("RHS", self.assign_rows, prob.controlled.astype(float).tolist())
-        self._alpha_ub = np.repeat(prob.available.astype(float), n_a)  # (j, i) order
+        # rarely changing attributes are set only when they change (or after a fixed-alpha solve)
+        ctl = prob.controlled.astype(float)
+        if self._last_ctl is None or not np.array_equal(ctl, self._last_ctl):
+            m.setAttr("RHS", self.assign_rows, ctl.tolist())
+            self._last_ctl = ctl
+        alpha_ub = np.repeat(prob.available.astype(float), n_a)  # (j, i) order
         if prob.forbid is not None:
-            self._alpha_ub = self._alpha_ub * ~np.asarray(prob.forbid, dtype=bool).ravel()
-        m.setAttr("LB", self.al_flat, [0.0] * len(self.al_flat))
-        m.setAttr("UB", self.al_flat, self._alpha_ub.tolist())
+            alpha_ub = alpha_ub * ~np.asarray(prob.forbid, dtype=bool).ravel()
+        if self._alpha_dirty or self._last_alpha_ub is None or not np.array_equal(alpha_ub, self._last_alpha_ub):
+            m.setAttr("LB", self.al_flat, [0.0] * len(self.al_flat))
+            m.setAttr("UB", self.al_flat, alpha_ub.tolist())
+            self._last_alpha_ub = alpha_ub
+            self._alpha_dirty = False
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
         if key != self._m_key:
             obj = gp.QuadExpr()
@@ -192,6 +203,7 @@ class GurobiBackend:
             vals = fix.ravel().tolist()
             m.setAttr("LB", self.al_flat, vals)
             m.setAttr("UB", self.al_flat, vals)
+            self._alpha_dirty = True  # the next tick restores the bounds
         elif self._start is not None:  # MIP start: the previous tick's assignment
             m.setAttr("Start", self.al_flat, self._start)
         t_upd = time.perf_counter() - t0
@@ -205,9 +217,11 @@ class GurobiBackend:
         st = m.Status
         extra = {"update_s": t_upd}
         if st == GRB.OPTIMAL:
-            u = np.array(m.getAttr("X", self.u_flat)).reshape(prob.n_a, 3)
-            d = np.array(m.getAttr("X", [v for row in self.d for v in row])).reshape(prob.n_a, prob.n_s)
-            al = np.array(m.getAttr("X", self.al_flat)).reshape(prob.n_s, prob.n_a)
+            x = np.array(m.getAttr("X", self.x_flat))  # one call: u, delta, alpha
+            n_u, n_d = 3 * prob.n_a, prob.n_a * prob.n_s
+            u = x[:n_u].reshape(prob.n_a, 3)
+            d = x[n_u:n_u + n_d].reshape(prob.n_a, prob.n_s)
+            al = x[n_u + n_d:].reshape(prob.n_s, prob.n_a)
             if fixed_assignment is None and self.mip_start:
                 self._start = np.round(al).ravel().tolist()
             return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.ObjVal),

@@ -110,38 +110,29 @@ class TickProblem:
     def max_violation(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
         """Largest violation of (17b)-(17h) at the point, in the rows' own units (17d unscaled
         divided by kappa, i.e. in slack units); alpha must be 0/1 (rounded by the caller)."""
-        viol = [0.0]
         lb, ub = self.u_bounds()
-        viol.append(float(np.max(u - ub)))
-        viol.append(float(np.max(lb - u)))
         ctl = self.controlled
-        viol.append(float(np.max(-delta)))
-        viol.append(float(np.max(delta - self.delta_max)))
-        lhs = np.einsum("ija,ia->ij", self.clf_b, u) - delta
-        rows = ctl[:, None] & np.ones_like(lhs, dtype=bool)
-        if rows.any():
-            viol.append(float(np.max((lhs - self.clf_rhs)[rows])))
+        viol = [0.0, (u - ub).max(), (lb - u).max(), (-delta).max(), (delta - self.delta_max).max()]
+        if ctl.any():  # (17b) of controlled UAVs
+            lhs = np.einsum("ija,ia->ij", self.clf_b, u) - delta
+            viol.append((lhs - self.clf_rhs)[ctl].max())
         if self.n_pairs:
             i, k = self.cbf_pairs[:, 0], self.cbf_pairs[:, 1]
-            lhs_c = np.einsum("pa,pa->p", self.cbf_g, u[i] - u[k])
-            viol.append(float(np.max(lhs_c - self.cbf_rhs)))
+            viol.append((np.einsum("pa,pa->p", self.cbf_g, u[i] - u[k]) - self.cbf_rhs).max())
         # (17d) in slack units: kappa (delta_ij - dmax (1 - alpha_ji)) - delta_im <= 0, / kappa
-        a = alpha.T  # (n_a, n_s)
-        cap = delta - self.delta_max * (1 - a)  # (n_a, n_s)
-        for j in range(self.n_s):
-            others = np.delete(delta, j, axis=1)
-            if others.size:
-                viol.append(float(np.max(cap[:, [j]] - others / self.kappa)))
+        cap = delta - self.delta_max * (1 - alpha.T)  # (n_a, n_s)
+        if self.n_s > 1:  # every (j, m != j) at once
+            d17 = cap[:, :, None] - delta[:, None, :] / self.kappa  # (n_a, j, m)
+            viol.append(d17[:, ~np.eye(self.n_s, dtype=bool)].max())
         if self.has_cap:
-            viol.append(float(np.max(delta - self.matched_slack_cap - self.delta_max * (1 - a))))
-        col = alpha.sum(axis=0)
-        viol.append(float(np.max(np.abs(col - ctl.astype(float)))))
-        viol.append(float(np.max(alpha.sum(axis=1) - 1)))
-        if np.any(~self.available):
-            viol.append(float(np.max(alpha[~self.available])))
-        if self.forbid is not None and np.any(self.forbid):
-            viol.append(float(np.max(alpha[self.forbid])))
-        return max(viol)
+            viol.append((cap - self.matched_slack_cap).max())
+        viol.append(np.abs(alpha.sum(axis=0) - ctl).max())
+        viol.append((alpha.sum(axis=1) - 1).max())
+        if not self.available.all():
+            viol.append(alpha[~self.available].max())
+        if self.forbid is not None and self.forbid.any():
+            viol.append(alpha[self.forbid].max())
+        return float(max(viol))
 
 
 @dataclass
@@ -164,12 +155,8 @@ class Solution:
     def assignment(self) -> np.ndarray:
         """(n_a,) 0-based USV index per UAV, -1 where a UAV has none."""
         assert self.alpha is not None
-        out = np.full(self.alpha.shape[1], -1, dtype=int)
-        for i in range(self.alpha.shape[1]):
-            col = np.flatnonzero(self.alpha[:, i] > 0.5)
-            if col.size:
-                out[i] = int(col[0])
-        return out
+        on = self.alpha > 0.5
+        return np.where(on.any(axis=0), on.argmax(axis=0), -1).astype(int)  # first USV with alpha = 1
 
 
 class BackendUnavailable(RuntimeError):
