@@ -22,12 +22,12 @@ USV_X = 30.0  # m: USV 1 at +x beyond UAV 2, USV 2 at -x beyond UAV 1
 ROW_TOL = 1e-6
 
 
-def head_on(q: np.ndarray, p: np.ndarray, t: float = 0.0) -> FleetSnapshot:
-    """Two UAVs, two stationary USVs at (+-USV_X, 0, 0); all compatible."""
+def head_on(q: np.ndarray, p: np.ndarray, t: float = 0.0, xi: float = XI, usv_x: float = USV_X) -> FleetSnapshot:
+    """Two UAVs, two stationary USVs at (+-usv_x, 0, 0); all compatible."""
     return FleetSnapshot(
         t_s=t, uav_ids=(1, 2), uav_position_enu_m=q, uav_velocity_enu_mps=p, uav_features=np.ones((2, 2)),
-        uav_accel_limit_mps2=np.full(2, XI), usv_ids=(1, 2),
-        usv_position_enu_m=np.array([[USV_X, 0.0, 0.0], [-USV_X, 0.0, 0.0]]),
+        uav_accel_limit_mps2=np.full(2, xi), usv_ids=(1, 2),
+        usv_position_enu_m=np.array([[usv_x, 0.0, 0.0], [-usv_x, 0.0, 0.0]]),
         usv_velocity_enu_mps=np.zeros((2, 3)), usv_accel_enu_mps2=np.zeros((2, 3)), usv_features=np.full((2, 2), 2.0),
     )
 
@@ -38,8 +38,9 @@ def start(d: float, v: float, y: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     return q, p
 
 
-def brake(cfg, p: np.ndarray) -> np.ndarray:
-    return -np.clip(cfg.brake_gain_per_s * p, -XI, XI)
+def brake(cfg, p: np.ndarray, xi: np.ndarray | float = XI) -> np.ndarray:
+    xi = np.broadcast_to(np.asarray(xi, dtype=float), (len(p),))[:, None]
+    return -np.clip(cfg.brake_gain_per_s * p, -xi, xi)
 
 
 @pytest.fixture(scope="module")
@@ -68,20 +69,22 @@ def test_meets_every_cbf_row_where_the_miqp_is_infeasible(cfg):
     assert found >= 1, "no MIQP-infeasible snapshot with a meetable CBF set in the grid"
 
 
-def closed_loop(cfg, use_safety: bool, d0: float = 20.0, v: float = 4.0, t_end: float = 6.0):
+def closed_loop(cfg, use_safety: bool, d0: float = 20.0, v: float = 4.0, t_end: float = 6.0, xi: float = XI,
+                usv_x: float = USV_X):
     """Exact ZOH double integrator; the controller's own command, except on fallback ticks
     where ``use_safety`` replaces the brake with the safety QP. Returns (min distance, fallbacks)."""
     ctl = Controller(cfg, PAPER_FEATURES, 2, 2)
     q, p = start(d0, v)
     dt = cfg.dt_s
+    acc = np.full(2, xi)
     d_min, n_fb = np.inf, 0
     for k in range(int(round(t_end / dt))):
-        snap = head_on(q.copy(), p.copy(), k * dt)
+        snap = head_on(q.copy(), p.copy(), k * dt, xi=xi, usv_x=usv_x)
         r = ctl.tick(snap)
         u = r.accel_enu_mps2
         if r.diagnostics.fallback:
             n_fb += 1
-            np.testing.assert_allclose(u, brake(cfg, p))  # the controller's fallback is the brake
+            np.testing.assert_allclose(u, brake(cfg, p, acc))  # the controller's fallback is the brake
             if use_safety:
                 prob = ctl.problem(snap)
                 u = safety_command(prob, u)
@@ -98,6 +101,22 @@ def test_closed_loop_safety_qp_keeps_d_min_where_brake_does_not(cfg):
     assert fb_brake > 10 and fb_safe > 10  # the MIQP is infeasible on many ticks of this pass
     assert d_brake < cfg.d_min_m  # plain brake: too close (measured 0.70 m)
     assert d_safe >= cfg.d_min_m  # safety QP: kept apart (measured 1.07 m)
+
+
+def test_closed_loop_paper_limit_safety_qp_no_worse_than_brake(cfg):
+    """xi = 10 m/s^2, 10 m/s each, USVs at +-40 m: 12 MIQP-infeasible ticks on the approach
+    (d = 10.5 -> 6.7 m, h < 0 before the first). Both
+    fallbacks end slightly below D_min (measured brake 0.985 m, safety QP 0.9999 m) because h (15)
+    is already < 0 (-1.7) on the first failing tick: the sampled (20 ms, zero-order hold) loop has
+    let the continuous-time barrier slip, so no command in the box can restore it in time. The
+    safety QP meets every CBF row on each failing tick (checked in closed_loop), does no worse
+    than the brake and stays within 1 cm."""
+    kw = dict(d0=24.0, v=10.0, t_end=5.0, xi=10.0, usv_x=40.0)
+    d_brake, fb_brake = closed_loop(cfg, use_safety=False, **kw)
+    d_safe, fb_safe = closed_loop(cfg, use_safety=True, **kw)
+    assert fb_brake >= 5 and fb_safe >= 5
+    assert d_brake < cfg.d_min_m
+    assert d_safe > d_brake and d_safe >= cfg.d_min_m - 0.01
 
 
 # ---- unit tests on hand-built problems ----------------------------------------------------------
