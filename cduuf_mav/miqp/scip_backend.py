@@ -5,10 +5,12 @@ changed in place (``chgCoefLinear``, ``chgRhs``, ``chgVarLb``/``chgVarUb``). SCI
 linear objective, so each square in (17a) gets an epigraph variable t >= (c x)^2 in objective
 units (c = 1, sqrt(l), sqrt(w_match)) and the objective is linear in t and alpha; a change of M
 changes objective coefficients only. s_i is bounded by dmax / kappa (exact: (17d) bounds the
-matched slack by that). Presolve is off (on some ticks it alone ran past the time limit).
-Per tick, when a previous assignment exists, its convex QP is solved first (a quarter of the
-time limit) and SCIP keeps that point across ``freeTransform()`` as the incumbent; the MIQP is
-then solved with heuristics and separators off (with the incumbent they only cost time).
+matched slack by that). Per tick, when a previous assignment exists, its convex QP is solved
+first (a quarter of the time limit, presolve off: on some ticks presolve alone ran past the
+limit) and SCIP keeps that point across ``freeTransform()`` as the incumbent; the MIQP is then
+solved with presolve on and heuristics and separators off (with the incumbent they only cost
+time). Without a previous assignment the MIQP is solved with presolve off, heuristics and
+separators on.
 Feasibility and integrality tolerances are the configuration's (tight by default, so SCIP and
 gurobi agree; at SCIP's defaults the big-M rows (17d) were seen broken by up to 1e-2,
 paper/NOTES.md)."""
@@ -160,11 +162,12 @@ class ScipBackend:
     def _settings(self, mode: str) -> None:
         P = scip.SCIP_PARAMSETTING
         m = self.model
-        m.setPresolve(P.OFF)
         if mode == "warm":
+            m.setPresolve(P.DEFAULT)
             m.setHeuristics(P.OFF)
             m.setSeparating(P.OFF)
         else:
+            m.setPresolve(P.OFF)
             m.setHeuristics(P.DEFAULT)
             m.setSeparating(P.DEFAULT)
 
