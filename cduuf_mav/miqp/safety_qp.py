@@ -16,6 +16,7 @@ tolerances; the answer is clipped to the box. Pure: no I/O, no state.
 
 from __future__ import annotations
 
+import clarabel
 import numpy as np
 import scipy.sparse as sp
 
@@ -59,8 +60,6 @@ def _rows(prob: TickProblem, ctl_idx: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def _solve(p_diag: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray):
     """min 1/2 x^T diag(p_diag) x + q^T x  s.t.  a x <= b, via Clarabel; (status, x)."""
-    import clarabel
-
     n = len(q)
     settings = clarabel.DefaultSettings()
     settings.verbose = False
