@@ -230,8 +230,9 @@ class Controller:
                 # reported nor kept (the previous one is)
                 forbid = prob.forbid
                 prob = dataclasses.replace(prob, forbid=None)
-                sol = self._solve(prob)
-                solver_time += sol.solver_time_s
+                if sol.status == "infeasible":  # a backend that ignored forbid already answered the priced form
+                    sol = self._solve(prob)
+                    solver_time += sol.solver_time_s
                 compat_relaxed = sol.ok
             if not sol.ok:
                 return self._fallback(snap, sol.status, sol.message, t0, solver_time)  # type: ignore[arg-type]

@@ -442,3 +442,25 @@ def test_matched_slack_price_must_stay_below_c():
     from cduuf_mav.config import ConfigError
     with pytest.raises(ConfigError, match="matched_slack_weight"):
         default_config(matched_slack_weight=1e7)
+
+
+class IgnoresForbid:
+    """A real gurobi backend that does not honour TickProblem.forbid (as the scip backend)."""
+
+    def __init__(self, inner):
+        self.inner, self.name, self.calls = inner, inner.name, 0
+
+    def solve(self, prob, fixed_assignment=None):
+        self.calls += 1
+        return self.inner.solve(dataclasses.replace(prob, forbid=None), fixed_assignment=fixed_assignment)
+
+
+def test_backend_ignoring_forbid_is_caught_without_a_second_solve(sin):
+    ctl = _ctl(sin)
+    ctl._backend = wrapped = IgnoresForbid(ctl._backend)
+    q, p = sin.uav_initial_states(0)
+    snap = dataclasses.replace(scenario_snapshot(sin, 0.0, q, p), uav_controlled=np.array([True, True, False, True, True]),
+                               usv_available=np.array([True, True, True, True, False, True]))
+    r = ctl.tick(snap)
+    assert r.diagnostics.status == "optimal" and r.diagnostics.counters["compat_relaxed"] == 1
+    assert r.assignment[4] is None and wrapped.calls == 1
