@@ -31,7 +31,7 @@ import numpy as np
 Profile = Literal["literal", "default"]
 Backend = Literal["auto", "gurobi", "scip", "cvxpy"]
 W3Form = Literal["linear", "blended"]
-FallbackRule = Literal["brake", "zero"]
+FallbackRule = Literal["brake", "zero", "safety_qp"]
 FallbackAssignment = Literal["keep", "drop"]
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
@@ -99,7 +99,10 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     optimality_tol: float = 1e-9
     mip_gap: float = 1e-9
     solution_check_tol: float = 1e-4
-    fallback: FallbackRule = "brake"
+    # brake: u = -clip(k v, xi) per axis; zero: u = 0; safety_qp: the command nearest the brake
+    # that meets the CBF rows (17c) and the box (least CBF violation if none does), brake if that
+    # QP fails (cduuf_mav/miqp/safety_qp.py). The literal profile brakes.
+    fallback: FallbackRule = "safety_qp"
     brake_gain_per_s: float = 2.0
     fallback_assignment: FallbackAssignment = "keep"
 
@@ -168,6 +171,7 @@ _LITERAL: dict[str, Any] = {
     "hysteresis_rel": 0.0,
     "hard_compatibility": False,
     "surface_barrier": False,
+    "fallback": "brake",
 }
 
 

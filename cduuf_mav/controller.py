@@ -43,6 +43,7 @@ from cduuf_mav.features import compatibility
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.miqp import BackendUnavailable, make_backend
 from cduuf_mav.miqp.problem import Solution, TickProblem
+from cduuf_mav.miqp.safety_qp import safety_command
 
 log = logging.getLogger(__name__)
 
@@ -235,11 +236,12 @@ class Controller:
                     solver_time += sol.solver_time_s
                 compat_relaxed = sol.ok
             if not sol.ok:
-                return self._fallback(snap, sol.status, sol.message, t0, solver_time)  # type: ignore[arg-type]
+                return self._fallback(snap, sol.status, sol.message, t0, solver_time, prob)  # type: ignore[arg-type]
             viol = prob.max_violation(sol.u, sol.delta, sol.alpha)
             if not viol <= self.config.solution_check_tol:
                 self.counters["check_failed"] += 1
-                return self._fallback(snap, "error", f"solution check failed: violation {viol:.3g}", t0, solver_time)
+                return self._fallback(snap, "error", f"solution check failed: violation {viol:.3g}", t0, solver_time,
+                                      prob)
             new = sol.assignment()
             prev = self._prev
             switched = False
@@ -310,7 +312,8 @@ class Controller:
             return tuple(None for _ in snap.uav_ids)
         return tuple(snap.usv_ids[j] if 0 <= j < len(snap.usv_ids) else None for j in assign)
 
-    def _fallback(self, snap: FleetSnapshot, status: str, message: str, t0: float, solver_time: float) -> TickResult:
+    def _fallback(self, snap: FleetSnapshot, status: str, message: str, t0: float, solver_time: float,
+                  prob: TickProblem | None = None) -> TickResult:
         self.counters[status] += 1
         self.counters["fallbacks"] += 1
         n_a = len(snap.uav_ids)
@@ -319,11 +322,21 @@ class Controller:
             xi = np.nan_to_num(np.asarray(snap.uav_accel_limit_mps2, dtype=float).reshape(n_a), nan=0.0, posinf=0.0)
             xi = np.maximum(xi, 0.0)
             ctl = np.asarray(snap.uav_controlled, dtype=bool).reshape(n_a)
-            if self.config.fallback == "brake":
+            if self.config.fallback in ("brake", "safety_qp"):
                 u = -np.clip(self.config.brake_gain_per_s * v, -xi[:, None], xi[:, None])
             else:
                 u = np.zeros((n_a, 3))
             u = np.where(ctl[:, None], u, 0.0)
+            if self.config.fallback == "safety_qp" and prob is not None and status in ("infeasible", "timeout", "error"):
+                # second tier: the command nearest the brake that meets the CBF rows and the box
+                # (least CBF violation if none does); the brake if the QP solver fails
+                safe = safety_command(prob, u)
+                if safe is not None:
+                    u = safe
+                    self.counters["safety_qp"] += 1
+                    message = f"{message}; safety QP command"
+                else:
+                    self.counters["safety_qp_failed"] += 1
         except Exception:  # noqa: BLE001 - malformed snapshot: command nothing
             u = np.zeros((max(n_a, 0), 3))
         if self.config.fallback_assignment == "drop":

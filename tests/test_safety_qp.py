@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -73,7 +74,7 @@ def closed_loop(cfg, use_safety: bool, d0: float = 20.0, v: float = 4.0, t_end: 
                 usv_x: float = USV_X):
     """Exact ZOH double integrator; the controller's own command, except on fallback ticks
     where ``use_safety`` replaces the brake with the safety QP. Returns (min distance, fallbacks)."""
-    ctl = Controller(cfg, PAPER_FEATURES, 2, 2)
+    ctl = Controller(msgspec.structs.replace(cfg, fallback="brake"), PAPER_FEATURES, 2, 2)
     q, p = start(d0, v)
     dt = cfg.dt_s
     acc = np.full(2, xi)
@@ -101,6 +102,26 @@ def test_closed_loop_safety_qp_keeps_d_min_where_brake_does_not(cfg):
     assert fb_brake > 10 and fb_safe > 10  # the MIQP is infeasible on many ticks of this pass
     assert d_brake < cfg.d_min_m  # plain brake: too close (measured 0.70 m)
     assert d_safe >= cfg.d_min_m  # safety QP: kept apart (measured 1.07 m)
+
+
+def test_controller_safety_qp_fallback_is_the_safety_command(cfg):
+    """The controller's own ``fallback = "safety_qp"`` (the default profile) sends exactly what
+    substituting the safety command into the brake fallback sends."""
+    assert cfg.fallback == "safety_qp"
+    ctl = Controller(cfg, PAPER_FEATURES, 2, 2)
+    ref = Controller(msgspec.structs.replace(cfg, fallback="brake"), PAPER_FEATURES, 2, 2)
+    checked = 0
+    for d, v in itertools.product([2.0, 3.0, 4.0, 6.0], [1.0, 2.0, 3.0, 4.0]):
+        q, p = start(d, v)
+        snap = head_on(q, p)
+        r, r_ref = ctl.tick(snap), ref.tick(snap)
+        if not r_ref.diagnostics.fallback:
+            continue
+        expected = safety_command(ref.problem(snap), r_ref.accel_enu_mps2)
+        np.testing.assert_allclose(r.accel_enu_mps2, expected, atol=1e-9)
+        assert "safety QP" in r.diagnostics.message
+        checked += 1
+    assert checked >= 1 and ctl.counters["safety_qp"] == checked
 
 
 def test_closed_loop_paper_limit_safety_qp_no_worse_than_brake(cfg):
