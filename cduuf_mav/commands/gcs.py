@@ -18,25 +18,12 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
+from cduuf_mav.commands.common import parse_set
+
 DEFAULT_RATE_HZ = 25.0
-
-
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` -> overrides; values are TOML (a bare word is a string)."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--set {item!r}: expected key=value")
-        try:
-            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key.strip()] = value
-    return out
 
 
 def _positive(text: str) -> float:

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
 import threading
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+
+from cduuf_mav.commands.common import parse_set, stop_on_signals
 
 DESCRIPTION = """Replay a recording through a fresh controller and compare with what was commanded.
 
@@ -60,51 +58,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--exclude-sysid", type=int, action="append", default=[], metavar="N",
                     help="with --live: do not send frames from system N (repeatable; e.g. 245, the recording GCS)")
     return ap
-
-
-@contextlib.contextmanager
-def _stop_on_signals() -> Iterator[threading.Event]:
-    """SIGINT / SIGTERM -> a stop flag, polled between ticks. The signals are blocked in this
-    thread and the threads it starts (the solver's) and taken by a ``sigwait`` thread: Gurobi
-    installs its own SIGINT handler while it optimizes, and would swallow Ctrl-C (ending the
-    solve early, which turns that tick into a fallback, while the replay goes on)."""
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    wake = signal.SIGUSR1
-    sigs = {signal.SIGINT, signal.SIGTERM, wake}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-
-    def waiter() -> None:
-        if signal.sigwait(sigs) != wake:
-            stop.set()
-
-    th = threading.Thread(target=waiter, name="cduuf-replay-signals", daemon=True)
-    th.start()
-    try:
-        yield stop
-    finally:
-        if th.is_alive() and th.ident is not None:
-            signal.pthread_kill(th.ident, wake)
-            th.join(1.0)
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-def _parse_set(items: list[str]) -> dict[str, Any]:
-    import tomllib
-
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"--set {item!r}: expected key=value")
-        try:
-            out[key] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key] = value
-    return out
 
 
 def _live(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -162,7 +115,7 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     # block the signals before numpy (OpenBLAS) and the solvers start native threads: they
     # inherit the mask, so no thread of theirs takes Ctrl-C
-    with _stop_on_signals() as stop:
+    with stop_on_signals("cduuf-replay-signals") as stop:
         return _main(args, stop)
 
 
@@ -184,7 +137,7 @@ def _main(args: argparse.Namespace, interrupted: threading.Event) -> int:
 
     speed = None if args.as_fast_as_possible else args.speed
     try:
-        overrides = _parse_set(args.sets)
+        overrides = parse_set(args.sets)
         run = run_replay(args.recording, config_path=args.config, overrides=overrides, mapping_path=args.mapping,
                          tick_hz=args.tick_hz, speed=speed, setpoint_tol_mps2=args.tol, stop=interrupted.is_set,
                          jobs=args.jobs, warmup_ticks=args.warmup)

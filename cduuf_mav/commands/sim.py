@@ -4,15 +4,12 @@ folder (trajectory.csv, ticks.csv, summary.json, PNG figures)."""
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
-import signal
 import sys
 import threading
-import tomllib
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+
+from cduuf_mav.commands.common import parse_set, stop_on_signals
 
 DESCRIPTION = """Fly a scenario through the controller in-process and write its results.
 
@@ -21,52 +18,8 @@ The controller configuration is the default profile, then --config FILE, then th
 [[1,0,0],[0,1,0],[0,0,1]]; a bare word is taken as a string)."""
 
 
-def _parse_set(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"--set {item!r}: expected key=value")
-        try:
-            out[key] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key] = value
-    return out
-
-
 class _Stopped(Exception):
     """Ctrl-C or SIGTERM arrived during the run."""
-
-
-@contextlib.contextmanager
-def _stop_on_signals() -> Iterator[threading.Event]:
-    """Turn SIGINT / SIGTERM into a stop flag checked between ticks.
-
-    The signals are blocked in this thread (and so in every thread started meanwhile, the
-    solver's included) and taken by a ``sigwait`` thread: Gurobi installs its own SIGINT handler
-    while it optimizes and would otherwise swallow Ctrl-C (the solve stops, the run goes on)."""
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    wake = signal.SIGUSR1
-    sigs = {signal.SIGINT, signal.SIGTERM, wake}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-
-    def waiter() -> None:
-        if signal.sigwait(sigs) != wake:
-            stop.set()
-
-    th = threading.Thread(target=waiter, name="cduuf-sim-signals", daemon=True)
-    th.start()
-    try:
-        yield stop
-    finally:
-        if th.is_alive() and th.ident is not None:
-            signal.pthread_kill(th.ident, wake)
-            th.join(1.0)
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _unwritable(out: Path) -> str | None:
@@ -106,7 +59,7 @@ def main(argv: list[str]) -> int:
     by Ctrl-C or SIGTERM)."""
     args = build_parser().parse_args(argv)
     # block the signals before numpy / the solvers start native threads (they inherit the mask)
-    with _stop_on_signals() as stop:
+    with stop_on_signals("cduuf-sim-signals") as stop:
         return _run(args, stop)
 
 
@@ -124,7 +77,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             if not args.duration > 0:
                 raise ScenarioError(f"--duration must be > 0, got {args.duration}")
             scenario = msgspec.structs.replace(scenario, duration_s=args.duration)
-        overrides = {**scenario.controller, **_parse_set(args.sets)}
+        overrides = {**scenario.controller, **parse_set(args.sets)}
         config = load_config(args.config, overrides)
     except (ScenarioError, ConfigError, ValueError) as exc:
         print(f"cduuf sim: {exc}", file=sys.stderr)
