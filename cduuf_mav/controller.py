@@ -327,10 +327,15 @@ class Controller:
             else:
                 u = np.zeros((n_a, 3))
             u = np.where(ctl[:, None], u, 0.0)
-            if self.config.fallback == "safety_qp" and prob is not None and status in ("infeasible", "timeout", "error"):
-                # second tier: the command nearest the brake that meets the CBF rows and the box
-                # (least CBF violation if none does); the brake if the QP solver fails
-                safe = safety_command(prob, u)
+            if self.config.fallback == "safety_qp" and prob is not None:
+                # second tier (only solver failures pass ``prob``): the command nearest the brake
+                # that meets the CBF rows and the box (least CBF violation if none does); the
+                # brake if the QP solver fails or raises
+                try:
+                    safe = safety_command(prob, u)
+                except Exception:  # noqa: BLE001 - keep the brake computed above
+                    log.exception("safety QP failed")
+                    safe = None
                 if safe is not None:
                     u = safe
                     self.counters["safety_qp"] += 1

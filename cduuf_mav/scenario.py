@@ -8,7 +8,6 @@ fleet datum ``datum = [lat_deg, lon_deg, alt_m]``; ids are 1-based in file order
 
 from __future__ import annotations
 
-import itertools
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -230,10 +229,3 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     sc.validate()
     return sc
 
-
-def min_pairwise_distance(points: np.ndarray) -> float:
-    """Smallest distance between any two rows of (n, 3) ``points`` (inf for n < 2)."""
-    best = float("inf")
-    for a, b in itertools.combinations(range(len(points)), 2):
-        best = min(best, float(np.linalg.norm(points[a] - points[b])))
-    return best
