@@ -93,10 +93,7 @@ def run_replay(
             tlog = read_manifest(p).tlog_path
     if not tlog.is_file():
         raise RecordingError(f"{tlog}: no such .tlog")
-    if config_path is not None:
-        cfg = load_config(config_path, overrides or {})
-    else:
-        cfg = load_config(None, overrides or {})
+    cfg = load_config(config_path, overrides or {})
     hz = tick_hz or mapping.tick_hz or (1.0 / cfg.dt_s)
     ti = inputs_from_tlog(tlog, mapping, tick_hz=hz)
     if not ti.inputs:
