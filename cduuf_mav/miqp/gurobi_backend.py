@@ -2,9 +2,21 @@
 
 Per tick only coefficients, right-hand sides, bounds and objective coefficients change
 (``chgCoeff``, ``RHS``, ``LB``/``UB``, ``Obj``); the quadratic objective is re-set only when the
-compatibility M changes (a feature event). The model is rebuilt only when the fleet's shape
+compatibility M changes (a feature event). A model is rebuilt only when the fleet's shape
 changes. Presolve, cuts and heuristics are off and one thread is used: on a model this small
 they cost more than they save (paper/NOTES.md). Tolerances come from the configuration.
+
+Two models of the same rows are kept:
+
+- the MIQP (alpha binary), solved by branch and bound;
+- its continuous twin (alpha continuous, fixed by its bounds), solved by dual simplex from the
+  previous tick's basis: the convex QP of one assignment. It answers ``fixed_assignment`` solves
+  (the controller's switch checks) and, with ``certify_assignment`` on, every tick first: the
+  QP of the previous optimal assignment A is solved and A is returned without branch and bound
+  when its value is below the lower bound of every other assignment (cduuf_mav/miqp/bounds.py)
+  by the relative margin ``CERTIFY_MARGIN``. That is a proof of optimality, so the answer is the
+  MIQP's own (same assignment, same u: u is unique, |u|^2 is strictly convex); otherwise the
+  MIQP is solved as before. ``Solution.extra["path"]`` says which ("certified" / "miqp").
 """
 
 from __future__ import annotations
@@ -14,7 +26,8 @@ import time
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
+from cduuf_mav.miqp.bounds import assignment_lower_bounds, refined_lower_bounds, second_best_bound
+from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem, assignment_to_alpha
 
 try:  # pragma: no cover - depends on the installation
     import gurobipy as gp
@@ -27,54 +40,39 @@ except Exception as exc:  # noqa: BLE001 - any import failure means "not availab
     _IMPORT_ERROR = f"gurobipy not importable: {exc}"
 
 _LICENCE_CODES = {10009, 10010}  # no licence / model too large for the size-limited licence
+# an assignment is certified when its QP value <= (every other assignment's lower bound) minus
+# this share of (1 + |value|): far above the solvers' 1e-9 tolerances, so that the MIQP (MIPGap
+# 1e-9) could not have returned another assignment either
+CERTIFY_MARGIN = 1e-6
 
 
-class GurobiBackend:
-    """MIQP (17) on gurobipy; raises BackendUnavailable when gurobipy or its licence refuses."""
+def _shape_key(prob: TickProblem) -> tuple:
+    return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
+            prob.kappa, prob.delta_max, prob.has_soft_cap)
 
-    name = "gurobi"
 
-    def __init__(self, config: ControllerConfig) -> None:
-        if gp is None:
-            raise BackendUnavailable(_IMPORT_ERROR or "gurobipy missing")
-        self.cfg = config
-        self._shape: tuple | None = None
-        self._m_key: bytes | None = None
-        self._start: list[float] | None = None
-        self.mip_start = True
-        self.builds = 0
-        try:
-            self.env = gp.Env(empty=True)
-            self.env.setParam("OutputFlag", 0)
-            self.env.start()
-        except gp.GurobiError as exc:  # pragma: no cover - licence problems
-            raise BackendUnavailable(f"gurobipy environment refused: {exc}") from exc
+class _Formulation:
+    """One gurobipy model of (17) for one fleet shape; ``binary`` False: alpha continuous."""
 
-    # ---- construction -------------------------------------------------------------------
-    def _build(self, prob: TickProblem) -> None:
-        cfg = self.cfg
+    def __init__(self, env, cfg: ControllerConfig, prob: TickProblem, binary: bool) -> None:
         n_a, n_s, n_p = prob.n_a, prob.n_s, prob.n_pairs
-        if getattr(self, "model", None) is not None:
-            self.model.dispose()
-        m = gp.Model("cduuf_17", env=self.env)
-        for key, val in (
-            ("OutputFlag", 0),
-            ("Threads", cfg.threads),
-            ("Presolve", 0),
-            ("Cuts", 0),
-            ("Heuristics", 0.0),
-            ("FeasibilityTol", max(cfg.feasibility_tol, 1e-9)),
-            ("IntFeasTol", max(cfg.integrality_tol, 1e-9)),
-            ("OptimalityTol", max(cfg.optimality_tol, 1e-9)),
-            ("MIPGap", cfg.mip_gap),
-            ("MIPGapAbs", 1e-10),
-            ("TimeLimit", cfg.time_limit_s),
-        ):
+        self.binary = binary
+        m = gp.Model("cduuf_17" if binary else "cduuf_17_fixed", env=env)
+        params = [("OutputFlag", 0), ("Threads", cfg.threads), ("Presolve", 0),
+                  ("FeasibilityTol", max(cfg.feasibility_tol, 1e-9)), ("OptimalityTol", max(cfg.optimality_tol, 1e-9)),
+                  ("TimeLimit", cfg.time_limit_s)]
+        if binary:
+            params += [("Cuts", 0), ("Heuristics", 0.0), ("IntFeasTol", max(cfg.integrality_tol, 1e-9)),
+                       ("MIPGap", cfg.mip_gap), ("MIPGapAbs", 1e-10)]
+        else:
+            params += [("Method", 1)]  # dual simplex: warm from the last basis (barrier is ~20x slower here)
+        for key, val in params:
             m.setParam(key, val)
         dm = prob.delta_max
+        vt = GRB.BINARY if binary else GRB.CONTINUOUS
         self.u = [[m.addVar(lb=-1.0, ub=1.0, name=f"u[{i},{a}]") for a in range(3)] for i in range(n_a)]
         self.d = [[m.addVar(lb=0.0, ub=dm, name=f"d[{i},{j}]") for j in range(n_s)] for i in range(n_a)]
-        self.al = [[m.addVar(vtype=GRB.BINARY, name=f"a[{j},{i}]") for i in range(n_a)] for j in range(n_s)]
+        self.al = [[m.addVar(lb=0.0, ub=1.0, vtype=vt, name=f"a[{j},{i}]") for i in range(n_a)] for j in range(n_s)]
         self.u_flat = [v for row in self.u for v in row]
         self.al_flat = [v for row in self.al for v in row]  # (j, i) order
         self.d_flat = [v for row in self.d for v in row]
@@ -89,7 +87,6 @@ class GurobiBackend:
             i, k = (int(x) for x in prob.cbf_pairs[p])
             expr = gp.LinExpr([0.0] * 6, self.u[i] + self.u[k])
             self.cbf.append(m.addLConstr(expr, GRB.LESS_EQUAL, 0.0))
-        self.cbf_pairs = prob.cbf_pairs[:n_p].copy()
         # (17d)
         kap = prob.kappa
         for i in range(n_a):
@@ -126,21 +123,13 @@ class GurobiBackend:
         self._cbf_cv_v = [v for p in range(n_p) for v in self.u[int(prob.cbf_pairs[p, 0])] + self.u[int(prob.cbf_pairs[p, 1])]]
         m.update()
         self.model = m
-        self._shape = self._shape_key(prob)
-        self._m_key = None
-        self._start = None
-        self._last_ctl = None
-        self._last_alpha_ub = None
-        self._alpha_dirty = True
-        self.builds += 1
+        self._m_key: bytes | None = None
+        self._last_ctl: np.ndarray | None = None
+        self._last_alpha: tuple[np.ndarray, np.ndarray] | None = None
+        self.start: list[float] | None = None  # MIP start (binary model)
 
-    @staticmethod
-    def _shape_key(prob: TickProblem) -> tuple:
-        return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-                prob.kappa, prob.delta_max, prob.has_soft_cap)
-
-    # ---- per-tick update -----------------------------------------------------------------
-    def _update(self, prob: TickProblem) -> None:
+    def update(self, prob: TickProblem) -> None:
+        """Load the tick's numbers (everything but alpha's bounds, see ``set_alpha_bounds``)."""
         m = self.model
         n_a, n_s = prob.n_a, prob.n_s
         lb, ub = prob.u_bounds()
@@ -156,21 +145,12 @@ class GurobiBackend:
             vals = np.concatenate([g, -g], axis=1).ravel().tolist()  # (p, [u_i; u_k]) order
             for c, v, val in zip(self._cbf_cv_c, self._cbf_cv_v, vals):
                 chg(c, v, val)
-        if self.cbf:
             m.setAttr("RHS", self.cbf, prob.cbf_rhs[: len(self.cbf)].tolist())
-        # rarely changing attributes are set only when they change (or after a fixed-alpha solve)
+        # rarely changing attributes are set only when they change
         ctl = prob.controlled.astype(float)
         if self._last_ctl is None or not np.array_equal(ctl, self._last_ctl):
             m.setAttr("RHS", self.assign_rows, ctl.tolist())
             self._last_ctl = ctl
-        alpha_ub = np.repeat(prob.available.astype(float), n_a)  # (j, i) order
-        if prob.forbid is not None:
-            alpha_ub = alpha_ub * ~np.asarray(prob.forbid, dtype=bool).ravel()
-        if self._alpha_dirty or self._last_alpha_ub is None or not np.array_equal(alpha_ub, self._last_alpha_ub):
-            m.setAttr("LB", self.al_flat, [0.0] * len(self.al_flat))
-            m.setAttr("UB", self.al_flat, alpha_ub.tolist())
-            self._last_alpha_ub = alpha_ub
-            self._alpha_dirty = False
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
         if key != self._m_key:
             obj = gp.QuadExpr()
@@ -186,44 +166,30 @@ class GurobiBackend:
             m.setObjective(obj, GRB.MINIMIZE)
             self._m_key = key
 
-    # ---- solve ------------------------------------------------------------------------------
-    def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
-        """Solve (17); with ``fixed_assignment`` ((n_a,) USV index per UAV, -1 none) alpha is
-        fixed and the model is the convex QP of that assignment."""
-        if self._shape != self._shape_key(prob):
-            self._build(prob)
-        t0 = time.perf_counter()
-        self._update(prob)
+    def set_alpha_bounds(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """alpha's bounds, (n_s * n_a,) in (j, i) order; set only when they change."""
+        if self._last_alpha is not None and np.array_equal(lo, self._last_alpha[0]) and np.array_equal(hi, self._last_alpha[1]):
+            return
+        self.model.setAttr("LB", self.al_flat, lo.tolist())
+        self.model.setAttr("UB", self.al_flat, hi.tolist())
+        self._last_alpha = (lo, hi)
+
+    def optimize(self, prob: TickProblem, extra: dict) -> Solution:
         m = self.model
-        if fixed_assignment is not None:
-            fix = np.zeros((prob.n_s, prob.n_a))
-            for i, j in enumerate(fixed_assignment):
-                if j >= 0:
-                    fix[j, i] = 1.0
-            vals = fix.ravel().tolist()
-            m.setAttr("LB", self.al_flat, vals)
-            m.setAttr("UB", self.al_flat, vals)
-            self._alpha_dirty = True  # the next tick restores the bounds
-        elif self._start is not None:  # MIP start: the previous tick's assignment
-            m.setAttr("Start", self.al_flat, self._start)
-        t_upd = time.perf_counter() - t0
         try:
             m.optimize()
         except gp.GurobiError as exc:
             if exc.errno in _LICENCE_CODES:
                 raise BackendUnavailable(f"gurobipy licence refuses the model: {exc}") from exc
-            return Solution(status="error", message=f"gurobi: {exc}")
+            return Solution(status="error", message=f"gurobi: {exc}", extra=extra)
         runtime = float(m.Runtime)
         st = m.Status
-        extra = {"update_s": t_upd}
         if st == GRB.OPTIMAL:
             x = np.array(m.getAttr("X", self.x_flat))  # one call: u, delta, alpha
             n_u, n_d = 3 * prob.n_a, prob.n_a * prob.n_s
             u = x[:n_u].reshape(prob.n_a, 3)
             d = x[n_u:n_u + n_d].reshape(prob.n_a, prob.n_s)
             al = x[n_u + n_d:].reshape(prob.n_s, prob.n_a)
-            if fixed_assignment is None and self.mip_start:
-                self._start = np.round(al).ravel().tolist()
             return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.ObjVal),
                             solver_time_s=runtime, extra=extra)
         if st in (GRB.INFEASIBLE, GRB.INF_OR_UNBD):
@@ -232,8 +198,145 @@ class GurobiBackend:
             return Solution(status="timeout", solver_time_s=runtime, message="gurobi: time limit", extra=extra)
         return Solution(status="error", solver_time_s=runtime, message=f"gurobi status {st}", extra=extra)
 
+    def dispose(self) -> None:
+        self.model.dispose()
+
+
+def _alpha_upper(prob: TickProblem) -> np.ndarray:
+    """alpha's upper bounds in (j, i) order: 0 for unavailable USVs and forbidden pairs."""
+    hi = np.repeat(prob.available.astype(float), prob.n_a)
+    if prob.forbid is not None:
+        hi = hi * ~np.asarray(prob.forbid, dtype=bool).ravel()
+    return hi
+
+
+def _usable(assign: np.ndarray | None, prob: TickProblem) -> bool:
+    """Is ``assign`` a feasible assignment of ``prob`` ((17e), (17f), availability, forbid)?"""
+    if assign is None or len(assign) != prob.n_a:
+        return False
+    on = assign >= 0
+    if not np.array_equal(on, prob.controlled) or np.any(assign >= prob.n_s):
+        return False
+    js = assign[on]
+    if len(set(js.tolist())) != js.size or not np.all(prob.available[js]):
+        return False
+    return not (prob.forbid is not None and np.any(prob.forbid[js, np.flatnonzero(on)]))
+
+
+class GurobiBackend:
+    """MIQP (17) on gurobipy; raises BackendUnavailable when gurobipy or its licence refuses."""
+
+    name = "gurobi"
+
+    def __init__(self, config: ControllerConfig) -> None:
+        if gp is None:
+            raise BackendUnavailable(_IMPORT_ERROR or "gurobipy missing")
+        self.cfg = config
+        self._shape: tuple | None = None
+        self._miqp: _Formulation | None = None
+        self._fixed: _Formulation | None = None
+        self._incumbent: np.ndarray | None = None  # last optimal assignment of the free problem
+        # MIP start from the previous tick's assignment: off by default (measured on
+        # paper-sinusoid 5 x 6: the same node counts and +0.7 ms per solve); kept for benchmarks
+        self.mip_start = False
+        self.certify = bool(getattr(config, "certify_assignment", True))
+        self.builds = 0
+        self.counts = {"certified": 0, "miqp": 0, "fixed": 0}
+        try:
+            self.env = gp.Env(empty=True)
+            self.env.setParam("OutputFlag", 0)
+            self.env.start()
+        except gp.GurobiError as exc:  # pragma: no cover - licence problems
+            raise BackendUnavailable(f"gurobipy environment refused: {exc}") from exc
+
+    @property
+    def model(self):
+        """The MIQP's gurobipy model (None before the first solve)."""
+        return self._miqp.model if self._miqp is not None else None
+
+    def _models(self, prob: TickProblem) -> None:
+        if self._shape == _shape_key(prob):
+            return
+        for f in (self._miqp, self._fixed):
+            if f is not None:
+                f.dispose()
+        self._miqp = self._fixed = None
+        self._incumbent = None
+        self._shape = _shape_key(prob)
+        self.builds += 1
+
+    def _miqp_model(self, prob: TickProblem) -> _Formulation:
+        if self._miqp is None:
+            self._miqp = _Formulation(self.env, self.cfg, prob, binary=True)
+        return self._miqp
+
+    def _fixed_model(self, prob: TickProblem) -> _Formulation:
+        if self._fixed is None:
+            self._fixed = _Formulation(self.env, self.cfg, prob, binary=False)
+        return self._fixed
+
+    def _solve_fixed(self, prob: TickProblem, assign: np.ndarray, extra: dict) -> Solution:
+        f = self._fixed_model(prob)
+        t0 = time.perf_counter()
+        f.update(prob)
+        vals = assignment_to_alpha(assign, prob.n_s).ravel()
+        f.set_alpha_bounds(vals, vals)
+        # cold start every time: the answer then depends on this tick's numbers only (warm from
+        # the previous basis it differs by up to ~6e-6 m/s^2 on ill-conditioned ticks, and once
+        # in ~500 ticks misreports infeasible), so replays in chunks equal sequential ones
+        f.model.reset()
+        extra["update_s"] = extra.get("update_s", 0.0) + time.perf_counter() - t0
+        return f.optimize(prob, extra)
+
+    # ---- solve ------------------------------------------------------------------------------
+    def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
+        """Solve (17); with ``fixed_assignment`` ((n_a,) USV index per UAV, -1 none) alpha is
+        fixed and the model is the convex QP of that assignment."""
+        self._models(prob)
+        if fixed_assignment is not None:
+            self.counts["fixed"] += 1
+            sol = self._solve_fixed(prob, np.asarray(fixed_assignment, dtype=int), {"path": "fixed"})
+            if sol.ok:  # report the fixed alpha exactly
+                sol.alpha = assignment_to_alpha(np.asarray(fixed_assignment, dtype=int), prob.n_s)
+            return sol
+        extra: dict = {}
+        spent = 0.0
+        if self.certify and _usable(self._incumbent, prob):
+            t0 = time.perf_counter()
+            inc = self._incumbent
+            low = assignment_lower_bounds(prob)
+            rest = second_best_bound(low, inc, prob.controlled)
+            t_bound = time.perf_counter() - t0
+            qp = self._solve_fixed(prob, inc, extra)
+            need = None if not qp.ok or qp.objective is None else qp.objective + CERTIFY_MARGIN * (1.0 + abs(qp.objective))
+            if need is not None and rest < need:  # the cheap bounds do not prove it: the refined ones
+                t1 = time.perf_counter()
+                rest = second_best_bound(refined_lower_bounds(prob), inc, prob.controlled)
+                t_bound += time.perf_counter() - t1
+            spent = t_bound + qp.solver_time_s
+            if need is not None and rest >= need:
+                self.counts["certified"] += 1
+                qp.alpha = assignment_to_alpha(inc, prob.n_s)
+                qp.solver_time_s = spent
+                qp.extra.update(path="certified", bound_s=t_bound, second_bound=rest)
+                return qp
+        f = self._miqp_model(prob)
+        t0 = time.perf_counter()
+        f.update(prob)
+        f.set_alpha_bounds(np.zeros(len(f.al_flat)), _alpha_upper(prob))
+        if self.mip_start and self._incumbent is not None:
+            f.model.setAttr("Start", f.al_flat, assignment_to_alpha(self._incumbent, prob.n_s).ravel().tolist())
+        extra["update_s"] = extra.get("update_s", 0.0) + time.perf_counter() - t0
+        extra["path"] = "miqp"
+        self.counts["miqp"] += 1
+        sol = f.optimize(prob, extra)
+        sol.solver_time_s += spent
+        self._incumbent = sol.assignment() if sol.ok else None
+        return sol
+
     def close(self) -> None:
-        if getattr(self, "model", None) is not None:
-            self.model.dispose()
-            self.model = None
+        for f in (self._miqp, self._fixed):
+            if f is not None:
+                f.dispose()
+        self._miqp = self._fixed = None
         self.env.dispose()
