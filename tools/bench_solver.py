@@ -9,6 +9,7 @@ switch checks' overhead, Python). SCIP and cvxpy are slower, so they replay ever
 
     python tools/bench_solver.py [--scenario paper-sinusoid] [--seed 0] [--profile default]
                                  [--backends gurobi,scip,cvxpy] [--max-ticks 1501,40,150] [--time-limit 30]
+                                 [--no-certify] [--mip-start]
 """
 
 from __future__ import annotations
@@ -51,10 +52,10 @@ def record(scenario: str, seed: int, profile: str, duration: float | None) -> tu
     return snaps, sc, cfg
 
 
-def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip_start: bool = True,
-          time_limit: float | None = None) -> dict:
+def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip_start: bool = False,
+          time_limit: float | None = None, certify: bool = True) -> dict:
     """Replay ``snaps`` (every k-th, at most ``max_ticks``) through a Controller on ``backend``."""
-    over = {**{k: getattr(cfg, k) for k in cfg.__struct_fields__}, "backend": backend}
+    over = {**{k: getattr(cfg, k) for k in cfg.__struct_fields__}, "backend": backend, "certify_assignment": certify}
     if time_limit is not None:
         over["time_limit_s"] = time_limit
     cfg_b = load_config(overrides=over)
@@ -85,7 +86,7 @@ def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip
                 solver_p95=np.percentile(s, 95), outside_share=1.0 - s.sum() / w.sum(),
                 setup_median=np.median(setup) * 1e3, ns_median=np.median(ns), ns_p95=np.percentile(ns, 95),
                 ns_max=ns.max(), statuses=statuses, switches=ctl.counters.get("switches", 0),
-                switch_checks=ctl.counters.get("switch_checks", 0))
+                switch_checks=ctl.counters.get("switch_checks", 0), paths=dict(getattr(ctl._backend, "counts", {})))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,7 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="override the scenario's duration_s")
     ap.add_argument("--backends", default="gurobi,scip,cvxpy")
     ap.add_argument("--max-ticks", default="1501,40,150", help="per backend, same order as --backends")
-    ap.add_argument("--no-mip-start", action="store_true", help="gurobi: no MIP start from the previous tick")
+    ap.add_argument("--mip-start", action="store_true", help="gurobi: MIP start from the previous tick (off by default)")
+    ap.add_argument("--no-certify", action="store_true",
+                    help="gurobi: branch and bound every tick (no certified shortcut; certify_assignment = false)")
     ap.add_argument("--time-limit", type=float, default=None,
                     help="override time_limit_s for the replay (SCIP needs more than the default 0.5 s)")
     args = ap.parse_args(argv)
@@ -110,11 +113,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{'solver p95':>10} {'outside':>8} {'setup':>6} {'non-solver med/p95/max':>22}  (ms; outside = share of "
           f"tick wall time not in the solver; non-solver = tick wall time minus the solver's runtime)")
     for b, lim in zip(backends, limits):
-        r = bench(b, snaps, sc, cfg, lim, mip_start=not args.no_mip_start, time_limit=args.time_limit)
+        r = bench(b, snaps, sc, cfg, lim, mip_start=args.mip_start, time_limit=args.time_limit, certify=not args.no_certify)
         print(f"{r['backend']:8} {r['ticks']:5d} {r['first_tick_ms']:8.1f} {r['median']:8.2f} {r['p95']:8.2f} "
               f"{r['max']:8.1f} {r['solver_median']:10.2f} {r['solver_p95']:10.2f} {r['outside_share']:8.1%} "
               f"{r['setup_median']:6.2f} {r['ns_median']:6.2f} /{r['ns_p95']:6.2f} /{r['ns_max']:6.1f}  every {r['stride']}th tick; {r['statuses']}; switches {r['switches']}, "
-              f"switch checks {r['switch_checks']}")
+              f"switch checks {r['switch_checks']}" + (f"; paths {r['paths']}" if r['paths'] else ""))
         sys.stdout.flush()
     return 0
 

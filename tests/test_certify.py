@@ -1,0 +1,152 @@
+"""The gurobi backend's certified shortcut is exact: the assignment lower bounds are valid bounds,
+and with certification on the backend returns the MIQP's own answer, tick after tick."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgspec
+import numpy as np
+import pytest
+
+from cduuf_mav.config import default_config, load_config
+from cduuf_mav.controller import Controller
+from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot
+from cduuf_mav.miqp import make_backend
+from cduuf_mav.miqp.bounds import assignment_lower_bounds, refined_lower_bounds, second_best_bound
+from cduuf_mav.scenario import load_scenario
+from tests.test_miqp_backends import random_snapshot
+
+# gurobi's own accuracy on (17) (objective terms from 1e-5 to 1e6): two exact solves of the same
+# tick (MIQP vs the QP of its assignment, cold vs warm simplex) differ by up to ~7e-6 m/s^2 in u
+# and ~5e-7 in (17a) relative (measured on paper-sinusoid); the tests allow 10x that
+U_TOL = 1e-4
+OBJ_REL = 5e-6
+
+
+def _random_assignments(prob, rng, n):
+    """Up to n distinct feasible assignments (controlled UAVs to distinct allowed USVs)."""
+    allowed = np.isfinite(assignment_lower_bounds(prob))
+    rows = np.flatnonzero(prob.controlled)
+    seen = set()
+    for _ in range(20 * n):
+        a = -np.ones(prob.n_a, dtype=int)
+        free = list(range(prob.n_s))
+        ok = True
+        for i in rng.permutation(rows):
+            choices = [j for j in free if allowed[i, j]]
+            if not choices:
+                ok = False
+                break
+            a[i] = rng.choice(choices)
+            free.remove(a[i])
+        if ok and tuple(a) not in seen:
+            seen.add(tuple(a))
+            yield a
+            if len(seen) == n:
+                return
+
+
+@pytest.mark.parametrize("profile", ["default", "literal"])
+def test_lower_bounds_never_exceed_the_qp_of_an_assignment(profile):
+    cfg = load_config(overrides={"profile": profile, "backend": "gurobi", "certify_assignment": False})
+    rng = np.random.default_rng(11)
+    be = make_backend(cfg, "gurobi")
+    checked = 0
+    for n_a, n_s in [(2, 3), (3, 4), (5, 6)]:
+        ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
+        for _ in range(15):
+            snap = random_snapshot(rng, n_a, n_s, spread=float(rng.uniform(5, 60)))
+            if rng.random() < 0.4:  # a silent USV and a lost UAV (its rows off, no assignment)
+                avail, ctl_mask = np.ones(n_s, dtype=bool), np.ones(n_a, dtype=bool)
+                avail[rng.integers(n_s)] = False
+                ctl_mask[rng.integers(n_a)] = n_a == 1
+                snap = dataclasses.replace(snap, usv_available=avail, uav_controlled=ctl_mask)
+            prob = ctl.problem(snap)
+            cheap, refined = assignment_lower_bounds(prob), refined_lower_bounds(prob)
+            assert np.all(refined[np.isfinite(cheap)] >= cheap[np.isfinite(cheap)] - 1e-12)
+            for a in _random_assignments(prob, rng, 25):
+                sol = be.solve(prob, fixed_assignment=a)
+                if not sol.ok:
+                    continue
+                rows = np.flatnonzero(prob.controlled)
+                tol = 1e-7 * (1 + abs(sol.objective))
+                assert refined[rows, a[rows]].sum() <= sol.objective + tol
+                assert cheap[rows, a[rows]].sum() <= sol.objective + tol
+                checked += 1
+    assert checked >= 100
+
+
+def test_second_best_bound_is_the_best_other_assignment():
+    low = np.array([[1.0, 5.0, 9.0], [2.0, 1.0, np.inf]])
+    ctl = np.array([True, True])
+    # assignments of 2 UAVs to 3 USVs: (0,1)=2 (0,2) inf (1,0)=7 (2,0)=11 (2,1)=10 ...
+    assert second_best_bound(low, np.array([0, 1]), ctl) == pytest.approx(7.0)
+    assert second_best_bound(low[:1], np.array([0]), ctl[:1]) == pytest.approx(5.0)
+    assert second_best_bound(np.array([[3.0, np.inf]]), np.array([0]), np.array([True])) == np.inf
+
+
+def _closed_loop_snapshots(name: str, profile: str, seconds: float) -> tuple[list[FleetSnapshot], object, object]:
+    """A scenario flown in closed loop (gurobi, certification off): every tick's snapshot."""
+    sc = load_scenario(name)
+    cfg = load_config(overrides={**sc.controller, "profile": profile, "backend": "gurobi", "certify_assignment": False})
+    n_a, n_s = len(sc.uavs), len(sc.usvs)
+    ctl = Controller(cfg, sc.feature_rules, n_a, n_s)
+    q, p = sc.uav_initial_states(0)
+    fa = sc.uav_feature_matrix()
+    xi = np.array([u.accel_limit_mps2 for u in sc.uavs])
+    snaps = []
+    for k in range(int(round(seconds / cfg.dt_s))):
+        t = k * cfg.dt_s
+        eta, nu, tau = sc.usv_states(t)
+        snap = FleetSnapshot(
+            t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
+            uav_features=fa, uav_accel_limit_mps2=xi, usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta,
+            usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau, usv_features=sc.usv_feature_matrix(t),
+            usv_available=~sc.usv_silent(t))
+        snaps.append(snap)
+        u = ctl.tick(snap).accel_enu_mps2
+        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
+    return snaps, sc, cfg
+
+
+@pytest.mark.parametrize("name,profile,seconds", [("paper-sinusoid", "default", 8.0), ("paper-circles", "literal", 4.0)])
+def test_certified_ticks_equal_branch_and_bound(name, profile, seconds):
+    snaps, sc, cfg = _closed_loop_snapshots(name, profile, seconds)
+    on = Controller(msgspec.structs.replace(cfg, certify_assignment=True), sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    off = Controller(cfg, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    for snap in snaps:
+        a, b = on.tick(snap), off.tick(snap)
+        assert a.assignment == b.assignment, snap.t_s
+        assert a.diagnostics.status == b.diagnostics.status
+        np.testing.assert_allclose(a.accel_enu_mps2, b.accel_enu_mps2, atol=U_TOL)
+        assert a.diagnostics.objective == pytest.approx(b.diagnostics.objective, rel=OBJ_REL)
+    counts = on._backend.counts
+    assert counts["certified"] >= 0.8 * len(snaps), counts  # the shortcut is what answers most ticks
+    assert off._backend.counts["certified"] == 0
+
+
+def test_certification_never_accepts_a_worse_assignment():
+    """Random unrelated instances in a row: the incumbent of one is usually not optimal for the
+    next; whatever the backend answers must be the MIQP's optimum."""
+    cfg = default_config()
+    rng = np.random.default_rng(5)
+    on = make_backend(msgspec.structs.replace(cfg, certify_assignment=True), "gurobi")
+    off = make_backend(msgspec.structs.replace(cfg, certify_assignment=False), "gurobi")
+    ctl = Controller(cfg, PAPER_FEATURES, 4, 5)
+    base = random_snapshot(rng, 4, 5)
+    n_ok = 0
+    for k in range(60):  # slow drift with occasional jumps
+        jump = k % 10 == 0
+        q = base.uav_position_enu_m + (rng.normal(scale=8.0, size=(4, 3)) if jump else rng.normal(scale=0.05, size=(4, 3)))
+        base = dataclasses.replace(base, uav_position_enu_m=q)
+        prob = ctl.problem(base)
+        a, b = on.solve(prob), off.solve(prob)
+        assert a.status == b.status
+        if b.ok:
+            n_ok += 1
+            assert a.objective == pytest.approx(b.objective, rel=OBJ_REL)
+            if not np.array_equal(a.assignment(), b.assignment()):  # only a tie may differ
+                alt = off.solve(prob, fixed_assignment=a.assignment())
+                assert alt.objective == pytest.approx(b.objective, rel=OBJ_REL)
+    assert n_ok >= 40 and on.counts["certified"] > 0 and on.counts["miqp"] > 0
