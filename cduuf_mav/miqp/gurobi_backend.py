@@ -6,22 +6,29 @@ compatibility M changes (a feature event). A model is rebuilt only when the flee
 changes. Presolve, cuts and heuristics are off and one thread is used: on a model this small
 they cost more than they save (paper/NOTES.md). Tolerances come from the configuration.
 
-Two models of the same rows are kept:
+Two kinds of model of the same rows are kept:
 
 - the MIQP (alpha binary), solved by branch and bound;
-- its continuous twin (alpha continuous, fixed by its bounds), solved by dual simplex from the
-  previous tick's basis: the convex QP of one assignment. It answers ``fixed_assignment`` solves
-  (the controller's switch checks) and, with ``certify_assignment`` on, every tick first: the
-  QP of the previous optimal assignment A is solved and A is returned without branch and bound
-  when its value is below the lower bound of every other assignment (cduuf_mav/miqp/bounds.py)
-  by the relative margin ``CERTIFY_MARGIN``. That is a proof of optimality, so the answer is the
-  MIQP's own (same assignment, same u: u is unique, |u|^2 is strictly convex); otherwise the
-  MIQP is solved as before. ``Solution.extra["path"]`` says which ("certified" / "miqp").
+- the convex QP of one assignment (alpha the constants of that assignment, so only the matched
+  pairs' (17d), (17d'), (17d'') rows remain: the others are implied by the bounds), solved by
+  dual simplex; one per recent assignment (``FIXED_MODELS_KEPT``). It answers
+  ``fixed_assignment`` solves (the controller's switch checks) and, with ``certify_assignment``
+  on, every tick first: the QP of the previous optimal assignment A is solved and A is
+  returned without branch and bound when its value is below the lower bound of every other
+  assignment (cduuf_mav/miqp/bounds.py) by the relative margin ``CERTIFY_MARGIN``. That is a
+  proof of optimality, so the answer is the MIQP's own (same assignment; same u to the solver's
+  accuracy, u being unique as |u|^2 is strictly convex); otherwise the MIQP is solved as before.
+  ``Solution.extra["path"]`` says which ("certified" / "miqp" / "fixed"); ``solver_time_s``
+  of a tick counts the bounds, the QP and (if needed) the MIQP.
+
+Every solve starts cold (``Model.reset``), so an answer depends on its tick's numbers only, not
+on the ticks before: a replay in chunks equals a sequential one.
 """
 
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 
 import numpy as np
 
@@ -44,6 +51,7 @@ _LICENCE_CODES = {10009, 10010}  # no licence / model too large for the size-lim
 # this share of (1 + |value|): far above the solvers' 1e-9 tolerances, so that the MIQP (MIPGap
 # 1e-9) could not have returned another assignment either
 CERTIFY_MARGIN = 1e-6
+FIXED_MODELS_KEPT = 4  # QP models of recent assignments (incumbent, switch checks) kept built
 
 
 def _shape_key(prob: TickProblem) -> tuple:
@@ -54,9 +62,10 @@ def _shape_key(prob: TickProblem) -> tuple:
 class _Formulation:
     """One gurobipy model of (17) for one fleet shape; ``binary`` False: alpha continuous."""
 
-    def __init__(self, env, cfg: ControllerConfig, prob: TickProblem, binary: bool) -> None:
+    def __init__(self, env, cfg: ControllerConfig, prob: TickProblem, assign: np.ndarray | None = None) -> None:
         n_a, n_s, n_p = prob.n_a, prob.n_s, prob.n_pairs
-        self.binary = binary
+        binary = assign is None
+        self.assign = None if binary else np.asarray(assign, dtype=int).copy()
         m = gp.Model("cduuf_17" if binary else "cduuf_17_fixed", env=env)
         params = [("OutputFlag", 0), ("Threads", cfg.threads), ("Presolve", 0),
                   ("FeasibilityTol", max(cfg.feasibility_tol, 1e-9)), ("OptimalityTol", max(cfg.optimality_tol, 1e-9)),
@@ -69,14 +78,21 @@ class _Formulation:
         for key, val in params:
             m.setParam(key, val)
         dm = prob.delta_max
-        vt = GRB.BINARY if binary else GRB.CONTINUOUS
         self.u = [[m.addVar(lb=-1.0, ub=1.0, name=f"u[{i},{a}]") for a in range(3)] for i in range(n_a)]
         self.d = [[m.addVar(lb=0.0, ub=dm, name=f"d[{i},{j}]") for j in range(n_s)] for i in range(n_a)]
-        self.al = [[m.addVar(lb=0.0, ub=1.0, vtype=vt, name=f"a[{j},{i}]") for i in range(n_a)] for j in range(n_s)]
+        # alpha: binary variables, or (fixed assignment) the constants 0/1 of ``assign``
+        if binary:
+            self.al = [[m.addVar(vtype=GRB.BINARY, name=f"a[{j},{i}]") for i in range(n_a)] for j in range(n_s)]
+        else:
+            fixed = assignment_to_alpha(self.assign, n_s)
+            self.al = [[float(fixed[j, i]) for i in range(n_a)] for j in range(n_s)]
         self.u_flat = [v for row in self.u for v in row]
-        self.al_flat = [v for row in self.al for v in row]  # (j, i) order
+        self.al_flat = [v for row in self.al for v in row] if binary else []  # (j, i) order
         self.d_flat = [v for row in self.d for v in row]
         self.x_flat = self.u_flat + self.d_flat + self.al_flat
+
+        def matched(i: int, j: int) -> bool:  # does the (17d) family of (i, j) bind here?
+            return binary or self.assign[i] == j
         # (17b): b @ u_i - delta_ij <= rhs
         self.clf = [[m.addLConstr(gp.LinExpr([0.0] * 3, self.u[i]) - self.d[i][j], GRB.LESS_EQUAL, 0.0)
                      for j in range(n_s)] for i in range(n_a)]
@@ -89,10 +105,12 @@ class _Formulation:
             self.cbf.append(m.addLConstr(expr, GRB.LESS_EQUAL, 0.0))
         # (17d)
         kap = prob.kappa
+        # with a fixed assignment only the matched pairs' rows are kept: the others read
+        # "<= delta_max", implied by the bounds (0 <= delta <= delta_max)
         for i in range(n_a):
             for j in range(n_s):
                 for mm in range(n_s):
-                    if mm == j:
+                    if mm == j or not matched(i, j):
                         continue
                     if prob.scale_17d:  # delta_ij - delta_im / kappa + dmax alpha_ji <= dmax
                         m.addLConstr(self.d[i][j] - self.d[i][mm] / kap + dm * self.al[j][i], GRB.LESS_EQUAL, dm)
@@ -103,19 +121,23 @@ class _Formulation:
         if prob.has_cap:
             for i in range(n_a):
                 for j in range(n_s):
-                    m.addLConstr(self.d[i][j] + dm * self.al[j][i], GRB.LESS_EQUAL, prob.matched_slack_cap + dm)
+                    if matched(i, j):
+                        m.addLConstr(self.d[i][j] + dm * self.al[j][i], GRB.LESS_EQUAL, prob.matched_slack_cap + dm)
         # (17d'') priced matched slack s_i
         self.s = []
         if prob.has_soft_cap:
             self.s = [m.addVar(lb=0.0, ub=dm, name=f"s[{i}]") for i in range(n_a)]
             for i in range(n_a):
                 for j in range(n_s):
-                    m.addLConstr(self.d[i][j] - self.s[i] + dm * self.al[j][i], GRB.LESS_EQUAL, dm)
-        # (17e), (17f)
-        self.assign_rows = [m.addLConstr(gp.quicksum(self.al[j][i] for j in range(n_s)), GRB.EQUAL, 1.0)
-                            for i in range(n_a)]
-        for j in range(n_s):
-            m.addLConstr(gp.quicksum(self.al[j][i] for i in range(n_a)), GRB.LESS_EQUAL, 1.0)
+                    if matched(i, j):
+                        m.addLConstr(self.d[i][j] - self.s[i] + dm * self.al[j][i], GRB.LESS_EQUAL, dm)
+        # (17e), (17f): only with alpha variables
+        self.assign_rows = []
+        if binary:
+            self.assign_rows = [m.addLConstr(gp.quicksum(self.al[j][i] for j in range(n_s)), GRB.EQUAL, 1.0)
+                                for i in range(n_a)]
+            for j in range(n_s):
+                m.addLConstr(gp.quicksum(self.al[j][i] for i in range(n_a)), GRB.LESS_EQUAL, 1.0)
         # flat (row, var) lists for the per-tick coefficient updates, in clf_b / cbf_g order
         self._clf_cv_c = [self.clf[i][j] for i in range(n_a) for j in range(n_s) for _ in range(3)]
         self._clf_cv_v = [self.u[i][a] for i in range(n_a) for j in range(n_s) for a in range(3)]
@@ -148,7 +170,7 @@ class _Formulation:
             m.setAttr("RHS", self.cbf, prob.cbf_rhs[: len(self.cbf)].tolist())
         # rarely changing attributes are set only when they change
         ctl = prob.controlled.astype(float)
-        if self._last_ctl is None or not np.array_equal(ctl, self._last_ctl):
+        if self.assign_rows and (self._last_ctl is None or not np.array_equal(ctl, self._last_ctl)):
             m.setAttr("RHS", self.assign_rows, ctl.tolist())
             self._last_ctl = ctl
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
@@ -159,8 +181,10 @@ class _Formulation:
                 for j in range(n_s):
                     if prob.m[j, i]:
                         obj.addTerms(prob.l_slack, self.d[i][j], self.d[i][j])
-                    else:
+                    elif self.al_flat:
                         obj.addTerms(prob.c_assign, self.al[j][i])
+                    else:  # fixed alpha: C pi alpha is a constant
+                        obj.addConstant(prob.c_assign * self.al[j][i])
                 if self.s:
                     obj.addTerms(prob.w_match, self.s[i], self.s[i])
             m.setObjective(obj, GRB.MINIMIZE)
@@ -189,7 +213,7 @@ class _Formulation:
             n_u, n_d = 3 * prob.n_a, prob.n_a * prob.n_s
             u = x[:n_u].reshape(prob.n_a, 3)
             d = x[n_u:n_u + n_d].reshape(prob.n_a, prob.n_s)
-            al = x[n_u + n_d:].reshape(prob.n_s, prob.n_a)
+            al = x[n_u + n_d:].reshape(prob.n_s, prob.n_a) if self.al_flat else assignment_to_alpha(self.assign, prob.n_s)
             return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.ObjVal),
                             solver_time_s=runtime, extra=extra)
         if st in (GRB.INFEASIBLE, GRB.INF_OR_UNBD):
@@ -234,7 +258,7 @@ class GurobiBackend:
         self.cfg = config
         self._shape: tuple | None = None
         self._miqp: _Formulation | None = None
-        self._fixed: _Formulation | None = None
+        self._fixed: OrderedDict[tuple[int, ...], _Formulation] = OrderedDict()  # QP per assignment
         self._incumbent: np.ndarray | None = None  # last optimal assignment of the free problem
         # MIP start from the previous tick's assignment: off by default (measured on
         # paper-sinusoid 5 x 6: the same node counts and +0.7 ms per solve); kept for benchmarks
@@ -257,30 +281,37 @@ class GurobiBackend:
     def _models(self, prob: TickProblem) -> None:
         if self._shape == _shape_key(prob):
             return
-        for f in (self._miqp, self._fixed):
-            if f is not None:
-                f.dispose()
-        self._miqp = self._fixed = None
+        self._dispose_models()
         self._incumbent = None
         self._shape = _shape_key(prob)
         self.builds += 1
 
+    def _dispose_models(self) -> None:
+        for f in [self._miqp, *self._fixed.values()]:
+            if f is not None:
+                f.dispose()
+        self._miqp = None
+        self._fixed.clear()
+
     def _miqp_model(self, prob: TickProblem) -> _Formulation:
         if self._miqp is None:
-            self._miqp = _Formulation(self.env, self.cfg, prob, binary=True)
+            self._miqp = _Formulation(self.env, self.cfg, prob)
         return self._miqp
 
-    def _fixed_model(self, prob: TickProblem) -> _Formulation:
-        if self._fixed is None:
-            self._fixed = _Formulation(self.env, self.cfg, prob, binary=False)
-        return self._fixed
+    def _fixed_model(self, prob: TickProblem, assign: np.ndarray) -> _Formulation:
+        key = tuple(int(j) for j in assign)
+        f = self._fixed.pop(key, None)
+        if f is None:
+            f = _Formulation(self.env, self.cfg, prob, assign=assign)
+            if len(self._fixed) >= FIXED_MODELS_KEPT:  # least recently used out
+                self._fixed.pop(next(iter(self._fixed))).dispose()
+        self._fixed[key] = f  # most recently used last
+        return f
 
     def _solve_fixed(self, prob: TickProblem, assign: np.ndarray, extra: dict) -> Solution:
-        f = self._fixed_model(prob)
+        f = self._fixed_model(prob, assign)
         t0 = time.perf_counter()
         f.update(prob)
-        vals = assignment_to_alpha(assign, prob.n_s).ravel()
-        f.set_alpha_bounds(vals, vals)
         # cold start every time: the answer then depends on this tick's numbers only (warm from
         # the previous basis it differs by up to ~6e-6 m/s^2 on ill-conditioned ticks, and once
         # in ~500 ticks misreports infeasible), so replays in chunks equal sequential ones
@@ -295,10 +326,11 @@ class GurobiBackend:
         self._models(prob)
         if fixed_assignment is not None:
             self.counts["fixed"] += 1
-            sol = self._solve_fixed(prob, np.asarray(fixed_assignment, dtype=int), {"path": "fixed"})
-            if sol.ok:  # report the fixed alpha exactly
-                sol.alpha = assignment_to_alpha(np.asarray(fixed_assignment, dtype=int), prob.n_s)
-            return sol
+            fixed = np.asarray(fixed_assignment, dtype=int)
+            if not _usable(fixed, prob):
+                return Solution(status="infeasible", message=f"gurobi: assignment {fixed.tolist()} breaks (17e)/(17f), "
+                                "availability or compatibility", extra={"path": "fixed"})
+            return self._solve_fixed(prob, fixed, {"path": "fixed"})
         extra: dict = {}
         spent = 0.0
         if self.certify and _usable(self._incumbent, prob):
@@ -316,7 +348,6 @@ class GurobiBackend:
             spent = t_bound + qp.solver_time_s
             if need is not None and rest >= need:
                 self.counts["certified"] += 1
-                qp.alpha = assignment_to_alpha(inc, prob.n_s)
                 qp.solver_time_s = spent
                 qp.extra.update(path="certified", bound_s=t_bound, second_bound=rest)
                 return qp
@@ -324,6 +355,7 @@ class GurobiBackend:
         t0 = time.perf_counter()
         f.update(prob)
         f.set_alpha_bounds(np.zeros(len(f.al_flat)), _alpha_upper(prob))
+        f.model.reset()  # no basis from an earlier tick: the answer is a function of this tick alone
         if self.mip_start and self._incumbent is not None:
             f.model.setAttr("Start", f.al_flat, assignment_to_alpha(self._incumbent, prob.n_s).ravel().tolist())
         extra["update_s"] = extra.get("update_s", 0.0) + time.perf_counter() - t0
@@ -335,8 +367,5 @@ class GurobiBackend:
         return sol
 
     def close(self) -> None:
-        for f in (self._miqp, self._fixed):
-            if f is not None:
-                f.dispose()
-        self._miqp = self._fixed = None
+        self._dispose_models()
         self.env.dispose()
