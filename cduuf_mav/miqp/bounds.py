@@ -62,11 +62,10 @@ def assignment_lower_bounds(prob: TickProblem) -> np.ndarray:
     box_min = np.minimum(b * lb3, b * ub3).sum(axis=-1)
     other = prob.l_slack * mt * np.maximum(0.0, box_min - rhs) ** 2
     others = other.sum(axis=1, keepdims=True) - other
-    bound0 = _halfspace_box_dual(b, rhs, lb3, ub3, c, t_max) + others
-    # theta = 1: delta_im >= kappa t for every other compatible USV m
+    # theta = 1: delta_im >= kappa t for every other compatible USV m (both thetas in one call)
     n_other = mt.sum(axis=1, keepdims=True) - mt if n_s > 1 else np.zeros_like(mt)
-    bound1 = _halfspace_box_dual(b, rhs, lb3, ub3, c + prob.l_slack * prob.kappa**2 * n_other, t_max)
-    low = prob.c_assign * (1.0 - mt) + np.maximum(bound0, bound1)
+    both = _halfspace_box_dual(b, rhs, lb3, ub3, np.stack([c, c + prob.l_slack * prob.kappa**2 * n_other]), t_max)
+    low = prob.c_assign * (1.0 - mt) + np.maximum(both[0] + others, both[1])
     fixed_zero = ~np.asarray(prob.available, dtype=bool)[None, :].repeat(n_a, axis=0)
     if prob.forbid is not None:
         fixed_zero |= np.asarray(prob.forbid, dtype=bool).T
@@ -105,7 +104,6 @@ def refined_lower_bounds(prob: TickProblem, iters: int = 4) -> np.ndarray:
     the steps need not converge; the best of the iterates (and of the cheap bounds) is kept."""
     n_a, n_s = prob.n_a, prob.n_s
     lb, ub = prob.u_bounds()
-    lb4, ub4 = lb[:, None, None, :], ub[:, None, None, :]
     b, rhs = prob.clf_b, prob.clf_rhs  # (n_a, n_s, 3), (n_a, n_s)
     mt = np.asarray(prob.m, dtype=float).T  # (n_a, m)
     l, dmax = prob.l_slack, prob.delta_max

@@ -53,6 +53,7 @@ class TickProblem:
     w_match: float = 0.0
     u_lb_z: np.ndarray | None = None  # (n_a,) lower bound on u_z (surface barrier), None = -xi
     forbid: np.ndarray | None = None  # (n_s, n_a) bool: alpha[j, i] fixed to 0 (hard compatibility)
+    _u_bounds: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def n_a(self) -> int:
@@ -80,7 +81,15 @@ class TickProblem:
 
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lb, ub), each (n_a, 3): |u| <= xi (17g), 0 for uncontrolled UAVs, and the surface
-        barrier's lower bound on u_z where given (always within [-xi, xi])."""
+        barrier's lower bound on u_z where given (always within [-xi, xi]). Computed once per
+        problem (the arrays are shared: do not modify them)."""
+        if self._u_bounds is None:
+            lb, ub = self._compute_u_bounds()
+            lb.flags.writeable = ub.flags.writeable = False
+            self._u_bounds = (lb, ub)
+        return self._u_bounds
+
+    def _compute_u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         xi = np.where(self.controlled, self.xi, 0.0)
         ub = np.repeat(xi[:, None], 3, axis=1)
         lb = -ub.copy()
