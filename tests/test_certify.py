@@ -150,3 +150,24 @@ def test_certification_never_accepts_a_worse_assignment():
                 alt = off.solve(prob, fixed_assignment=a.assignment())
                 assert alt.objective == pytest.approx(b.objective, rel=OBJ_REL)
     assert n_ok >= 40 and on.counts["certified"] > 0 and on.counts["miqp"] > 0
+
+
+def test_second_best_bound_with_threshold_decides_like_the_exact_one():
+    rng = np.random.default_rng(3)
+    decided = 0
+    for _ in range(2000):
+        n_a = int(rng.integers(1, 6))
+        n_s = int(rng.integers(n_a, 8))
+        low = rng.uniform(0, 10, (n_a, n_s))
+        low[rng.random((n_a, n_s)) < 0.2] = np.inf
+        a = rng.permutation(n_s)[:n_a]
+        if np.isinf(low[np.arange(n_a), a]).any():
+            continue
+        ctl = np.ones(n_a, dtype=bool)
+        exact = second_best_bound(low, a, ctl)
+        thr = float(rng.uniform(0, 50))
+        quick = second_best_bound(low, a, ctl, at_least=thr)
+        assert (quick >= thr) == (exact >= thr)
+        assert quick <= exact + 1e-12  # a lower bound of the exact minimum
+        decided += 1
+    assert decided > 1000

@@ -3,6 +3,7 @@
     python tools/bench_replay.py                       # record 60 s of paper-sinusoid, replay it
     python tools/bench_replay.py --recording DIR       # replay an existing recording
     python tools/bench_replay.py --keep runs/bench-rec # keep the recording it makes
+    python tools/bench_replay.py --rate-hz 25          # record at the ground station's default rate
 
 Phases, each timed: reading the MCAP into snapshots (ticks/s), reading and CRC-checking the
 .tlog (frames/s), rebuilding snapshots from the .tlog through a mapping (frames/s), and the
@@ -32,6 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="seconds to record when making one (default 60)")
     ap.add_argument("--scenario", default="paper-sinusoid", help="scenario to record (default: the 5 x 6 fleet)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rate-hz", type=float, default=None,
+                    help="control rate of the recording made (default: the scenario's dt_s, 50 Hz; the ground "
+                         "station's default is 25 Hz)")
     ap.add_argument("--backend", default="gurobi", help="controller backend for the replay (default gurobi)")
     ap.add_argument("--jobs", type=int, default=2, help="also replay in this many parallel chunks (1: skip)")
     ap.add_argument("--keep", type=Path, default=None, help="where to keep the recording made")
@@ -58,9 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recording {sc.name} ({len(sc.uavs)} UAVs x {len(sc.usvs)} USVs) for {sc.duration_s:g} s "
               f"in-process into {folder} ...", flush=True)
         t = time.perf_counter()
-        res, st = record_simulation(sc, folder, seed=args.seed)
+        cfg_rec = None
+        if args.rate_hz is not None:
+            from cduuf_mav.config import load_config
+
+            cfg_rec = load_config(overrides={**sc.controller, "dt_s": 1.0 / args.rate_hz})
+        res, st = record_simulation(sc, folder, config=cfg_rec, seed=args.seed)
         wall = time.perf_counter() - t
-        print(f"  recorded {st['decisions']} ticks, {st['frames_in'] + st['frames_out']} MAVLink frames, "
+        print(f"  recorded {st['decisions']} ticks at {1.0 / res.config.dt_s:g} Hz, {st['frames_in'] + st['frames_out']} MAVLink frames, "
               f"{st['usv_samples']} USV samples in {wall:.1f} s (sim on {res.backend})")
     sizes = {p.name: p.stat().st_size for p in Path(folder).iterdir()}
     print(f"recording {folder}: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sorted(sizes.items())))

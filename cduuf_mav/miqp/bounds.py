@@ -72,17 +72,33 @@ def assignment_lower_bounds(prob: TickProblem) -> np.ndarray:
     return np.where(fixed_zero, np.inf, low)
 
 
-def second_best_bound(low: np.ndarray, assign: np.ndarray, controlled: np.ndarray) -> float:
+def second_best_bound(low: np.ndarray, assign: np.ndarray, controlled: np.ndarray, at_least: float | None = None) -> float:
     """min over assignments A != ``assign`` (controlled UAVs take one USV each, at most one UAV
-    per USV) of sum_i low[i, A(i)]; +inf when ``assign`` is the only feasible assignment."""
+    per USV) of sum_i low[i, A(i)]; +inf when ``assign`` is the only feasible assignment.
+
+    With ``at_least``, a lower bound of that minimum is returned instead wherever it already
+    reaches ``at_least`` (so the answer is >= at_least exactly when the minimum is): for each
+    UAV r the assignments with A(r) != assign(r) are first bounded without the one-UAV-per-USV
+    rows (row minima), and the linear assignment is solved only where that does not suffice."""
     rows = np.flatnonzero(np.asarray(controlled, dtype=bool))
     if rows.size == 0:
         return float("inf")
     cost = low[rows]
+    own = assign[rows]
+    quick = np.full(rows.size, -np.inf)
+    if at_least is not None:
+        row_min = cost.min(axis=1)
+        other = cost.copy()
+        other[np.arange(rows.size), own] = np.inf
+        if np.all(np.isfinite(row_min)):
+            quick = row_min.sum() - row_min + other.min(axis=1)  # inf where r has no other USV
     best = float("inf")
     for r in range(rows.size):
+        if at_least is not None and quick[r] >= at_least:
+            best = min(best, float(quick[r]))
+            continue
         alt = cost.copy()
-        alt[r, assign[rows[r]]] = np.inf
+        alt[r, own[r]] = np.inf
         try:
             ri, ci = linear_sum_assignment(alt)
         except ValueError:  # no assignment avoids that pair

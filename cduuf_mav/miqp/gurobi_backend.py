@@ -334,17 +334,16 @@ class GurobiBackend:
         extra: dict = {}
         spent = 0.0
         if self.certify and _usable(self._incumbent, prob):
-            t0 = time.perf_counter()
             inc = self._incumbent
-            low = assignment_lower_bounds(prob)
-            rest = second_best_bound(low, inc, prob.controlled)
-            t_bound = time.perf_counter() - t0
             qp = self._solve_fixed(prob, inc, extra)
+            t0 = time.perf_counter()
             need = None if not qp.ok or qp.objective is None else qp.objective + CERTIFY_MARGIN * (1.0 + abs(qp.objective))
-            if need is not None and rest < need:  # the cheap bounds do not prove it: the refined ones
-                t1 = time.perf_counter()
-                rest = second_best_bound(refined_lower_bounds(prob), inc, prob.controlled)
-                t_bound += time.perf_counter() - t1
+            rest = -np.inf
+            if need is not None:
+                rest = second_best_bound(assignment_lower_bounds(prob), inc, prob.controlled, at_least=need)
+                if rest < need:  # the cheap bounds do not prove it: the refined ones
+                    rest = second_best_bound(refined_lower_bounds(prob), inc, prob.controlled, at_least=need)
+            t_bound = time.perf_counter() - t0
             spent = t_bound + qp.solver_time_s
             if need is not None and rest >= need:
                 self.counts["certified"] += 1
