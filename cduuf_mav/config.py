@@ -109,6 +109,11 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     fallback: FallbackRule = "safety_qp"
     brake_gain_per_s: float = 2.0
     fallback_assignment: FallbackAssignment = "keep"
+    # ground station (cduuf gcs / up): factor of the per-UAV sampling margin added to every UAV's
+    # separation margin, 0.5 sqrt(3) xi (T + a)^2 for tick period T and sample age a (the
+    # displacement the CBF, imposed once per tick on samples a old, cannot see; docs/gcs.md,
+    # *Sampling margin*); 0 = none (literal). Not used in-process (cduuf sim has no sample age).
+    sampling_margin_scale: float = 1.0
 
     # ---- derived ----------------------------------------------------------------------
     def p_matrix(self) -> np.ndarray:
@@ -125,7 +130,8 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight", "surface_gamma_per_s"):
+        for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight", "surface_gamma_per_s",
+                     "sampling_margin_scale"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -176,6 +182,7 @@ _LITERAL: dict[str, Any] = {
     "hard_compatibility": False,
     "surface_barrier": False,
     "fallback": "brake",
+    "sampling_margin_scale": 0.0,
 }
 
 

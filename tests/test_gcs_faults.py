@@ -132,32 +132,36 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
     _check_lost_margin(out, victim, d_min=1.0, cap=s["gcs"]["lost_margin_rule"]["cap_m"])
 
 
-def _check_lost_margin(out: Path, victim: int, d_min: float, cap: float) -> None:
-    """The lost UAV's margin grows from 0 to the cap while it is lost, only it gets one, and the
-    others keep D_min + its margin from its estimated position (the widened CBF, 2 cm of
-    discretisation slack) and D_min + half the cap from its true last position (its last sample
-    before the kill: the emulator froze there)."""
+def _check_lost_margin(out: Path, victim: int, d_min: float, cap: float, tol_m: float = 0.01) -> None:
+    """The lost UAV's margin grows from 0 to the cap while it is lost, only it gets one, every UAV
+    carries the sampling margin on top (docs/gcs.md, *Sampling margin*), and the others keep
+    D_min + its lost margin from its estimated position at every tick (the widened separation
+    itself; ``tol_m`` of slack, the sampling margins and the look-ahead of the lost margin being
+    there to absorb the discrete-time slip) and D_min + half the cap from its true last position
+    (its last sample before the kill: the emulator froze there)."""
     traj = read_trajectory_csv(out / "trajectory.csv")
     rows = np.loadtxt(out / "vehicles.csv", delimiter=",", skiprows=1, ndmin=2)
     assert rows.shape[0] == traj.n_ticks
     np.testing.assert_allclose(rows[:, 0], traj.t_s, atol=1e-9)
-    ctl, margin = rows[:, 1::2].astype(bool), rows[:, 2::2]
+    ctl, margin, lost_m = rows[:, 1::3].astype(bool), rows[:, 2::3], rows[:, 3::3]
     v = victim - 1
     lost = ~ctl[:, v]
     assert lost.any() and not lost[: int(np.argmax(lost))].any()
     first = int(np.argmax(lost))
     assert lost[first:].all(), "the killed UAV came back"
     others = [k for k in range(ctl.shape[1]) if k != v]
-    assert (margin[:, others] == 0).all() and (margin[:first, v] == 0).all()
-    m = margin[first:, v]
+    assert (lost_m[:, others] == 0).all() and (lost_m[:first, v] == 0).all()
+    m = lost_m[first:, v]
     assert m[0] > 0 and (np.diff(m) >= -1e-12).all() and m[-1] == pytest.approx(cap)
+    sampling = margin - lost_m  # 0.5 sqrt(3) xi (T + a)^2 with a in [0, T]: 1.4-5.5 cm at 25 Hz, xi = 10
+    assert (sampling > 0.013).all() and (sampling < 0.056).all(), (sampling.min(), sampling.max())
     q = traj.uav_position_enu_m
     d_est = np.linalg.norm(q[first:, others] - q[first:, v][:, None, :], axis=2).min(axis=1)
     worst = int(np.argmin(d_est - m))
-    # the CBF is imposed at 25 Hz ticks on samples a few ms old: a few cm of slip across a tick
-    # (measured up to 3.6 cm on the loaded 2-core machine)
-    assert d_est[worst] >= d_min + m[worst] - 0.05, (
-        f"t {traj.t_s[first + worst]:.2f} s: {d_est[worst]:.3f} m from the lost UAV's estimate, margin {m[worst]:.3f} m")
+    print(f"closest to the lost UAV's widened separation: {d_est[worst] - d_min - m[worst]:+.4f} m "
+          f"at t {traj.t_s[first + worst]:.2f} s")
+    assert d_est[worst] >= d_min + m[worst] - tol_m, (
+        f"t {traj.t_s[first + worst]:.2f} s: {d_est[worst]:.3f} m from the lost UAV's estimate, lost margin {m[worst]:.3f} m")
     true_last = q[first - 1, v]
     d_true = np.linalg.norm(q[first:, others] - true_last, axis=2).min()
     assert d_true >= d_min + 0.5 * cap, f"{d_true:.3f} m from the lost UAV's last position"

@@ -153,3 +153,70 @@ def test_no_vehicle_times_out_quickly():
     finally:
         link.close()
     assert time.monotonic() - t0 < 3.0
+
+
+def test_setpoint_encoder_is_pymavlinks_byte_for_byte():
+    """The link's own SET_POSITION_TARGET_LOCAL_NED encoder (no pymavlink message object) gives
+    exactly pymavlink's frame; its C-computed CRC equals pymavlink's x25crc."""
+    import random
+
+    from pymavlink.dialects.v20 import common as ml
+
+    from cduuf_mav.vehicle_link.pymavlink_link import ACCEL_TYPE_MASK, encode_accel_setpoint, mavlink_crc
+
+    class _Sink:
+        last = b""
+
+        def write(self, buf: bytes) -> None:
+            self.last = buf
+
+    rnd = random.Random(5)
+    mav = ml.MAVLink(_Sink(), srcSystem=245, srcComponent=190)
+    for _ in range(200):
+        n, e, d = (rnd.uniform(-20.0, 20.0) for _ in range(3))
+        t, sysid, seq = rnd.randrange(2**32), rnd.randrange(1, 256), mav.seq
+        mav.set_position_target_local_ned_send(t, sysid, 1, ml.MAV_FRAME_LOCAL_NED, ACCEL_TYPE_MASK,
+                                               0, 0, 0, 0, 0, 0, n, e, d, 0, 0)
+        assert encode_accel_setpoint(seq, 245, 190, sysid, 1, t, n, e, d) == mav.file.last
+    for k in range(64):
+        data = bytes(rnd.randrange(256) for _ in range(k))
+        assert mavlink_crc(data) == ml.x25crc(data).crc
+
+
+def test_links_share_one_hub_and_the_loop_can_take_it_over(tmp_path):
+    """Two links on one LinkHub: one receiver thread for both (none per link); in loop mode the
+    caller's pump_until receives, and when the caller stops pumping the hub's thread keeps the
+    links served (stall guard)."""
+    import threading
+
+    from cduuf_mav.vehicle_link.hub import LinkHub
+
+    sitl_proc = Proc(["sitl", "--scenario", "paper-sinusoid", "--count", "2", "--api-remote-base", "22270",
+                      "--api-local-base", "22290", "--gcs-port", "0"], tmp_path / "sitl2.log")
+    hub = LinkHub(name="t-hub", max_stall_s=0.1)
+    links = [PymavlinkLink(1, 22270, hub=hub), PymavlinkLink(2, 22271, hub=hub)]
+    try:
+        for ln in links:
+            ln.connect(15.0)
+        names = [t.name for t in threading.enumerate()]
+        assert names.count("t-hub") == 1 and not any(n.endswith(("-rx", "-stream")) for n in names), names
+        for ln in links:
+            _wait(ln.latest_sample, 5.0, f"UAV {ln.uav_id} sample")
+        hub.take()
+        n0 = [ln.samples_received for ln in links]
+        hub.pump_until(time.perf_counter() + 0.3)
+        n1 = [ln.samples_received for ln in links]
+        assert all(b - a >= 5 for a, b in zip(n0, n1)), (n0, n1)  # 50 Hz: ~15 each
+        time.sleep(0.5)  # the loop "stalls": the hub's thread pumps instead
+        assert hub.stall_pumps >= 2
+        assert all(ln.samples_received > b for ln, b in zip(links, n1))
+        hub.give_back()
+        n2 = [ln.samples_received for ln in links]
+        time.sleep(0.3)
+        assert all(ln.samples_received - b >= 5 for ln, b in zip(links, n2))
+    finally:
+        for ln in links:
+            ln.close()
+        hub.close()
+        sitl_proc.stop()
+    assert not any(t.name == "t-hub" for t in threading.enumerate())

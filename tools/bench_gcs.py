@@ -18,9 +18,20 @@ Prints median / p95 / max in ms of:
   model update); and ``arrival -> send minus solver`` (the same plus the wait).
 - ``load``: the machine's 1-minute load average at the end (the figures are wall-clock
   times on a shared machine: read them with it).
+- ``tick start -> last send``, the loop thread's CPU time in it (``time.thread_time``) and the
+  difference (time the thread waited: for the GIL, or descheduled);
+- with ``--replay-ticks``: the same ticks' snapshots re-run afterwards through a fresh
+  controller in this process, no sockets, back to back (or ``--replay-gap S`` apart): the
+  controller's own cost on those very ticks, to set against its cost inside the loop.
+
+``--prewarm S`` (default 0.002, the ground station's default; 0 = off): how long before each
+tick the loop runs the tick's side-effect-free parts once on the current data (snapshot,
+``Controller.problem``, one setpoint encoding) to bring their code and data back into the CPU
+caches; the tick itself is measured from its start as always and does all of its work again.
 
     python tools/bench_gcs.py                       # paper-sinusoid 5 x 6 at the default rate
     python tools/bench_gcs.py --rate-hz 50 --json   # machine-readable
+    python tools/bench_gcs.py --replay-ticks        # plus the controller re-timed in-process on the same ticks
 """
 
 from __future__ import annotations
@@ -65,7 +76,8 @@ def _stop(p: subprocess.Popen) -> None:
 
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
-        align: bool = True, switch_interval_s: float = 0.0005) -> dict:
+        align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
+        prewarm_s: float = 0.002, replay_gap_s: float = 0.0) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -82,7 +94,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
                            linger_s=1e9, align_to_telemetry=align,
-                           switch_interval_s=switch_interval_s)  # fly the whole time limit
+                           switch_interval_s=switch_interval_s, prewarm_s=prewarm_s)  # fly the whole time limit
     recorder = None
     if record:
         from cduuf_mav.recording import Recorder
@@ -91,6 +103,15 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     station = GroundStation(sc, cfg, settings, recorder=recorder)
     try:
         station.setup()
+        snaps: list = []
+        if replay_ticks:  # keep every tick's snapshot, to re-time the controller on them in-process
+            tick = station.controller.tick
+
+            def keep(snap):
+                snaps.append(snap)
+                return tick(snap)
+
+            station.controller.tick = keep
         usv = _child(["usv", "--scenario", scenario_name, "--fleet", fleet, "--epoch", repr(time.time()),
                       "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], logs / "usv.log")
         outcome = station.run()
@@ -109,12 +130,31 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     solved = np.array([t.solved for t in tm])
     sent = np.array([t.sent for t in tm])
     solver = np.array([t.solver_s for t in tm])
+    cpu = np.array([t.cpu_s for t in tm])
     controller = solved - built
     model = np.maximum(controller - solver, 0.0)
     period = 1.0 / rate_hz
     gcs_proc = (built - start) + model + (sent - solved)
-    res = {
-        "scenario": scenario_name, "recording": record, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+    res = {}
+    if replay_ticks and snaps:
+        from cduuf_mav.controller import Controller
+
+        ctl = Controller(cfg, sc.feature_rules, len(sc.uavs), len(sc.usvs))
+        ctl.tick(snaps[0])
+        wall, sol = [], []
+        for sn in snaps:
+            if replay_gap_s > 0:  # idle between ticks as the loop does: the CPU caches go cold
+                time.sleep(replay_gap_s)
+            a = time.perf_counter()
+            r = ctl.tick(sn)
+            wall.append(time.perf_counter() - a)
+            sol.append(float(r.diagnostics.solver_time_s))
+        w, so = np.array(wall), np.array(sol)
+        res["replay_controller"] = stats_ms(w)
+        res["replay_solver"] = stats_ms(so)
+        res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
+    res.update({
+        "scenario": scenario_name, "recording": record, "prewarm_s": prewarm_s, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -129,11 +169,14 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         "gcs_processing_excl_solver": stats_ms(gcs_proc),
         "gcs_own": stats_ms((built - start) + (sent - solved)),
         "arrival_to_send_excl_solver": stats_ms(sent - arrival - solver),
+        "tick_wall": stats_ms(sent - start),
+        "tick_cpu": stats_ms(cpu),
+        "tick_waited": stats_ms((sent - start) - cpu),
         "overruns": int(np.sum(start - sched > period)),
         "landed": len(outcome.touchdowns),
         "load": os.getloadavg()[0],
         "cpus": os.cpu_count(),
-    }
+    })
     return res
 
 
@@ -148,25 +191,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-align", action="store_true", help="do not phase-align the ticks to the telemetry")
     ap.add_argument("--switch-interval", type=float, default=0.0005, metavar="S",
                     help="interpreter thread switch interval during the loop (default 0.0005; Python's is 0.005)")
+    ap.add_argument("--replay-ticks", action="store_true",
+                    help="afterwards, re-run the ticks' snapshots through a fresh controller in-process (no sockets) and time it")
+    ap.add_argument("--replay-gap", type=float, default=0.0, metavar="S",
+                    help="with --replay-ticks: sleep this long before each re-run tick (default 0: back to back)")
+    ap.add_argument("--prewarm", type=float, default=0.002, metavar="S",
+                    help="warm the tick's pure parts this long before each tick (default 0.002; 0 = off)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
-    res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval)
+    res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval,
+              args.replay_ticks, args.prewarm, args.replay_gap)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
-          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms")
+          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {res['prewarm_s'] * 1e3:g} ms")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),
             ("  snapshot", "snapshot"), ("  controller.tick", "controller"), ("    solver", "solver"),
             ("    model update / checks", "model"), ("  send setpoints", "send"),
-            ("gcs processing excl. solver", "gcs_processing_excl_solver"),
+            ("everything but the solver", "gcs_processing_excl_solver"),
             ("  of which snapshot + send", "gcs_own"),
-            ("arrival -> send excl. solver", "arrival_to_send_excl_solver")]
+            ("arrival -> send excl. solver", "arrival_to_send_excl_solver"),
+            ("tick start -> last send (wall)", "tick_wall"),
+            ("  loop thread CPU in it", "tick_cpu"),
+            ("  wall - CPU (waited)", "tick_waited"),
+            ("in-process re-run: controller.tick", "replay_controller"),
+            ("  solver", "replay_solver"), ("  model update / checks", "replay_model")]
     for label, key in rows:
-        v = res[key]
+        v = res.get(key)
         if v is not None:
             print(f"{label:<34}{v['median']:>9.3f}{v['p95']:>9.3f}{v['max']:>9.3f}")
     return 0

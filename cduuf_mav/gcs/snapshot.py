@@ -24,7 +24,18 @@ Rules (documented in docs/gcs.md):
   age a of its newest sample: margin = min(cap, v_err * a + 0.5 * a_err * a^2), v_err bounding the
   error of the sampled velocity, a_err the error of the assumed deceleration (the real failsafe
   starts only after COM_OF_LOSS_T and brakes jerk-limited, not at once at xi). Controlled UAVs,
-  and UAVs heard but not in offboard (measured state), get 0.
+  and UAVs heard but not in offboard (measured state), get 0. With a tick period T > 0 the
+  margin used is the one the UAV will have at the next tick, margin(a + T): the CBF of this tick
+  then already keeps the separation the next tick asks for (the margin grows up to 8 cm per
+  25 Hz tick; without the look-ahead the others slipped up to 3.6 cm inside it).
+- Sampling margin of every UAV (:func:`sampling_margin_m`): the CBF is imposed once per tick,
+  on samples already ``a`` old, and the command is then held for the period T, so a pair can
+  come closer across a tick than the row's first-order account of it. Over tau = T + a the
+  acceleration of UAV i can differ from that account by at most its box's diagonal,
+  sqrt(3) xi_i, which displaces it by 0.5 sqrt(3) xi_i tau^2; every UAV's margin gets that
+  (times ``scale``, the configuration's ``sampling_margin_scale``, 0 = none), so the pair's
+  separation covers both UAVs' share. At 25 Hz and a 5 ms old sample, xi = 10 m/s^2: 1.75 cm
+  per UAV, 3.5 cm per pair.
 """
 
 from __future__ import annotations
@@ -49,6 +60,16 @@ class StaleRules:
     lost_margin_speed_mps: float = 0.3
     lost_margin_accel_mps2: float = 2.0
     lost_margin_cap_m: float = 1.0
+
+
+def sampling_margin_m(accel_limit_mps2: np.ndarray | float, age_s: np.ndarray | float, period_s: float,
+                      scale: float = 1.0) -> np.ndarray:
+    """Sampling margin (m, >= 0) per UAV: scale * 0.5 * sqrt(3) * xi * (T + a)^2, the displacement
+    its acceleration (per-axis box |u| <= xi) can add within a period T plus its sample's age a
+    (s, clipped to [0, T]: an older sample is a lost UAV's, covered by its own margin)."""
+    a = np.clip(np.nan_to_num(np.asarray(age_s, dtype=float), nan=period_s, posinf=period_s), 0.0, period_s)
+    tau = period_s + a
+    return float(scale) * 0.5 * math.sqrt(3.0) * np.asarray(accel_limit_mps2, dtype=float) * tau * tau
 
 
 def lost_margin_m(age_s: float, rules: StaleRules) -> float:
@@ -86,29 +107,31 @@ def braking_state(pos: np.ndarray, vel: np.ndarray, limit_mps2: float, dt_s: flo
 
 def uav_rows(
     inputs: Sequence[UavInput], now_unix_s: float, rules: StaleRules
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(positions (n,3) m, velocities (n,3) m/s, controlled (n,) bool, age (n,) s) at ``now``."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(positions (n,3) m, velocities (n,3) m/s, controlled (n,) bool, age (n,) s, lost (n,) bool)
+    at ``now``. Vectorised over the UAVs; only a lost UAV takes the per-UAV braking model."""
     n = len(inputs)
-    pos, vel = np.zeros((n, 3)), np.zeros((n, 3))
-    controlled = np.zeros(n, dtype=bool)
-    age = np.zeros(n)
-    for k, u in enumerate(inputs):
-        s = u.sample
-        a = now_unix_s - s.t_meas_unix_s
-        age[k] = a
-        lost = (not u.link_alive) or a > rules.uav_lost_after_s
-        if lost:
-            pos[k], vel[k] = braking_state(s.position_enu_m, s.velocity_enu_mps, u.accel_limit_mps2, a)
-            continue
-        controlled[k] = u.in_offboard
-        dt = min(max(a, 0.0), rules.max_propagation_s)
-        acc = u.last_accel_enu_mps2 if u.in_offboard else np.zeros(3)
-        pos[k] = s.position_enu_m + s.velocity_enu_mps * dt + 0.5 * acc * dt * dt
-        vel[k] = s.velocity_enu_mps + acc * dt
-        if pos[k, 2] < 0.0:  # the sea surface: the autopilot clamps there too
-            pos[k, 2] = 0.0
-            vel[k, 2] = max(vel[k, 2], 0.0)
-    return pos, vel, controlled, age
+    smp = [u.sample for u in inputs]
+    pos0 = np.array([s.position_enu_m for s in smp], dtype=float).reshape(n, 3)
+    vel0 = np.array([s.velocity_enu_mps for s in smp], dtype=float).reshape(n, 3)
+    age = now_unix_s - np.array([s.t_meas_unix_s for s in smp], dtype=float)
+    alive = np.array([u.link_alive for u in inputs], dtype=bool)
+    offboard = np.array([u.in_offboard for u in inputs], dtype=bool)
+    lost = ~alive | (age > rules.uav_lost_after_s)
+    controlled = ~lost & offboard
+    acc = np.array([u.last_accel_enu_mps2 for u in inputs], dtype=float).reshape(n, 3)
+    acc[~offboard] = 0.0
+    dt = np.clip(age, 0.0, rules.max_propagation_s)[:, None]
+    pos = pos0 + vel0 * dt + 0.5 * acc * dt * dt
+    vel = vel0 + acc * dt
+    below = pos[:, 2] < 0.0  # the sea surface: the autopilot clamps there too
+    if below.any():
+        pos[below, 2] = 0.0
+        vel[below, 2] = np.maximum(vel[below, 2], 0.0)
+    for k in np.flatnonzero(lost):
+        u = inputs[k]
+        pos[k], vel[k] = braking_state(pos0[k], vel0[k], u.accel_limit_mps2, float(age[k]))
+    return pos, vel, controlled, age, lost
 
 
 def build_snapshot(
@@ -120,13 +143,20 @@ def build_snapshot(
     uav_accel_limit_mps2: np.ndarray,
     fleet: object,
     rules: StaleRules = StaleRules(),
+    period_s: float = 0.0,
+    sampling_margin_scale: float = 0.0,
 ) -> tuple[FleetSnapshot, np.ndarray]:
     """The tick's FleetSnapshot at mission time ``t_s`` (wall clock ``now_unix_s``), and the UAV
     sample ages (s). ``fleet`` is a :class:`cduuf_mav.fleet_view.FleetViewSnapshot` taken at
-    ``now_unix_s`` (rows = USV ids, features in the controller's feature order)."""
-    q, p, controlled, age = uav_rows(uavs, now_unix_s, rules)
-    margin = np.array([lost_margin_m(a, rules) if (not u.link_alive or a > rules.uav_lost_after_s) else 0.0
-                       for u, a in zip(uavs, age)])
+    ``now_unix_s`` (rows = USV ids, features in the controller's feature order). ``period_s``:
+    the tick period T (s; 0: no look-ahead, no sampling margin); ``sampling_margin_scale``: the
+    factor of :func:`sampling_margin_m` (0: none). ``uav_margin_m`` = the lost margin at a + T
+    (lost UAVs) + the sampling margin (every UAV)."""
+    q, p, controlled, age, lost = uav_rows(uavs, now_unix_s, rules)
+    margin = lost_margins_m(age, lost, rules, period_s)
+    if sampling_margin_scale > 0 and period_s > 0:
+        margin = margin + sampling_margin_m(uav_accel_limit_mps2, np.where(lost, period_s, age), period_s,
+                                            sampling_margin_scale)
     f = fleet
     usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)  # type: ignore[attr-defined]
     dt = np.clip(usv_age, 0.0, rules.max_propagation_s)[:, None]
@@ -151,6 +181,15 @@ def build_snapshot(
         uav_margin_m=margin,
     )
     return snap, age
+
+
+def lost_margins_m(age_s: np.ndarray, lost: np.ndarray, rules: StaleRules, period_s: float = 0.0) -> np.ndarray:
+    """Per UAV: :func:`lost_margin_m` at ``age + period_s`` for a lost UAV (the margin it will
+    have at the next tick), 0 for the others (m)."""
+    out = np.zeros(len(age_s))
+    for k in np.flatnonzero(lost):
+        out[k] = lost_margin_m(float(age_s[k]) + period_s, rules)
+    return out
 
 
 def mission_epoch_unix_s(stamp_unix_s: Sequence[float], t_s: Sequence[float]) -> float | None:

@@ -21,6 +21,7 @@ Frames: ENU everywhere here; NED only inside the vehicle links.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import sys
@@ -36,7 +37,7 @@ import numpy as np
 
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
-from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, mission_epoch_unix_s
+from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, lost_margins_m, mission_epoch_unix_s
 from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules
 from cduuf_mav.results import TrajectoryRecorder
 from cduuf_mav.scenario import Scenario
@@ -85,6 +86,7 @@ class GcsSettings:
     hold_stream_s: float = 1.0
     progress_period_s: float = 0.5
     switch_interval_s: float = 0.0005
+    prewarm_s: float = 0.002
     align_to_telemetry: bool = True
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
@@ -102,6 +104,9 @@ class TickTiming:
     solved: float
     sent: float
     solver_s: float
+    cpu_s: float = 0.0
+    """CPU time of the loop thread from tick start to the last send (s): wall time minus this
+    is time the thread waited (for the GIL, or descheduled by the OS)."""
 
 
 @dataclass
@@ -117,8 +122,13 @@ class RunOutcome:
     fallback_counts: dict[str, int]
     lost_uavs: list[int]
     ticks: int
-    vehicle_rows: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
-    """per tick: mission time (s), uav_controlled (n_a,) bool, uav_margin_m (n_a,) m."""
+    vehicle_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+    """per tick: mission time (s), uav_controlled (n_a,) bool, uav_margin_m (n_a,) m (the total the
+    CBF used), lost margin (n_a,) m (its lost-UAV part: the widened separation itself)."""
+    stall_pumps: int = 0
+    """pymavlink: times the link hub's thread had to pump because a tick stalled the loop."""
+    sampling_margin_scale: float = 0.0
+    """the configuration's ``sampling_margin_scale`` the run used."""
 
 
 @dataclass
@@ -148,13 +158,13 @@ class PhaseAligner:
 
 
 def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
-              frame_hook: Any = None) -> VehicleLink:
+              frame_hook: Any = None, hub: Any = None) -> VehicleLink:
     """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
-    ``host:port``."""
+    ``host:port``; pymavlink links share ``hub`` (a :class:`~cduuf_mav.vehicle_link.hub.LinkHub`)."""
     if kind == "pymavlink":
         from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
 
-        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook)
+        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook, hub=hub)
     if kind == "mavsdk":
         from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
 
@@ -206,6 +216,7 @@ class GroundStation:
         self.uav_ids = tuple(range(1, self.n_uav + 1))
         self.usv_ids = tuple(range(1, self.n_usv + 1))
         self.links: list[VehicleLink] = []
+        self.hub: Any = None  # the pymavlink links' LinkHub (one receiver for all)
         self.session: Any = None
         self.fleet_view: Any = None
         self.publisher: Any = None
@@ -249,8 +260,12 @@ class GroundStation:
             def hook(direction: str, data: bytes, sysid: int, t: float) -> None:
                 (rec.mavlink_in if direction == "in" else rec.mavlink_out)(data, sysid, t)
         self.publisher = GcsPublisher(self.session, s.fleet)
+        if s.link == "pymavlink":
+            from cduuf_mav.vehicle_link.hub import LinkHub
+
+            self.hub = LinkHub()
         self.links = [
-            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook)
+            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook, self.hub)
             for uid in self.uav_ids
         ]
         self._emit("connecting", link=s.link, ports=[s.api_port_base + k for k in range(self.n_uav)])
@@ -355,14 +370,17 @@ class GroundStation:
         """Steps 5-7 of the module docstring; returns the outcome (also when stopped).
 
         While it runs, the interpreter's thread switch interval is lowered to
-        ``switch_interval_s`` so the loop thread waits less for the GIL held by the receiver
-        threads (the default 5 ms shows up directly in the send latency's tail)."""
+        ``switch_interval_s`` so the loop thread waits less for the GIL held by other threads
+        (Zenoh's callbacks; the MAVSDK links' threads), and the pymavlink links' hub is taken over
+        by the loop (it receives between ticks, no receiver thread runs during a tick)."""
         previous = sys.getswitchinterval()
         sys.setswitchinterval(self.settings.switch_interval_s)
         try:
             return self._run()
         finally:
             sys.setswitchinterval(previous)
+            if self.hub is not None:
+                self.hub.give_back()
 
     def _run(self) -> RunOutcome:
         s = self.settings
@@ -388,7 +406,7 @@ class GroundStation:
         last_accel = np.zeros((self.n_uav, 3))
         min_dist = math.inf
         lost_ever: set[int] = set()
-        vehicle_rows: list[tuple[float, np.ndarray, np.ndarray]] = []
+        vehicle_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         all_down_since: float | None = None
         next_progress = 0.0
         reason = "time limit"
@@ -397,36 +415,56 @@ class GroundStation:
         k = 0
         aligner = PhaseAligner() if s.align_to_telemetry else None
         self.phase_shifts = 0
+        hub = self.hub
+        if hub is not None:
+            hub.take()  # the loop receives from now on, between ticks
+        links = self.links
+        limits = self.uav_limits
+        limits_col = limits[:, None]
+        margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
+        gc_was_enabled = gc.isenabled()
         while True:
             scheduled = t_start + k * period
             delay = scheduled - time.perf_counter()
             if delay < -period:  # overran by more than a period: skip the missed slots
                 k = int((time.perf_counter() - t_start) / period) + 1
                 continue
-            if delay > 0.001 and self.stop_event.wait(delay - 0.0005):
-                reason = "stopped"
-                break
+            if delay > 0.001:
+                warm_at = scheduled - s.prewarm_s if s.prewarm_s > 0 and delay > s.prewarm_s + 0.001 else None
+                until = warm_at if warm_at is not None else scheduled - 0.0005
+                stopped = (hub.pump_until(until, self.stop_event) if hub is not None
+                           else self.stop_event.wait(until - time.perf_counter()))
+                if warm_at is not None and not stopped:
+                    self._prewarm(period, margin_scale, last_accel)
+                    stopped = (hub.pump_until(scheduled - 0.0005, self.stop_event) if hub is not None
+                               else self.stop_event.wait(max(0.0, scheduled - 0.0005 - time.perf_counter())))
+                if stopped:
+                    reason = "stopped"
+                    break
             while time.perf_counter() < scheduled:  # spin the last half millisecond
                 pass
             if self.stop_event.is_set():
                 reason = "stopped"
                 break
             t0 = time.perf_counter()
+            c0 = time.thread_time()
+            if gc_was_enabled:
+                gc.disable()  # no collection inside the tick; it runs after the sends
             now_unix = time.time()
             t_mission = now_unix - epoch
             # ---- snapshot ----
             inputs = []
             newest = -math.inf
-            for i, ln in enumerate(self.links):
+            for i, ln in enumerate(links):
                 smp = ln.latest_sample()
-                st = ln.status()
                 if smp is None:
                     raise GcsError(f"UAV {ln.uav_id}: no state sample ever received")
-                newest = max(newest, smp.t_recv_mono_s)
-                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], float(self.uav_limits[i]), st.offboard))
+                if smp.t_recv_mono_s > newest:
+                    newest = smp.t_recv_mono_s
+                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], limits[i], ln.status().offboard))
             fv = self.fleet_view.snapshot(now_unix)
-            snap, _ages = build_snapshot(t_mission, now_unix, self.uav_ids, inputs, self.uav_features,
-                                         self.uav_limits, fv, s.stale)
+            snap, ages = build_snapshot(t_mission, now_unix, self.uav_ids, inputs, self.uav_features,
+                                        limits, fv, s.stale, period, margin_scale)
             t1 = time.perf_counter()
             # ---- solve ----
             try:
@@ -436,16 +474,19 @@ class GroundStation:
             t2 = time.perf_counter()
             # ---- send ----
             acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(self.n_uav, 3)
+            acc = np.clip(np.nan_to_num(acc), -limits_col, limits_col)
+            acc[~snap.uav_controlled] = 0.0
+            rows = acc.tolist()
             t3 = t2
-            for i, ln in enumerate(self.links):
+            for i, ln in enumerate(links):
                 if snap.uav_controlled[i]:
-                    a = np.clip(np.nan_to_num(acc[i]), -self.uav_limits[i], self.uav_limits[i])
-                    t3 = ln.send_accel_enu(a)
-                    last_accel[i] = a
-                else:
-                    last_accel[i] = 0.0
+                    t3 = ln.send_accel_enu(tuple(rows[i]))
+            last_accel = acc
+            c3 = time.thread_time()
+            if gc_was_enabled:
+                gc.enable()
             d = result.diagnostics
-            timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s)))
+            timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0))
             if aligner is not None:
                 t_start -= aligner.update(t0 - newest, period)
             # ---- bookkeeping (after the sends: not on the latency path) ----
@@ -458,7 +499,8 @@ class GroundStation:
                                    {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
                                    t3 - t0)
             recorder.record_tick(snap, result)
-            vehicle_rows.append((t_mission, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy()))
+            vehicle_rows.append((t_mission, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy(),
+                                 lost_margins_m(ages, self._lost_mask(inputs, ages), s.stale, period)))
             if self.recorder is not None:
                 self.recorder.decision(snap, result, now_unix)
             min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
@@ -482,11 +524,43 @@ class GroundStation:
                 reason = "time limit"
                 break
         self.phase_shifts = 0 if aligner is None else aligner.shifts
+        if gc_was_enabled:
+            gc.enable()
+        if hub is not None:
+            hub.give_back()
         self._end_mission()
         self._emit("end", reason=reason, landed=len(detector.down), ticks=len(timings), min_distance_m=min_dist,
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
-                          fallback_counts, sorted(lost_ever), len(timings), vehicle_rows)
+                          fallback_counts, sorted(lost_ever), len(timings), vehicle_rows,
+                          0 if hub is None else hub.stall_pumps, margin_scale)
+
+    def _lost_mask(self, inputs: Sequence[UavInput], ages: np.ndarray) -> np.ndarray:
+        """Per UAV: lost (link dead or newest sample older than the lost threshold), as in snapshot.py."""
+        return np.array([not u.link_alive for u in inputs], dtype=bool) | (ages > self.settings.stale.uav_lost_after_s)
+
+    def _prewarm(self, period: float, margin_scale: float, last_accel: np.ndarray) -> None:
+        """Shortly before a tick, run its side-effect-free parts once on the current data and
+        discard the result: the snapshot (links, fleet view, build_snapshot), the controller's
+        problem rows (``Controller.problem``, pure) and one setpoint encoding. On this shared VM
+        the code and data of a tick are evicted from the CPU caches during the 30+ ms between
+        ticks, which made the same work 2-5x slower than back to back; this brings them back.
+        The tick itself then does all of its work again, on the newest data."""
+        try:
+            now_unix = time.time()
+            inputs = [UavInput(ln.latest_sample(), ln.link_alive(), last_accel[i], self.uav_limits[i], ln.status().offboard)
+                      for i, ln in enumerate(self.links)]
+            if any(u.sample is None for u in inputs):
+                return
+            fv = self.fleet_view.snapshot(now_unix)
+            snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
+                                     self.settings.stale, period, margin_scale)
+            self.controller.problem(snap)
+            from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint
+
+            encode_accel_setpoint(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0)
+        except Exception as exc:  # noqa: BLE001 - warming is optional, never fatal
+            log.debug("prewarm skipped: %s", exc)
 
     def _brake(self, snap: FleetSnapshot, exc: Exception) -> TickResult:
         """The safe command if ``Controller.tick`` ever raised: brake every UAV within its limit."""
@@ -515,6 +589,8 @@ class GroundStation:
         self._closed = True
         for ln in self.links:
             _quiet(ln.close)
+        if self.hub is not None:
+            _quiet(self.hub.close)
         for obj in (self.publisher, self.fleet_view):
             if obj is not None:
                 _quiet(obj.close)
@@ -537,16 +613,18 @@ def _quiet(fn: Callable[..., Any], *args: Any) -> None:
         log.debug("ignored during teardown: %s", exc)
 
 
-def write_vehicles_csv(path: Path, uav_ids: Sequence[int], rows: Sequence[tuple[float, np.ndarray, np.ndarray]]) -> Path:
+def write_vehicles_csv(path: Path, uav_ids: Sequence[int],
+                       rows: Sequence[tuple[float, np.ndarray, np.ndarray, np.ndarray]]) -> Path:
     """``vehicles.csv``: per tick (rows as in trajectory.csv), mission time ``t`` (s) and per UAV
-    ``uav<i>_controlled`` (0/1) and ``uav<i>_margin_m`` (the lost-UAV separation margin, m)."""
+    ``uav<i>_controlled`` (0/1), ``uav<i>_margin_m`` (the separation margin the CBF used, m:
+    lost-UAV margin + sampling margin) and ``uav<i>_lost_margin_m`` (its lost-UAV part, m)."""
     import csv
 
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["t"] + [f"uav{i}_{c}" for i in uav_ids for c in ("controlled", "margin_m")])
-        for t, ctl, m in rows:
-            w.writerow([repr(float(t))] + [v for c, x in zip(ctl, m) for v in (int(bool(c)), repr(float(x)))])
+        w.writerow(["t"] + [f"uav{i}_{c}" for i in uav_ids for c in ("controlled", "margin_m", "lost_margin_m")])
+        for t, ctl, m, lm in rows:
+            w.writerow([repr(float(t))] + [v for c, x, y in zip(ctl, m, lm) for v in (int(bool(c)), repr(float(x)), repr(float(y)))])
     return Path(path)
 
 
@@ -568,8 +646,13 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "lost_margin_rule": {"speed_mps": settings.stale.lost_margin_speed_mps,
                                  "accel_mps2": settings.stale.lost_margin_accel_mps2,
                                  "cap_m": settings.stale.lost_margin_cap_m},
+            "sampling_margin_rule": "scale * 0.5 * sqrt(3) * xi * (T + a)^2, a = sample age clipped to [0, T]",
+            "sampling_margin_scale": outcome.sampling_margin_scale,
             "max_margin_m": {str(u): float(max((r[2][k] for r in outcome.vehicle_rows), default=0.0))
                              for k, u in enumerate(uav_ids)},
+            "max_lost_margin_m": {str(u): float(max((r[3][k] for r in outcome.vehicle_rows), default=0.0))
+                                  for k, u in enumerate(uav_ids)},
+            "stall_pumps": outcome.stall_pumps,
             "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
                                 "hold_s": settings.touchdown.hold_s},
         }

@@ -5,18 +5,34 @@ the autopilot speaks first (PX4 style) and we answer to the address it spoke fro
 bound without SO_REUSEADDR, so a port already taken is an error rather than silently shared
 (pymavlink's own ``udpin`` sets SO_REUSEADDR, see ../shared/notes/mavsdk-px4-interop.md).
 
-Threads per link: one receiver (parses, keeps the newest LOCAL_POSITION_NED by measurement time,
-heartbeat, extended state, parameters, command acks) and one streamer (GCS heartbeat at 1 Hz,
-keep-alive of the setpoint at 20 Hz). Measurement time: LOCAL_POSITION_NED's ``time_boot_ms``
+Threads: none of its own. The link's socket is served by a :class:`~cduuf_mav.vehicle_link.hub.LinkHub`
+(one selector and one thread shared by every link given the same hub; a link given none makes
+its own): the hub reads the socket (parses, keeps the newest LOCAL_POSITION_NED by measurement
+time, heartbeat, extended state, parameters, command acks) and runs the link's timers (GCS
+heartbeat at 1 Hz, keep-alive of the setpoint at 20 Hz). The ground station's loop takes the hub
+over while it runs, so no receiver thread competes with a tick for the GIL (hub.py).
+Measurement time: LOCAL_POSITION_NED's ``time_boot_ms``
 mapped onto the wall clock by the smallest (arrival - boot time) offset seen so far (a one-way
 clock alignment: exact up to the smallest transport delay, < 1 ms on loopback); it is reset when
 the boot clock goes backwards (autopilot reboot).
+
+Telemetry asked for on connect (MAV_CMD_SET_MESSAGE_INTERVAL): LOCAL_POSITION_NED at
+``telemetry_rate_hz`` (50), and the streams this link does not use that PX4 sends fast on its
+API link, ATTITUDE (100 Hz) and GLOBAL_POSITION_INT (50 Hz), down to ``unused_rate_hz`` (1 Hz;
+None leaves them as they are): less for the autopilot to send and for us to read.
+
+Setpoints are encoded without building a pymavlink message: one struct pack of the
+SET_POSITION_TARGET_LOCAL_NED payload, the MAVLink 2 header and the CRC-16/MCRF4XX computed in C
+(:func:`mavlink_crc`, equal to pymavlink's ``x25crc``; tested byte for byte against pymavlink's
+encoder).
 """
 
 from __future__ import annotations
 
+import binascii
 import math
 import socket
+import struct
 import threading
 import time
 from collections.abc import Sequence
@@ -25,6 +41,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
+from cduuf_mav.vehicle_link.hub import LinkHub
 from cduuf_mav.vehicle_link.base import (
     DEFAULT_STREAM_PERIOD_S,
     CommandDenied,
@@ -58,6 +75,36 @@ def _unhandled_single_frame(data: bytes) -> bool:
     if len(data) != n:
         return False
     return (data[7] | data[8] << 8 | data[9] << 16) not in _HANDLED_IDS
+
+
+_REV8 = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
+_SPT_ID = ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_SPT_CRC_EXTRA = ml.MAVLink_set_position_target_local_ned_message.crc_extra
+_SPT_PAYLOAD = struct.Struct("<I11fHBBB")  # time_boot_ms, x y z vx vy vz afx afy afz yaw yaw_rate, mask, sys, comp, frame
+_V2_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
+_RX_BATCH = 256
+"""At most this many datagrams are read per socket per hub round (the others on the next)."""
+
+
+def mavlink_crc(data: bytes, crc_extra: int | None = None) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data`` (+ ``crc_extra``), computed in C: the
+    reflected CRC is the CCITT one (``binascii.crc_hqx``) on bit-reversed bytes, bit-reversed."""
+    if crc_extra is not None:
+        data = data + bytes((crc_extra,))
+    r = binascii.crc_hqx(data.translate(_REV8), 0xFFFF)
+    return _REV8[r >> 8] | (_REV8[r & 0xFF] << 8)
+
+
+def encode_accel_setpoint(seq: int, src_system: int, src_component: int, target_system: int, target_component: int,
+                          time_boot_ms: int, n: float, e: float, d: float) -> bytes:
+    """One MAVLink 2 SET_POSITION_TARGET_LOCAL_NED frame: MAV_FRAME_LOCAL_NED, type_mask 3135
+    (acceleration only), acceleration (n, e, d) m/s^2 NED. The same bytes pymavlink's encoder
+    gives (its payload truncation never applies: the last payload byte, the frame, is 1)."""
+    payload = _SPT_PAYLOAD.pack(time_boot_ms & 0xFFFFFFFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, e, d, 0.0, 0.0,
+                                ACCEL_TYPE_MASK, target_system, target_component, ml.MAV_FRAME_LOCAL_NED)
+    head = _V2_HEADER.pack(0xFD, len(payload), 0, 0, seq & 0xFF, src_system, src_component, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
+    crc = mavlink_crc(head[1:] + payload, _SPT_CRC_EXTRA)
+    return head + payload + bytes((crc & 0xFF, crc >> 8))
 
 
 _MAIN_NAMES = {1: "manual", 2: "altctl", 3: "posctl", 4: "auto", 5: "acro", 6: "offboard", 7: "stabilized"}
@@ -109,7 +156,8 @@ class _Writer:
 
 class PymavlinkLink(VehicleLink):
     """One UAV over pymavlink. ``listen_port``: the local UDP port the autopilot sends to;
-    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out."""
+    ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out. ``hub``: the
+    :class:`LinkHub` serving the socket (shared by a fleet's links; None: a private one)."""
 
     name = "pymavlink"
 
@@ -124,6 +172,8 @@ class PymavlinkLink(VehicleLink):
         source_system: int = 245,
         source_component: int = 190,
         telemetry_rate_hz: float = 50.0,
+        hub: LinkHub | None = None,
+        unused_rate_hz: float | None = 1.0,
     ) -> None:
         super().__init__(uav_id, accel_limit_mps2)
         self.host, self.listen_port = host, int(listen_port)
@@ -131,14 +181,17 @@ class PymavlinkLink(VehicleLink):
         self.compid = 1
         self.frame_hook = frame_hook
         self.telemetry_rate_hz = float(telemetry_rate_hz)
+        self.unused_rate_hz = unused_rate_hz
+        self._hub = hub
+        self._own_hub = hub is None
         self._src = (source_system, source_component)
         self._sock: socket.socket | None = None
         self._writer: _Writer | None = None
         self._mav: ml.MAVLink | None = None
         self._send_lock = threading.Lock()
         self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self._next_hb = 0.0
         self._status = VehicleStatus()
         self._params: dict[str, float] = {}
         self._acks: dict[int, int] = {}
@@ -160,15 +213,18 @@ class PymavlinkLink(VehicleLink):
             except OSError as exc:
                 sock.close()
                 raise LinkError(f"UAV {self.uav_id}: cannot listen on UDP {self.host}:{self.listen_port} ({exc.strerror})") from None
-            sock.settimeout(0.2)
+            sock.setblocking(False)
+            try:  # room for what arrives while a tick runs (the kernel caps it at net.core.rmem_max)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            except OSError:
+                pass
             self._sock = sock
             self._writer = _Writer(sock, self.sysid, self.frame_hook)
             self._mav = ml.MAVLink(self._writer, srcSystem=self._src[0], srcComponent=self._src[1])
             self._mav.robust_parsing = True
-            for target, name in ((self._rx_loop, "rx"), (self._stream_loop, "stream")):
-                th = threading.Thread(target=target, name=f"uav{self.uav_id}-{name}", daemon=True)
-                th.start()
-                self._threads.append(th)
+            if self._hub is None:
+                self._hub = LinkHub(name=f"uav{self.uav_id}-hub")
+            self._hub.add(self, sock)
         deadline = time.perf_counter() + timeout_s
         assert self._writer is not None
         with self._cond:
@@ -181,36 +237,42 @@ class PymavlinkLink(VehicleLink):
                 self._cond.wait(min(left, 0.1))
         if self.telemetry_rate_hz > 0:
             self._command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.telemetry_rate_hz)
+        if self.unused_rate_hz is not None:  # streams we skip unparsed: ask for less of them
+            us = 1e6 / self.unused_rate_hz if self.unused_rate_hz > 0 else -1.0
+            for mid in (ml.MAVLINK_MSG_ID_ATTITUDE, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+                self._command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, mid, us)
 
     def close(self) -> None:
-        self._stop.set()
-        for th in self._threads:
-            if th is not threading.current_thread():
-                th.join(timeout=1.0)
-        self._threads.clear()
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            except OSError:
-                pass
+        if self._closed:
+            return
+        self._closed = True
+        self._streaming = False
+        hub, sock = self._hub, self._sock
+        if hub is not None and sock is not None:
+            hub.remove(self, sock)
+        if hub is not None and self._own_hub:
+            hub.close()
+        if sock is not None:
+            with self._send_lock:  # no send on a closed socket
+                try:
+                    sock.close()
+                except OSError:
+                    pass
 
     # ---- receiving ---------------------------------------------------------------------------
-    def _rx_loop(self) -> None:
-        assert self._sock is not None and self._mav is not None
+    def _drain(self) -> None:
+        """Hub callback: read and process every datagram waiting on the socket (non-blocking)."""
         sock = self._sock
-        while not self._stop.is_set():
+        if sock is None or self._closed:
+            return
+        for _ in range(_RX_BATCH):
             try:
                 data, addr = sock.recvfrom(65535)
-            except TimeoutError:
-                continue
+            except (BlockingIOError, InterruptedError):
+                return
             except OSError:
-                if self._stop.is_set():
-                    return
-                time.sleep(0.01)
-                continue
-            t_mono = time.perf_counter()
-            t_unix = time.time()
-            self._process(data, addr, t_mono, t_unix)
+                return
+            self._process(data, addr, time.perf_counter(), time.time())
 
     def _process(self, data: bytes, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
         if self.frame_hook is not None and self._from_vehicle(addr):
@@ -309,30 +371,45 @@ class PymavlinkLink(VehicleLink):
                 return
             self.frames_out += 1
 
-    def _send_accel_frame(self, a_enu: np.ndarray) -> None:
+    def _send_accel_frame(self, a_enu: np.ndarray | tuple[float, float, float]) -> None:
+        """Encode (``encode_accel_setpoint``) and send one acceleration setpoint (ENU m/s^2)."""
         n, e, d = enu_to_ned_scalar(float(a_enu[0]), float(a_enu[1]), float(a_enu[2]))
-        boot_ms = int((time.monotonic() * 1000.0)) & 0xFFFFFFFF
-        msg = ml.MAVLink_set_position_target_local_ned_message(
-            boot_ms, self.sysid, self.compid, ml.MAV_FRAME_LOCAL_NED, ACCEL_TYPE_MASK,
-            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, e, d, 0.0, 0.0,
-        )
-        self._send(msg)
+        mav, w = self._mav, self._writer
+        if mav is None or w is None or w.addr is None or self._closed:
+            self._last_send_mono_s = time.perf_counter()
+            return
+        boot_ms = int(time.monotonic() * 1000.0)
+        with self._send_lock:
+            buf = encode_accel_setpoint(mav.seq, self._src[0], self._src[1], self.sysid, self.compid, boot_ms, n, e, d)
+            mav.seq = (mav.seq + 1) & 0xFF
+            try:
+                w.sock.sendto(buf, w.addr)
+                self.frames_out += 1
+            except OSError:
+                pass
         self._last_send_mono_s = time.perf_counter()
+        if w.hook is not None:
+            try:
+                w.hook("out", buf, self.sysid, time.time())
+            except Exception:  # noqa: BLE001
+                pass
 
-    def _stream_loop(self) -> None:
-        next_hb = 0.0
-        while not self._stop.wait(DEFAULT_STREAM_PERIOD_S / 2):
-            now = time.perf_counter()
-            if now >= next_hb and self._writer is not None and self._writer.addr is not None:
-                self._send(ml.MAVLink_heartbeat_message(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, ml.MAV_STATE_ACTIVE, 3))
-                next_hb = now + 1.0
-            if not self._streaming or now - self._last_send_mono_s < DEFAULT_STREAM_PERIOD_S:
-                continue
-            sp = self._setpoint
-            if sp is None or now - self._setpoint_mono_s > HOLD_AFTER_SILENCE_S:
-                smp = self._sample
-                sp = hold_accel_enu(None if smp is None else smp.velocity_enu_mps, self.accel_limit_mps2)
-            self._send_accel_frame(sp)
+    def _service(self, now: float) -> None:
+        """Hub callback, at least every 25 ms: GCS heartbeat at 1 Hz; the setpoint keep-alive
+        (the caller's last setpoint re-sent when none went out for 50 ms; the hold setpoint
+        instead after ``HOLD_AFTER_SILENCE_S`` without a new one)."""
+        if self._closed:
+            return
+        if now >= self._next_hb and self._writer is not None and self._writer.addr is not None:
+            self._send(ml.MAVLink_heartbeat_message(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, ml.MAV_STATE_ACTIVE, 3))
+            self._next_hb = now + 1.0
+        if not self._streaming or now - self._last_send_mono_s < DEFAULT_STREAM_PERIOD_S:
+            return
+        sp = self._setpoint
+        if sp is None or now - self._setpoint_mono_s > HOLD_AFTER_SILENCE_S:
+            smp = self._sample
+            sp = hold_accel_enu(None if smp is None else smp.velocity_enu_mps, self.accel_limit_mps2)
+        self._send_accel_frame(sp)
 
     def _command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
@@ -428,7 +505,7 @@ class PymavlinkLink(VehicleLink):
                 self._cond.wait(min(left, 0.1))
 
     def send_accel_enu(self, accel_enu_mps2: np.ndarray) -> float:
-        a = np.asarray(accel_enu_mps2, dtype=float).reshape(3)
+        a = accel_enu_mps2 if type(accel_enu_mps2) is tuple else np.asarray(accel_enu_mps2, dtype=float).reshape(3)
         self._setpoint = a
         self._setpoint_mono_s = time.perf_counter()
         self._streaming = True
