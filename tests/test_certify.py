@@ -171,3 +171,8 @@ def test_second_best_bound_with_threshold_decides_like_the_exact_one():
         assert quick <= exact + 1e-12  # a lower bound of the exact minimum
         decided += 1
     assert decided > 1000
+
+
+def test_a_nan_bound_certifies_nothing():
+    low = np.array([[1.0, np.nan], [5.0, 1.0]])
+    assert second_best_bound(low, np.array([0, 1]), np.array([True, True]), at_least=0.0) == -np.inf

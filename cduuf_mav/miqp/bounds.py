@@ -84,6 +84,8 @@ def second_best_bound(low: np.ndarray, assign: np.ndarray, controlled: np.ndarra
     if rows.size == 0:
         return float("inf")
     cost = low[rows]
+    if np.isnan(cost).any():  # no bound where a number is missing: nothing can be proven
+        return float("-inf")
     own = assign[rows]
     quick = np.full(rows.size, -np.inf)
     if at_least is not None:

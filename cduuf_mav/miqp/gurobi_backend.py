@@ -340,12 +340,18 @@ class GurobiBackend:
             need = None if not qp.ok or qp.objective is None else qp.objective + CERTIFY_MARGIN * (1.0 + abs(qp.objective))
             rest = -np.inf
             if need is not None:
-                rest = second_best_bound(assignment_lower_bounds(prob), inc, prob.controlled, at_least=need)
-                if rest < need:  # the cheap bounds do not prove it: the refined ones
-                    rest = second_best_bound(refined_lower_bounds(prob), inc, prob.controlled, at_least=need)
+                with np.errstate(all="ignore"):  # a non-finite bound proves nothing (NaN < need is False)
+                    try:
+                        rest = second_best_bound(assignment_lower_bounds(prob), inc, prob.controlled, at_least=need)
+                        if not rest >= need:  # the cheap bounds do not prove it: the refined ones
+                            rest = second_best_bound(refined_lower_bounds(prob), inc, prob.controlled,
+                                                     at_least=need)
+                    except (ValueError, FloatingPointError) as exc:  # unexpected numbers: branch and bound decides
+                        extra["certify_error"] = str(exc)
+                        rest = -np.inf
             t_bound = time.perf_counter() - t0
             spent = t_bound + qp.solver_time_s
-            if need is not None and rest >= need:
+            if need is not None and bool(rest >= need):
                 self.counts["certified"] += 1
                 qp.solver_time_s = spent
                 qp.extra.update(path="certified", bound_s=t_bound, second_bound=rest)
