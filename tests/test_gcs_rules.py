@@ -13,6 +13,7 @@ from cduuf_mav.gcs.snapshot import (
     braking_state,
     build_snapshot,
     lost_margin_m,
+    sampling_margin_m,
     mission_epoch_unix_s,
 )
 from cduuf_mav.gcs.touchdown import TouchdownDetector, TouchdownRules
@@ -105,6 +106,27 @@ def test_lost_uav_margin_grows_with_sample_age_up_to_the_cap():
     ins = [UavInput(_sample(1, NOW, (1, 2, 3)), True, np.zeros(3), 10.0, in_offboard=False), ins[0]]
     snap, _ = _build(ins, fv, r)
     assert snap.uav_margin_m[0] == 0.0  # heard, not in offboard: measured state, no margin
+
+
+def test_sampling_margin_on_every_uav_and_lost_margin_looked_ahead_one_tick():
+    """With the tick period T: every UAV gets s * 0.5 sqrt(3) xi (T + a)^2 (a clipped to [0, T];
+    a lost UAV uses T), and a lost UAV's margin is the one it will have at the next tick."""
+    r = StaleRules(uav_lost_after_s=0.5, lost_margin_speed_mps=0.3, lost_margin_accel_mps2=2.0, lost_margin_cap_m=1.0)
+    T, k = 0.04, 0.5 * np.sqrt(3.0) * 10.0
+    fv = _view()
+    ins = [UavInput(_sample(1, NOW - 0.6, (0, 0, 20)), True, np.zeros(3), 10.0),      # lost (0.6 s old)
+           UavInput(_sample(2, NOW - 0.005, (5, 5, 20)), True, np.zeros(3), 10.0)]   # fresh, 5 ms old
+    snap, _ = build_snapshot(5.0, NOW, (1, 2), ins, np.array([[0.3, 70.0], [0.3, 70.0]]), np.array([10.0, 10.0]),
+                             fv.snapshot(NOW), r, T, 1.0)
+    lost_next = 0.3 * (0.6 + T) + (0.6 + T) ** 2
+    np.testing.assert_allclose(snap.uav_margin_m, [lost_next + k * (2 * T) ** 2, k * (T + 0.005) ** 2], atol=1e-6)
+    assert 0.017 < snap.uav_margin_m[1] < 0.018  # 1.75 cm at 25 Hz
+    np.testing.assert_allclose(sampling_margin_m(np.array([10.0, 5.0]), np.array([-1.0, 1.0]), T, 2.0),
+                               [2 * k * T**2, 2 * 0.5 * k * (2 * T) ** 2])  # age clipped to [0, T]; scale 2
+    # scale 0: no sampling margin; the look-ahead stays
+    snap0, _ = build_snapshot(5.0, NOW, (1, 2), ins, np.array([[0.3, 70.0], [0.3, 70.0]]), np.array([10.0, 10.0]),
+                              fv.snapshot(NOW), r, T, 0.0)
+    np.testing.assert_allclose(snap0.uav_margin_m, [lost_next, 0.0], atol=1e-6)
 
 
 def test_uav_not_in_offboard_is_uncontrolled_at_its_measured_state():

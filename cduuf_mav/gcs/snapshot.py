@@ -67,7 +67,8 @@ def sampling_margin_m(accel_limit_mps2: np.ndarray | float, age_s: np.ndarray | 
     """Sampling margin (m, >= 0) per UAV: scale * 0.5 * sqrt(3) * xi * (T + a)^2, the displacement
     its acceleration (per-axis box |u| <= xi) can add within a period T plus its sample's age a
     (s, clipped to [0, T]: an older sample is a lost UAV's, covered by its own margin)."""
-    a = np.clip(np.nan_to_num(np.asarray(age_s, dtype=float), nan=period_s, posinf=period_s), 0.0, period_s)
+    a = np.asarray(age_s, dtype=float)
+    a = np.clip(np.where(np.isfinite(a), a, period_s), 0.0, period_s)  # (nan_to_num is 10x slower)
     tau = period_s + a
     return float(scale) * 0.5 * math.sqrt(3.0) * np.asarray(accel_limit_mps2, dtype=float) * tau * tau
 
@@ -163,7 +164,8 @@ def build_snapshot(
     acc = np.where(f.accel_known[:, None], f.accel_enu_mps2, 0.0)  # type: ignore[attr-defined]
     eta = f.position_enu_m + f.velocity_enu_mps * dt + 0.5 * acc * dt * dt  # type: ignore[attr-defined]
     nu = f.velocity_enu_mps + acc * dt  # type: ignore[attr-defined]
-    feats = np.nan_to_num(np.asarray(f.features, dtype=float), nan=0.0)  # type: ignore[attr-defined]
+    feats = np.asarray(f.features, dtype=float)  # type: ignore[attr-defined]
+    feats = np.where(np.isnan(feats), 0.0, feats)  # a never-heard USV: features 0
     snap = FleetSnapshot(
         t_s=float(t_s),
         uav_ids=tuple(int(i) for i in uav_ids),

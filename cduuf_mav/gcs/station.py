@@ -474,7 +474,8 @@ class GroundStation:
             t2 = time.perf_counter()
             # ---- send ----
             acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(self.n_uav, 3)
-            acc = np.clip(np.nan_to_num(acc), -limits_col, limits_col)
+            acc = np.clip(acc, -limits_col, limits_col)  # +-inf -> the limit
+            acc[np.isnan(acc)] = 0.0
             acc[~snap.uav_controlled] = 0.0
             rows = acc.tolist()
             t3 = t2
