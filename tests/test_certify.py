@@ -136,20 +136,23 @@ def test_certification_never_accepts_a_worse_assignment():
     ctl = Controller(cfg, PAPER_FEATURES, 4, 5)
     base = random_snapshot(rng, 4, 5)
     n_ok = 0
+    answers = set()
     for k in range(60):  # slow drift with occasional jumps
         jump = k % 10 == 0
-        q = base.uav_position_enu_m + (rng.normal(scale=8.0, size=(4, 3)) if jump else rng.normal(scale=0.05, size=(4, 3)))
+        q = base.uav_position_enu_m + (rng.normal(scale=20.0, size=(4, 3)) if jump else rng.normal(scale=0.05, size=(4, 3)))
         base = dataclasses.replace(base, uav_position_enu_m=q)
         prob = ctl.problem(base)
         a, b = on.solve(prob), off.solve(prob)
         assert a.status == b.status
         if b.ok:
             n_ok += 1
+            answers.add(tuple(b.assignment()))
             assert a.objective == pytest.approx(b.objective, rel=OBJ_REL)
             if not np.array_equal(a.assignment(), b.assignment()):  # only a tie may differ
                 alt = off.solve(prob, fixed_assignment=a.assignment())
                 assert alt.objective == pytest.approx(b.objective, rel=OBJ_REL)
-    assert n_ok >= 40 and on.counts["certified"] > 0 and on.counts["miqp"] > 0
+    # the jumps change the optimal assignment: the previous one is then not what gets proven
+    assert n_ok >= 40 and on.counts["certified"] > 0 and len(answers) >= 2
 
 
 def test_second_best_bound_with_threshold_decides_like_the_exact_one():
@@ -176,3 +179,43 @@ def test_second_best_bound_with_threshold_decides_like_the_exact_one():
 def test_a_nan_bound_certifies_nothing():
     low = np.array([[1.0, np.nan], [5.0, 1.0]])
     assert second_best_bound(low, np.array([0, 1]), np.array([True, True]), at_least=0.0) == -np.inf
+
+
+def test_scip_backend_certified_ticks_equal_gurobi():
+    """The licence-free backend's shortcut (QP on Clarabel, same bounds) gives gurobi's answers."""
+    snaps, sc, cfg = _closed_loop_snapshots("paper-sinusoid", "default", 2.4)
+    scip = make_backend(msgspec.structs.replace(cfg, certify_assignment=True), "scip")
+    ref = make_backend(cfg, "gurobi")
+    ctl = Controller(cfg, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    compared = 0
+    for snap in snaps:
+        prob = ctl.problem(snap)
+        a, b = scip.solve(prob), ref.solve(prob)
+        if a.ok and b.ok:
+            compared += 1
+            np.testing.assert_array_equal(a.assignment(), b.assignment())
+            np.testing.assert_allclose(a.u, b.u, atol=5e-4)  # Clarabel's u: ~1e-4 of gurobi's
+            assert a.objective == pytest.approx(b.objective, rel=1e-5)
+            assert prob.max_violation(a.u, a.delta, a.alpha) <= 1e-6
+    assert compared >= 0.9 * len(snaps)
+    assert scip.counts["certified"] >= 0.8 * len(snaps), scip.counts
+
+
+def test_clarabel_fixed_qp_matches_gurobi_on_random_assignments():
+    from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
+
+    cfg = load_config(overrides={"backend": "gurobi", "certify_assignment": False})
+    rng = np.random.default_rng(21)
+    be = make_backend(cfg, "gurobi")
+    ctl = Controller(cfg, PAPER_FEATURES, 4, 5)
+    checked = 0
+    for _ in range(12):
+        prob = ctl.problem(random_snapshot(rng, 4, 5, spread=float(rng.uniform(5, 60))))
+        for a in _random_assignments(prob, rng, 6):
+            g, c = be.solve(prob, fixed_assignment=a), solve_fixed_qp(prob, a)
+            assert g.status == c.status or not (g.ok or c.ok)
+            if g.ok and c.ok:
+                assert c.objective == pytest.approx(g.objective, rel=1e-5, abs=1e-7)
+                assert prob.max_violation(c.u, c.delta, c.alpha) <= 1e-6
+                checked += 1
+    assert checked >= 20

@@ -28,6 +28,8 @@ Pure numpy, no solver; units are those of (17a).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -165,3 +167,56 @@ def refined_lower_bounds(prob: TickProblem, iters: int = 4) -> np.ndarray:
         u = np.clip(-0.5 * (v_o + mu_j[..., None] * bj), lb[:, None, :], ub[:, None, :])
     low = prob.c_assign * (1.0 - mt) + low
     return np.where(finite, np.maximum(best, low), np.inf)
+
+
+def proves_optimal(prob: TickProblem, assign: np.ndarray, value: float, margin_rel: float) -> tuple[bool, float]:
+    """Is ``assign``, whose QP has a feasible point of (17a) value ``value``, optimal for (17)?
+    True when every other assignment's lower bound is >= value + margin_rel (1 + |value|): cheap
+    bounds first, the refined ones only if those do not suffice. Returns (proved, the bound
+    reached; -inf when nothing could be computed). Never raises on odd numbers (NaN, inf)."""
+    need = value + margin_rel * (1.0 + abs(value))
+    if not np.isfinite(need):
+        return False, float("-inf")
+    with np.errstate(all="ignore"):
+        try:
+            rest = second_best_bound(assignment_lower_bounds(prob), assign, prob.controlled, at_least=need)
+            if not rest >= need:
+                rest = second_best_bound(refined_lower_bounds(prob), assign, prob.controlled, at_least=need)
+        except (ValueError, FloatingPointError):
+            return False, float("-inf")
+    return bool(rest >= need), float(rest)
+
+
+def candidate_assignment(prob: TickProblem) -> np.ndarray | None:
+    """The assignment minimising the refined lower bounds (one linear assignment): the natural
+    candidate to prove optimal when there is no previous assignment, or the previous one no
+    longer is. (n_a,) 0-based USV per UAV (-1 for uncontrolled UAVs); None if none is feasible."""
+    rows = np.flatnonzero(np.asarray(prob.controlled, dtype=bool))
+    out = -np.ones(prob.n_a, dtype=int)
+    if rows.size == 0:
+        return out
+    with np.errstate(all="ignore"):
+        low = refined_lower_bounds(prob)[rows]
+    if np.isnan(low).any():
+        return None
+    try:
+        ri, ci = linear_sum_assignment(low)
+    except ValueError:
+        return None
+    if ri.size != rows.size or not np.all(np.isfinite(low[ri, ci])):
+        return None
+    out[rows[ri]] = ci
+    return out
+
+
+def certification_candidates(prob: TickProblem, previous: np.ndarray | None) -> Iterator[np.ndarray]:
+    """Assignments to try to prove optimal, in order: the previous optimal one (if still
+    feasible), then the minimiser of the refined lower bounds (if different; computed only
+    when asked for)."""
+    first = None
+    if previous is not None and prob.admits_assignment(previous):
+        first = np.asarray(previous, dtype=int)
+        yield first
+    cand = candidate_assignment(prob)
+    if cand is not None and prob.admits_assignment(cand) and (first is None or not np.array_equal(cand, first)):
+        yield cand

@@ -33,7 +33,7 @@ from collections import OrderedDict
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.bounds import assignment_lower_bounds, refined_lower_bounds, second_best_bound
+from cduuf_mav.miqp.bounds import certification_candidates, proves_optimal
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem, assignment_to_alpha
 
 try:  # pragma: no cover - depends on the installation
@@ -234,19 +234,6 @@ def _alpha_upper(prob: TickProblem) -> np.ndarray:
     return hi
 
 
-def _usable(assign: np.ndarray | None, prob: TickProblem) -> bool:
-    """Is ``assign`` a feasible assignment of ``prob`` ((17e), (17f), availability, forbid)?"""
-    if assign is None or len(assign) != prob.n_a:
-        return False
-    on = assign >= 0
-    if not np.array_equal(on, prob.controlled) or np.any(assign >= prob.n_s):
-        return False
-    js = assign[on]
-    if len(set(js.tolist())) != js.size or not np.all(prob.available[js]):
-        return False
-    return not (prob.forbid is not None and np.any(prob.forbid[js, np.flatnonzero(on)]))
-
-
 class GurobiBackend:
     """MIQP (17) on gurobipy; raises BackendUnavailable when gurobipy or its licence refuses."""
 
@@ -327,35 +314,27 @@ class GurobiBackend:
         if fixed_assignment is not None:
             self.counts["fixed"] += 1
             fixed = np.asarray(fixed_assignment, dtype=int)
-            if not _usable(fixed, prob):
+            if not prob.admits_assignment(fixed):
                 return Solution(status="infeasible", message=f"gurobi: assignment {fixed.tolist()} breaks (17e)/(17f), "
                                 "availability or compatibility", extra={"path": "fixed"})
             return self._solve_fixed(prob, fixed, {"path": "fixed"})
         extra: dict = {}
         spent = 0.0
-        if self.certify and _usable(self._incumbent, prob):
-            inc = self._incumbent
-            qp = self._solve_fixed(prob, inc, extra)
-            t0 = time.perf_counter()
-            need = None if not qp.ok or qp.objective is None else qp.objective + CERTIFY_MARGIN * (1.0 + abs(qp.objective))
-            rest = -np.inf
-            if need is not None:
-                with np.errstate(all="ignore"):  # a non-finite bound proves nothing (NaN < need is False)
-                    try:
-                        rest = second_best_bound(assignment_lower_bounds(prob), inc, prob.controlled, at_least=need)
-                        if not rest >= need:  # the cheap bounds do not prove it: the refined ones
-                            rest = second_best_bound(refined_lower_bounds(prob), inc, prob.controlled,
-                                                     at_least=need)
-                    except (ValueError, FloatingPointError) as exc:  # unexpected numbers: branch and bound decides
-                        extra["certify_error"] = str(exc)
-                        rest = -np.inf
-            t_bound = time.perf_counter() - t0
-            spent = t_bound + qp.solver_time_s
-            if need is not None and bool(rest >= need):
-                self.counts["certified"] += 1
-                qp.solver_time_s = spent
-                qp.extra.update(path="certified", bound_s=t_bound, second_bound=rest)
-                return qp
+        if self.certify:
+            for cand in certification_candidates(prob, self._incumbent):
+                qp = self._solve_fixed(prob, cand, extra)
+                t0 = time.perf_counter()
+                proved, rest = (False, float("-inf"))
+                if qp.ok and qp.objective is not None:
+                    proved, rest = proves_optimal(prob, cand, qp.objective, CERTIFY_MARGIN)
+                t_bound = time.perf_counter() - t0
+                spent += t_bound + qp.solver_time_s
+                if proved:
+                    self.counts["certified"] += 1
+                    self._incumbent = cand
+                    qp.solver_time_s = spent
+                    qp.extra.update(path="certified", bound_s=t_bound, second_bound=rest)
+                    return qp
         f = self._miqp_model(prob)
         t0 = time.perf_counter()
         f.update(prob)

@@ -102,6 +102,20 @@ class TickProblem:
         size-limited gurobipy licence."""
         return 3 * self.n_a + 2 * self.n_a * self.n_s + (self.n_a if self.has_soft_cap else 0)
 
+    def admits_assignment(self, assign: np.ndarray | None) -> bool:
+        """Is ``assign`` ((n_a,) 0-based USV per UAV, -1 none) feasible for (17e), (17f), the
+        USVs' availability and ``forbid``?"""
+        if assign is None or len(assign) != self.n_a:
+            return False
+        assign = np.asarray(assign, dtype=int)
+        on = assign >= 0
+        if not np.array_equal(on, np.asarray(self.controlled, dtype=bool)) or np.any(assign >= self.n_s):
+            return False
+        js = assign[on]
+        if len(set(js.tolist())) != js.size or not np.all(np.asarray(self.available, dtype=bool)[js]):
+            return False
+        return not (self.forbid is not None and np.any(np.asarray(self.forbid)[js, np.flatnonzero(on)]))
+
     def matched_slack(self, delta: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         """(n_a,) the matched slack s_i = max_j alpha[j, i] delta[i, j] (0 if unassigned)."""
         return np.max(np.where(alpha.T > 0.5, delta, 0.0), axis=1) if delta.size else np.zeros(self.n_a)

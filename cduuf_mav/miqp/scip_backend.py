@@ -17,10 +17,18 @@ paper/NOTES.md)."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
+from cduuf_mav.miqp.bounds import certification_candidates, proves_optimal
+from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
+
+# the certified shortcut's margin on Clarabel's QP value (relative): its (17a) value at the
+# polished point matches gurobi's to ~4e-7 (measured), so 1e-5 leaves a factor 25
+CLARABEL_CERTIFY_MARGIN = 1e-5
 
 try:  # pragma: no cover - depends on the installation
     import pyscipopt as scip
@@ -45,6 +53,8 @@ class ScipBackend:
         self.model = None
         self.builds = 0
         self._prev: np.ndarray | None = None
+        self.certify = bool(getattr(config, "certify_assignment", True))
+        self.counts = {"certified": 0, "miqp": 0, "fixed": 0}
 
     def _build(self, prob: TickProblem) -> None:
         cfg = self.cfg
@@ -172,10 +182,42 @@ class ScipBackend:
             m.setSeparating(P.DEFAULT)
 
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
-        """Solve (17), or the fixed-assignment QP when ``fixed_assignment`` is given."""
+        """Solve (17), or the fixed-assignment QP when ``fixed_assignment`` is given (on
+        Clarabel: SCIP needs seconds to prove these QPs optimal on 5 x 6). With
+        ``certify_assignment`` the previous assignment is first proven optimal where possible
+        (its QP on Clarabel against cduuf_mav/miqp/bounds.py): no branch and bound then."""
         if self._shape != self._shape_key(prob):
             self._build(prob)
             self._prev = None
+        if fixed_assignment is not None:
+            self.counts["fixed"] += 1
+            fixed = np.asarray(fixed_assignment, dtype=int)
+            if not prob.admits_assignment(fixed):
+                return Solution(status="infeasible", message=f"scip: assignment {fixed.tolist()} breaks (17e)/(17f), "
+                                "availability or compatibility", extra={"path": "fixed"})
+            return solve_fixed_qp(prob, fixed)
+        spent = 0.0
+        if self.certify:
+            for cand in certification_candidates(prob, self._prev):
+                qp = solve_fixed_qp(prob, cand)
+                t0 = time.perf_counter()
+                proved, rest = (False, float("-inf"))
+                if qp.ok and qp.objective is not None:
+                    proved, rest = proves_optimal(prob, cand, qp.objective, CLARABEL_CERTIFY_MARGIN)
+                spent += qp.solver_time_s + time.perf_counter() - t0
+                if proved:
+                    self.counts["certified"] += 1
+                    self._prev = cand
+                    qp.solver_time_s = spent
+                    qp.extra.update(path="certified", second_bound=rest)
+                    return qp
+        self.counts["miqp"] += 1
+        sol = self._solve_miqp(prob)
+        sol.solver_time_s += spent
+        sol.extra["path"] = "miqp"
+        return sol
+
+    def _solve_miqp(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
         t_inc = 0.0
         try:
             warm = False
