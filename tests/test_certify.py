@@ -219,3 +219,46 @@ def test_clarabel_fixed_qp_matches_gurobi_on_random_assignments():
                 assert prob.max_violation(c.u, c.delta, c.alpha) <= 1e-6
                 checked += 1
     assert checked >= 20
+
+
+@pytest.mark.parametrize("profile", ["default", "literal"])
+def test_bounded_enumeration_finds_the_miqp_optimum(profile):
+    from cduuf_mav.miqp.bounds import best_by_enumeration
+    from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
+
+    cfg = load_config(overrides={"profile": profile, "backend": "gurobi", "certify_assignment": False})
+    rng = np.random.default_rng(17)
+    ref = make_backend(cfg, "gurobi")
+    found = 0
+    for n_a, n_s in [(2, 3), (3, 4), (4, 5)]:
+        ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
+        for _ in range(6):
+            prob = ctl.problem(random_snapshot(rng, n_a, n_s, spread=float(rng.uniform(5, 40))))
+            b = ref.solve(prob)
+            e = best_by_enumeration(prob, lambda a: solve_fixed_qp(prob, a), 1e-5, max_qps=10_000)
+            assert (e is not None) == b.ok
+            if b.ok:
+                found += 1
+                # Clarabel's QP values: within 4e-7 of gurobi's on the default profile, but up
+                # to 4e-5 above them on the literal one (unpriced matched slack, kappa^2 l = 1e5
+                # coupling: its u is ~1e-4 off and the exact slacks at that u cost more)
+                rel = 1e-5 if profile == "default" else 1e-4
+                assert e.objective == pytest.approx(b.objective, rel=rel, abs=1e-7)
+                if not np.array_equal(e.assignment(), b.assignment()):  # a tie only
+                    alt = ref.solve(prob, fixed_assignment=e.assignment())
+                    assert alt.objective == pytest.approx(b.objective, rel=rel)
+    assert found >= 12
+
+
+def test_scip_backend_flies_the_sinusoid_start_without_branch_and_bound():
+    """Closed loop on the licence-free backend: the first 2 s (no previous assignment at t = 0,
+    UAVs far from every USV) are answered by the certificate or the enumeration, none times out."""
+    from cduuf_mav.sim import simulate
+
+    sc = msgspec.structs.replace(load_scenario("paper-sinusoid"), duration_s=2.0)
+    cfg = load_config(overrides={**sc.controller, "backend": "scip"})
+    res = simulate(sc, cfg, seed=0)
+    summary = res.summary()
+    assert res.backend == "scip"
+    assert summary["fallback_ticks"] == 0 and summary["status_counts"] == {"optimal": 101}, summary
+    assert summary["assignment_segments"][0]["assignment"] == [2, 4, 3, 6, 5]  # gurobi's, seed 0

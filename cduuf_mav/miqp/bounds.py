@@ -28,12 +28,13 @@ Pure numpy, no solver; units are those of (17a).
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import itertools
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cduuf_mav.miqp.problem import TickProblem
+from cduuf_mav.miqp.problem import Solution, TickProblem
 
 
 def _halfspace_box_dual(b: np.ndarray, rho: np.ndarray, lb: np.ndarray, ub: np.ndarray, c: np.ndarray,
@@ -220,3 +221,49 @@ def certification_candidates(prob: TickProblem, previous: np.ndarray | None) -> 
     cand = candidate_assignment(prob)
     if cand is not None and prob.admits_assignment(cand) and (first is None or not np.array_equal(cand, first)):
         yield cand
+
+
+def best_by_enumeration(prob: TickProblem, solve_qp: Callable[[np.ndarray], Solution], margin_rel: float,
+                        max_assignments: int = 5000, max_qps: int = 12,
+                        known: dict[tuple[int, ...], Solution] | None = None) -> Solution | None:
+    """Exact (17) by bounded enumeration: every feasible assignment is listed with the sum of
+    its refined lower bounds, and their QPs (``solve_qp(assign)``) are solved in increasing order
+    of that bound until the next bound is >= the best QP value + margin_rel (1 + |value|): no
+    assignment left can be better by more than the margin. None when there are more than
+    ``max_assignments`` assignments or more than ``max_qps`` QPs would be needed (the caller's
+    branch and bound decides then). ``known``: QPs already solved this tick, by assignment."""
+    rows = np.flatnonzero(np.asarray(prob.controlled, dtype=bool))
+    known = dict(known or {})
+    n_c, n_s = rows.size, prob.n_s
+    if n_c == 0 or n_c > n_s:
+        return None
+    count = 1
+    for k in range(n_c):
+        count *= n_s - k
+    if count > max_assignments:
+        return None
+    with np.errstate(all="ignore"):
+        low = refined_lower_bounds(prob)[rows]
+    if np.isnan(low).any():
+        return None
+    perms = np.array(list(itertools.permutations(range(n_s), n_c)), dtype=int).reshape(-1, n_c)
+    sums = low[np.arange(n_c)[None, :], perms].sum(axis=1)
+    order = np.argsort(sums[np.isfinite(sums)], kind="stable")
+    perms, sums = perms[np.isfinite(sums)][order], sums[np.isfinite(sums)][order]
+    best: Solution | None = None
+    solved = 0
+    for perm, bound in zip(perms, sums):
+        if best is not None and bound >= best.objective + margin_rel * (1.0 + abs(best.objective)):
+            return best  # nothing left can beat it
+        assign = -np.ones(prob.n_a, dtype=int)
+        assign[rows] = perm
+        key = tuple(int(j) for j in assign)
+        sol = known.get(key)
+        if sol is None:
+            if solved >= max_qps:
+                return None
+            sol = solve_qp(assign)
+            solved += 1
+        if sol.ok and sol.objective is not None and (best is None or sol.objective < best.objective):
+            best = sol
+    return best  # every assignment's QP is known (or infeasible): best is the optimum, None if none

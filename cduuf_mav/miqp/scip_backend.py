@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.bounds import certification_candidates, proves_optimal
+from cduuf_mav.miqp.bounds import best_by_enumeration, certification_candidates, proves_optimal
 from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
 
@@ -54,7 +54,7 @@ class ScipBackend:
         self.builds = 0
         self._prev: np.ndarray | None = None
         self.certify = bool(getattr(config, "certify_assignment", True))
-        self.counts = {"certified": 0, "miqp": 0, "fixed": 0}
+        self.counts = {"certified": 0, "enumerated": 0, "miqp": 0, "fixed": 0}
 
     def _build(self, prob: TickProblem) -> None:
         cfg = self.cfg
@@ -198,8 +198,10 @@ class ScipBackend:
             return solve_fixed_qp(prob, fixed)
         spent = 0.0
         if self.certify:
+            tried: dict[tuple[int, ...], Solution] = {}
             for cand in certification_candidates(prob, self._prev):
                 qp = solve_fixed_qp(prob, cand)
+                tried[tuple(int(j) for j in cand)] = qp
                 t0 = time.perf_counter()
                 proved, rest = (False, float("-inf"))
                 if qp.ok and qp.objective is not None:
@@ -211,6 +213,22 @@ class ScipBackend:
                     qp.solver_time_s = spent
                     qp.extra.update(path="certified", second_bound=rest)
                     return qp
+            # not proven: bounded enumeration (QPs in increasing order of their lower bounds)
+            t0 = time.perf_counter()
+            n_qp = [0]
+
+            def qp_of(assign: np.ndarray) -> Solution:
+                n_qp[0] += 1
+                return solve_fixed_qp(prob, assign)
+
+            best = best_by_enumeration(prob, qp_of, CLARABEL_CERTIFY_MARGIN, known=tried)
+            spent += time.perf_counter() - t0
+            if best is not None:
+                self.counts["enumerated"] += 1
+                self._prev = best.assignment()
+                best.solver_time_s = spent
+                best.extra.update(path="enumerated", qps=n_qp[0] + len(tried))
+                return best
         self.counts["miqp"] += 1
         sol = self._solve_miqp(prob)
         sol.solver_time_s += spent
