@@ -203,3 +203,21 @@ def test_phase_aligner_moves_the_schedule_towards_the_target_age():
     # an age beyond a period means no telemetry at all: never chase it
     assert sum(al.update(0.5, 0.04) for _ in range(5)) == 0.0
     assert al.shifts == 2
+
+
+def test_realtime_priority_is_best_effort_and_restored():
+    """GcsSettings.realtime_priority: SCHED_FIFO for the loop thread when permitted, restored
+    after; nothing (no error) when not asked for or not permitted."""
+    import os
+
+    from cduuf_mav.gcs.station import _enter_realtime, _leave_realtime
+
+    assert _enter_realtime(0) is None
+    before = os.sched_getscheduler(0)
+    old = _enter_realtime(1)
+    try:
+        if old is not None:  # permitted here (root / CAP_SYS_NICE)
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and old[0] == before
+    finally:
+        _leave_realtime(old)
+    assert os.sched_getscheduler(0) == before

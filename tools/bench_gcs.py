@@ -77,7 +77,7 @@ def _stop(p: subprocess.Popen) -> None:
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
-        prewarm_s: float = 0.002, replay_gap_s: float = 0.0) -> dict:
+        prewarm_s: float = 0.002, replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -94,7 +94,8 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
                            linger_s=1e9, align_to_telemetry=align,
-                           switch_interval_s=switch_interval_s, prewarm_s=prewarm_s)  # fly the whole time limit
+                           switch_interval_s=switch_interval_s, prewarm_s=prewarm_s,
+                           realtime_priority=rt_priority)  # fly the whole time limit
     recorder = None
     if record:
         from cduuf_mav.recording import Recorder
@@ -154,7 +155,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "scenario": scenario_name, "recording": record, "prewarm_s": prewarm_s, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "prewarm_s": prewarm_s, "rt_priority": rt_priority, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -197,16 +198,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --replay-ticks: sleep this long before each re-run tick (default 0: back to back)")
     ap.add_argument("--prewarm", type=float, default=0.002, metavar="S",
                     help="warm the tick's pure parts this long before each tick (default 0.002; 0 = off)")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run the loop thread under SCHED_FIFO priority N (needs root / CAP_SYS_NICE; default 0: off)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
     res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval,
-              args.replay_ticks, args.prewarm, args.replay_gap)
+              args.replay_ticks, args.prewarm, args.replay_gap, args.rt_priority)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
-          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {res['prewarm_s'] * 1e3:g} ms")
+          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {res['prewarm_s'] * 1e3:g} ms, SCHED_FIFO {res['rt_priority'] or 'off'}")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),

@@ -24,6 +24,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -87,6 +88,9 @@ class GcsSettings:
     progress_period_s: float = 0.5
     switch_interval_s: float = 0.0005
     prewarm_s: float = 0.002
+    realtime_priority: int = 0
+    """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
+    CAP_SYS_NICE; silently not used otherwise). Off by default."""
     align_to_telemetry: bool = True
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
@@ -375,10 +379,12 @@ class GroundStation:
         by the loop (it receives between ticks, no receiver thread runs during a tick)."""
         previous = sys.getswitchinterval()
         sys.setswitchinterval(self.settings.switch_interval_s)
+        sched = _enter_realtime(self.settings.realtime_priority)
         try:
             return self._run()
         finally:
             sys.setswitchinterval(previous)
+            _leave_realtime(sched)
             if self.hub is not None:
                 self.hub.give_back()
 
@@ -597,6 +603,25 @@ class GroundStation:
                 _quiet(obj.close)
         if self.session is not None:
             _quiet(self.session.close)
+
+
+def _enter_realtime(priority: int) -> tuple[int, int] | None:
+    """SCHED_FIFO at ``priority`` for the calling thread; returns what to restore, None if not
+    asked for or not permitted."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return None
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return old
+    except (OSError, ValueError) as exc:
+        log.info("real-time priority not available: %s", exc)
+        return None
+
+
+def _leave_realtime(old: tuple[int, int] | None) -> None:
+    if old is not None:
+        _quiet(lambda: os.sched_setscheduler(0, old[0], os.sched_param(old[1])))
 
 
 def _wait_sample(ln: VehicleLink, timeout_s: float) -> None:
