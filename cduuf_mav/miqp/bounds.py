@@ -29,6 +29,7 @@ Pure numpy, no solver; units are those of (17a).
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -267,3 +268,26 @@ def best_by_enumeration(prob: TickProblem, solve_qp: Callable[[np.ndarray], Solu
         if sol.ok and sol.objective is not None and (best is None or sol.objective < best.objective):
             best = sol
     return best  # every assignment's QP is known (or infeasible): best is the optimum, None if none
+
+
+def certify(prob: TickProblem, previous: np.ndarray | None, solve_qp: Callable[[np.ndarray], Solution],
+            margin_rel: float) -> tuple[Solution | None, float, dict[tuple[int, ...], Solution]]:
+    """Try to prove one of ``certification_candidates`` optimal: its QP (``solve_qp(assign)``,
+    a Solution with (17a) ``objective`` at a feasible point) against every other assignment's
+    lower bound. Returns (the proven solution, its ``extra["path"]`` = "certified", or None;
+    seconds spent, the QPs' ``solver_time_s`` included; the QPs solved, by assignment)."""
+    spent = 0.0
+    tried: dict[tuple[int, ...], Solution] = {}
+    for cand in certification_candidates(prob, previous):
+        qp = solve_qp(cand)
+        tried[tuple(int(j) for j in cand)] = qp
+        t0 = time.perf_counter()
+        proved, rest = (False, float("-inf"))
+        if qp.ok and qp.objective is not None:
+            proved, rest = proves_optimal(prob, cand, qp.objective, margin_rel)
+        spent += qp.solver_time_s + time.perf_counter() - t0
+        if proved:
+            qp.solver_time_s = spent
+            qp.extra.update(path="certified", second_bound=rest)
+            return qp, spent, tried
+    return None, spent, tried

@@ -33,7 +33,7 @@ from collections import OrderedDict
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.bounds import certification_candidates, proves_optimal
+from cduuf_mav.miqp.bounds import certify
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem, assignment_to_alpha
 
 try:  # pragma: no cover - depends on the installation
@@ -321,20 +321,11 @@ class GurobiBackend:
         extra: dict = {}
         spent = 0.0
         if self.certify:
-            for cand in certification_candidates(prob, self._incumbent):
-                qp = self._solve_fixed(prob, cand, extra)
-                t0 = time.perf_counter()
-                proved, rest = (False, float("-inf"))
-                if qp.ok and qp.objective is not None:
-                    proved, rest = proves_optimal(prob, cand, qp.objective, CERTIFY_MARGIN)
-                t_bound = time.perf_counter() - t0
-                spent += t_bound + qp.solver_time_s
-                if proved:
-                    self.counts["certified"] += 1
-                    self._incumbent = cand
-                    qp.solver_time_s = spent
-                    qp.extra.update(path="certified", bound_s=t_bound, second_bound=rest)
-                    return qp
+            proven, spent, _ = certify(prob, self._incumbent, lambda a: self._solve_fixed(prob, a, extra), CERTIFY_MARGIN)
+            if proven is not None:
+                self.counts["certified"] += 1
+                self._incumbent = proven.assignment()
+                return proven
         f = self._miqp_model(prob)
         t0 = time.perf_counter()
         f.update(prob)

@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.bounds import best_by_enumeration, certification_candidates, proves_optimal
+from cduuf_mav.miqp.bounds import best_by_enumeration, certify
 from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
 
@@ -198,21 +198,11 @@ class ScipBackend:
             return solve_fixed_qp(prob, fixed)
         spent = 0.0
         if self.certify:
-            tried: dict[tuple[int, ...], Solution] = {}
-            for cand in certification_candidates(prob, self._prev):
-                qp = solve_fixed_qp(prob, cand)
-                tried[tuple(int(j) for j in cand)] = qp
-                t0 = time.perf_counter()
-                proved, rest = (False, float("-inf"))
-                if qp.ok and qp.objective is not None:
-                    proved, rest = proves_optimal(prob, cand, qp.objective, CLARABEL_CERTIFY_MARGIN)
-                spent += qp.solver_time_s + time.perf_counter() - t0
-                if proved:
-                    self.counts["certified"] += 1
-                    self._prev = cand
-                    qp.solver_time_s = spent
-                    qp.extra.update(path="certified", second_bound=rest)
-                    return qp
+            proven, spent, tried = certify(prob, self._prev, lambda a: solve_fixed_qp(prob, a), CLARABEL_CERTIFY_MARGIN)
+            if proven is not None:
+                self.counts["certified"] += 1
+                self._prev = proven.assignment()
+                return proven
             # not proven: bounded enumeration (QPs in increasing order of their lower bounds)
             t0 = time.perf_counter()
             n_qp = [0]
