@@ -1,4 +1,13 @@
-"""PySCIPOpt backend: the MIQP (17) on SCIP (licence-free, exact MIQP), built once.
+"""PySCIPOpt backend: the MIQP (17) licence-free: SCIP for branch and bound, Clarabel for QPs.
+
+Per tick, in order: (1) the certified shortcut of cduuf_mav/miqp/bounds.py (the previous
+assignment's QP, then the lower bounds' minimiser's, each on Clarabel through
+cduuf_mav/miqp/fixed_qp.py, proven optimal against lower bounds of every other assignment);
+(2) bounded enumeration (assignments in increasing order of their lower bounds, QPs on Clarabel,
+until no bound is left below the best value); (3) SCIP's MIQP, as below. Fixed-assignment solves
+(the controller's switch checks) are Clarabel QPs. ``Solution.extra["path"]`` says which.
+
+The SCIP model:
 
 Each tick the transformed problem is freed and coefficients, right-hand sides and bounds are
 changed in place (``chgCoefLinear``, ``chgRhs``, ``chgVarLb``/``chgVarUb``). SCIP takes a
