@@ -33,6 +33,7 @@ from typing import Any, Protocol
 
 log = logging.getLogger(__name__)
 
+_FD_SETSIZE = 1024
 SERVICE_PERIOD_S = 0.025
 """Timers run at least this often (half the 50 ms keep-alive period)."""
 MAX_STALL_S = 0.1
@@ -79,12 +80,22 @@ class LinkHub:
         with self._reg_lock:
             if self._closed:
                 raise RuntimeError("hub closed")
+            if isinstance(self._sel, selectors.SelectSelector) and sock.fileno() >= _FD_SETSIZE:
+                self._to_poll()  # select(2) cannot watch descriptors >= FD_SETSIZE
             self._sel.register(sock, selectors.EVENT_READ, client)
             self._clients = [*self._clients, client]
             if self._thread is None:
                 self._thread = threading.Thread(target=self._thread_loop, name=self.name, daemon=True)
                 self._thread.start()
         self._kick()
+
+    def _to_poll(self) -> None:
+        """Move every registration to a poll(2) selector (millisecond timeouts, no fd limit)."""
+        new = selectors.PollSelector()
+        for key in list(self._sel.get_map().values()):
+            new.register(key.fileobj, key.events, key.data)
+        old, self._sel = self._sel, new
+        old.close()
 
     def remove(self, client: Any, sock: Any) -> None:
         """Unregister ``client``; never raises."""
