@@ -28,6 +28,8 @@ Prints median / p95 / max in ms of:
 tick the loop runs the tick's side-effect-free parts once on the current data (snapshot,
 ``Controller.problem``, one setpoint encoding) to bring their code and data back into the CPU
 caches; the tick itself is measured from its start as always and does all of its work again.
+``--rt-priority N``: the loop thread under SCHED_FIFO priority N (``GcsSettings.realtime_priority``,
+off by default; needs root or CAP_SYS_NICE).
 
     python tools/bench_gcs.py                       # paper-sinusoid 5 x 6 at the default rate
     python tools/bench_gcs.py --rate-hz 50 --json   # machine-readable
