@@ -209,6 +209,23 @@ class Controller:
             if cfg.surface_barrier else None,
         )
 
+    def prewarm(self, snap: FleetSnapshot) -> None:
+        """Run a tick's pure parts once on ``snap`` and discard the result (input check, the
+        rows, the backend's ``prewarm`` if it has one, the solution check), so that their code
+        and data are in the CPU caches when the real tick comes. Changes nothing a tick depends
+        on: a backend's prewarm may only re-apply the numbers its model already holds. Never
+        raises."""
+        try:
+            self._check(snap)
+            prob = self.problem(snap)
+            warm = getattr(self._backend, "prewarm", None)
+            if warm is not None:
+                warm(prob)
+            zero_u = np.zeros((prob.n_a, 3))
+            prob.max_violation(zero_u, np.zeros((prob.n_a, prob.n_s)), np.zeros((prob.n_s, prob.n_a)))
+        except Exception:  # noqa: BLE001 - warming is optional
+            log.debug("prewarm skipped", exc_info=True)
+
     # ---- the tick --------------------------------------------------------------------------------
     def tick(self, snap: FleetSnapshot) -> TickResult:
         """One control tick. Never raises; see the module docstring for the fallback rules."""

@@ -262,3 +262,18 @@ def test_scip_backend_flies_the_sinusoid_start_without_branch_and_bound():
     assert res.backend == "scip"
     assert summary["fallback_ticks"] == 0 and summary["status_counts"] == {"optimal": 101}, summary
     assert summary["assignment_segments"][0]["assignment"] == [2, 4, 3, 6, 5]  # gurobi's, seed 0
+
+
+def test_prewarm_changes_no_decision():
+    """Controller.prewarm before every tick (on the previous sample, as the ground station
+    does): bitwise the same commands and assignments as without it."""
+    snaps, sc, cfg = _closed_loop_snapshots("paper-sinusoid", "default", 4.0)
+    cfg = msgspec.structs.replace(cfg, certify_assignment=True)
+    warm = Controller(cfg, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    cold = Controller(cfg, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
+    for k, snap in enumerate(snaps):
+        warm.prewarm(snaps[max(k - 1, 0)])
+        a, b = warm.tick(snap), cold.tick(snap)
+        assert a.assignment == b.assignment
+        assert np.array_equal(a.accel_enu_mps2, b.accel_enu_mps2), snap.t_s
+    warm.prewarm(dataclasses.replace(snaps[0], uav_position_enu_m=np.full((5, 3), np.nan)))  # bad input: no raise

@@ -87,7 +87,7 @@ class GcsSettings:
     hold_stream_s: float = 1.0
     progress_period_s: float = 0.5
     switch_interval_s: float = 0.0005
-    prewarm_s: float = 0.002
+    prewarm_s: float = 0.001
     realtime_priority: int = 0
     """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
     CAP_SYS_NICE; silently not used otherwise). Off by default."""
@@ -549,7 +549,8 @@ class GroundStation:
     def _prewarm(self, period: float, margin_scale: float, last_accel: np.ndarray) -> None:
         """Shortly before a tick, run its side-effect-free parts once on the current data and
         discard the result: the snapshot (links, fleet view, build_snapshot), the controller's
-        problem rows (``Controller.problem``, pure) and one setpoint encoding. On this shared VM
+        pure parts (``Controller.prewarm``: input check, rows, bounds, the QP model re-loaded
+        with the numbers it holds, solution check) and one setpoint encoding. On this shared VM
         the code and data of a tick are evicted from the CPU caches during the 30+ ms between
         ticks, which made the same work 2-5x slower than back to back; this brings them back.
         The tick itself then does all of its work again, on the newest data."""
@@ -562,7 +563,7 @@ class GroundStation:
             fv = self.fleet_view.snapshot(now_unix)
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
                                      self.settings.stale, period, margin_scale)
-            self.controller.problem(snap)
+            self.controller.prewarm(snap)
             from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint
 
             encode_accel_setpoint(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0)

@@ -33,7 +33,7 @@ from collections import OrderedDict
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.bounds import certify
+from cduuf_mav.miqp.bounds import assignment_lower_bounds, certify
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem, assignment_to_alpha
 
 try:  # pragma: no cover - depends on the installation
@@ -149,9 +149,11 @@ class _Formulation:
         self._last_ctl: np.ndarray | None = None
         self._last_alpha: tuple[np.ndarray, np.ndarray] | None = None
         self.start: list[float] | None = None  # MIP start (binary model)
+        self.last_prob: TickProblem | None = None  # the numbers the model holds
 
     def update(self, prob: TickProblem) -> None:
         """Load the tick's numbers (everything but alpha's bounds, see ``set_alpha_bounds``)."""
+        self.last_prob = prob
         m = self.model
         n_a, n_s = prob.n_a, prob.n_s
         lb, ub = prob.u_bounds()
@@ -305,6 +307,17 @@ class GurobiBackend:
         f.model.reset()
         extra["update_s"] = extra.get("update_s", 0.0) + time.perf_counter() - t0
         return f.optimize(prob, extra)
+
+    def prewarm(self, prob: TickProblem) -> None:
+        """Warm the CPU caches before a tick (``Controller.prewarm``): the bounds on ``prob``
+        (pure), and the most recently used QP model re-loaded with the numbers it already holds
+        (same values, so the model is unchanged and the next solve is as without prewarm)."""
+        if self.certify:
+            assignment_lower_bounds(prob)
+        if self._fixed:
+            f = next(reversed(self._fixed.values()))
+            if f.last_prob is not None:
+                f.update(f.last_prob)
 
     # ---- solve ------------------------------------------------------------------------------
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
