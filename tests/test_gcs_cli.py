@@ -56,3 +56,11 @@ def test_explicit_fleet_stand_in():
     assert sc.uav_feature_matrix().shape == (3, 2) and sc.usv_states(1.0)[0].shape == (4, 3)
     with pytest.raises(GcsError):
         explicit_fleet(0, 1, [("size_m", "ge")])
+
+
+def test_rt_priority_option_reaches_the_settings():
+    from cduuf_mav.commands.gcs import build_parser
+
+    args = build_parser().parse_args(["--scenario", "paper-sinusoid", "--rt-priority", "10"])
+    assert args.rt_priority == 10
+    assert build_parser().parse_args(["--scenario", "paper-sinusoid"]).rt_priority == 0

@@ -60,6 +60,10 @@ def add_link_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--no-align", action="store_true",
                     help="do not shift the ticks' phase to just after the UAV telemetry arrives (docs/gcs.md)")
     ap.add_argument("--no-record", action="store_true", help="do not write the recording (tlog + MCAP)")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run the control loop thread under SCHED_FIFO at priority N (1-99; needs root or "
+                         "CAP_SYS_NICE; best effort, logged if refused; default 0: off). Cuts the tick's tail "
+                         "under CPU load (docs/gcs.md)")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
 
 
@@ -169,6 +173,7 @@ def main(argv: list[str]) -> int:
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
         require_vehicle_features=args.scenario is None, align_to_telemetry=not args.no_align,
+        realtime_priority=max(0, min(99, args.rt_priority)),
     )
     printer = _Printer(args.events)
     recorder = None

@@ -176,6 +176,8 @@ def main(argv: list[str]) -> int:
         gcs_argv.append("--no-align")
     if args.no_figures:
         gcs_argv.append("--no-figures")
+    if args.rt_priority:
+        gcs_argv += ["--rt-priority", str(args.rt_priority)]
 
     children: list[Child] = []
     stop_requested: list[int] = []
