@@ -23,7 +23,13 @@ L[i, j] is the larger of two bounds (theta = 0, 1), each a sum of minima taken s
   (weak duality: any mu >= 0 gives a valid bound);
 - with theta = 0, each other compatible USV m's slack cost l max(0, min_box b_im.u - rhs_im)^2.
 
-Pure numpy, no solver; units are those of (17a).
+``refined_lower_bounds`` tightens L where the cheap one is weak (far from every USV, box active)
+with the dual function of UAV i's whole QP at fixed-point multipliers. On top of the bounds:
+``proves_optimal`` (the test above), ``certification_candidates`` / ``certify`` (the previous
+assignment, then the bounds' own minimiser) and ``best_by_enumeration`` (exact (17) by solving
+QPs in increasing order of their bound). The QPs come from the caller (gurobi or Clarabel).
+
+Pure numpy and scipy, no solver; units are those of (17a).
 """
 
 from __future__ import annotations
