@@ -282,10 +282,9 @@ class Controller:
                         solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=False,
                         message=message, counters=dict(self.counters)))
             if prev is not None and not np.array_equal(new, prev):
-                usable = bool(np.all((prev >= 0) == prob.controlled)) and bool(
-                    np.all(prob.available[prev[prev >= 0]])
-                )
-                if usable and self.config.verify_switches:
+                # the previous assignment must still be feasible (controlled UAVs, available
+                # USVs, compatibility) for its QP to be a candidate to keep
+                if prob.admits_assignment(prev) and self.config.verify_switches:
                     alt = self._solve(prob, fixed=prev)
                     solver_time += alt.solver_time_s
                     self.counters["switch_checks"] += 1

@@ -148,7 +148,6 @@ class _Formulation:
         self._m_key: bytes | None = None
         self._last_ctl: np.ndarray | None = None
         self._last_alpha: tuple[np.ndarray, np.ndarray] | None = None
-        self.start: list[float] | None = None  # MIP start (binary model)
         self.last_prob: TickProblem | None = None  # the numbers the model holds
 
     def update(self, prob: TickProblem) -> None:
