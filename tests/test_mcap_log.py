@@ -31,6 +31,7 @@ def _snap(rng: np.random.Generator, t: float, n_a: int = 3, n_s: int = 4) -> Fle
         usv_velocity_enu_mps=rng.normal(size=(n_s, 3)), usv_accel_enu_mps2=rng.normal(size=(n_s, 3)) * 0.1,
         usv_features=rng.uniform(0, 200, size=(n_s, 2)), usv_available=rng.uniform(size=n_s) > 0.3,
         uav_controlled=np.array([True] * (n_a - 1) + [False]),
+        uav_margin_m=rng.uniform(0.0, 0.1, size=n_a),
     )
 
 
@@ -45,7 +46,8 @@ def test_snapshot_and_result_round_trip_exactly() -> None:
     s = _snap(rng, 1.23456789012345)
     s.uav_position_enu_m[1, 2] = np.nan  # non-finite input is kept as NaN (recorded as null)
     back = snapshot_from_dict(msgspec.json.decode(msgspec.json.encode(snapshot_to_dict(s, 7))))
-    for name in ("uav_velocity_enu_mps", "uav_features", "usv_position_enu_m", "usv_accel_enu_mps2", "usv_features"):
+    for name in ("uav_velocity_enu_mps", "uav_features", "usv_position_enu_m", "usv_accel_enu_mps2", "usv_features",
+                 "uav_margin_m"):  # the margin widens the CBF rows: replay needs it bit-exact too
         assert np.array_equal(getattr(back, name), getattr(s, name)), name  # bit-exact
     assert np.array_equal(back.uav_position_enu_m, s.uav_position_enu_m, equal_nan=True)
     assert back.t_s == s.t_s and back.uav_ids == s.uav_ids and back.usv_ids == s.usv_ids
@@ -190,3 +192,9 @@ def test_a_frame_sent_to_several_links_is_logged_once(tmp_path: Path) -> None:
     assert stats["frames_out"] == 2 and stats["frames_out_repeated"] == 2
     res = read_tlog(tmp_path / "r" / "mavlink.tlog")
     assert len(res.frames) == 2 and res.issues == []
+
+
+def test_a_recording_without_margins_reads_as_zero_margins() -> None:
+    d = snapshot_to_dict(_snap(np.random.default_rng(2), 0.5), 0)
+    del d["uav_margin_m"]  # written before the field existed
+    assert np.array_equal(snapshot_from_dict(d).uav_margin_m, np.zeros(3))

@@ -455,6 +455,11 @@ def test_records_a_cduuf_up_run_and_replays_it_identically(tmp_path: Path) -> No
     run = run_replay(rec)
     rep = run.report
     assert not run.damaged and rep.n_ticks >= 40
+    # the ground station widens every UAV's separation (sampling margin): recorded, replayed
+    from cduuf_mav.replay.engine import load_recording
+
+    assert all(np.all(inp.snapshot.uav_margin_m[inp.snapshot.uav_controlled] > 0)
+               for inp in load_recording(rec).inputs[5:])
     assert rep.assignment_mismatches == 0 and rep.assignment_compared == rep.n_ticks
     assert rep.max_setpoint_diff_mps2 is not None and rep.max_setpoint_diff_mps2 <= 1e-6
     tl = read_tlog(rec / "mavlink.tlog")

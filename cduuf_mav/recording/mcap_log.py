@@ -76,6 +76,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "usv_features": _MATF,
             "usv_available": _BOOLS,
             "uav_controlled": _BOOLS,
+            "uav_margin_m": {"type": "array", "items": _NUM,
+                             "description": "per-UAV widening of the CBF separation (m, >= 0: sampling margin, "
+                             "lost-UAV margin); absent in older recordings: 0"},
         },
         "required": ["tick", "t_s", "uav_ids", "uav_position_enu_m", "uav_velocity_enu_mps", "uav_features",
                      "uav_accel_limit_mps2", "usv_ids", "usv_position_enu_m", "usv_velocity_enu_mps",
@@ -179,6 +182,7 @@ def snapshot_to_dict(snap: FleetSnapshot, tick: int) -> dict[str, Any]:
         "usv_features": _mat(snap.usv_features),
         "usv_available": [bool(b) for b in np.asarray(snap.usv_available)],
         "uav_controlled": [bool(b) for b in np.asarray(snap.uav_controlled)],
+        "uav_margin_m": _mat(snap.uav_margin_m),
     }
 
 
@@ -207,6 +211,7 @@ def snapshot_from_dict(d: Mapping[str, Any]) -> FleetSnapshot:
         usv_features=_arr(d["usv_features"], (n_s, n_f)),
         usv_available=np.array(d["usv_available"], dtype=bool),
         uav_controlled=np.array(d["uav_controlled"], dtype=bool),
+        uav_margin_m=_arr(d["uav_margin_m"], (n_a,)) if d.get("uav_margin_m") is not None else np.zeros(n_a),
     )
 
 
