@@ -24,7 +24,7 @@ Prints median / p95 / max in ms of:
   controller in this process, no sockets, back to back (or ``--replay-gap S`` apart): the
   controller's own cost on those very ticks, to set against its cost inside the loop.
 
-``--prewarm S`` (default 0.002, the ground station's default; 0 = off): how long before each
+``--prewarm S`` (default: the ground station's, ``GcsSettings.prewarm_s``; 0 = off): how long before each
 tick the loop runs the tick's side-effect-free parts once on the current data (snapshot,
 ``Controller.problem``, one setpoint encoding) to bring their code and data back into the CPU
 caches; the tick itself is measured from its start as always and does all of its work again.
@@ -79,7 +79,7 @@ def _stop(p: subprocess.Popen) -> None:
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
-        prewarm_s: float = 0.002, replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
+        prewarm_s: float | None = None, replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -96,7 +96,8 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
                            linger_s=1e9, align_to_telemetry=align,
-                           switch_interval_s=switch_interval_s, prewarm_s=prewarm_s,
+                           switch_interval_s=switch_interval_s,
+                           prewarm_s=GcsSettings.prewarm_s if prewarm_s is None else prewarm_s,
                            realtime_priority=rt_priority)  # fly the whole time limit
     recorder = None
     if record:
@@ -157,7 +158,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "scenario": scenario_name, "recording": record, "prewarm_s": prewarm_s, "rt_priority": rt_priority, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "prewarm_s": settings.prewarm_s, "rt_priority": rt_priority, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -198,8 +199,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="afterwards, re-run the ticks' snapshots through a fresh controller in-process (no sockets) and time it")
     ap.add_argument("--replay-gap", type=float, default=0.0, metavar="S",
                     help="with --replay-ticks: sleep this long before each re-run tick (default 0: back to back)")
-    ap.add_argument("--prewarm", type=float, default=0.002, metavar="S",
-                    help="warm the tick's pure parts this long before each tick (default 0.002; 0 = off)")
+    ap.add_argument("--prewarm", type=float, default=None, metavar="S",
+                    help="warm the tick's pure parts this long before each tick (default: the ground station's, 0.001; 0 = off)")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the loop thread under SCHED_FIFO priority N (needs root / CAP_SYS_NICE; default 0: off)")
     ap.add_argument("--json", action="store_true", help="print JSON")
