@@ -17,6 +17,7 @@ r = 2 (xi_i + xi_k) p-bar - 2 p-bar (|p|^2 - p-bar^2)/|q| + eps h^3.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,14 @@ def h_value(q: np.ndarray, p: np.ndarray, xi_sum: np.ndarray | float, d_min: np.
     return 2.0 * np.asarray(xi_sum) * (dist - d_min) - pbar**2
 
 
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> np.ndarray:
+    """(n (n - 1) / 2, 2) every unordered pair i < k, row-major; read-only (cached per n)."""
+    out = np.array([(i, k) for i in range(n) for k in range(i + 1, n)], dtype=int).reshape(-1, 2)
+    out.flags.writeable = False
+    return out
+
+
 def cbf_rows(
     uav_pos: np.ndarray,
     uav_vel: np.ndarray,
@@ -114,7 +123,7 @@ def cbf_rows(
     at |g|_1 (xi_i + xi_k) + 1: above that bound the row cannot bind for any |u| <= xi, so the
     feasible set is unchanged, but the row no longer carries coefficients near eps h^3 ~ 1e9."""
     n = uav_pos.shape[0]
-    pairs = np.array([(i, k) for i in range(n) for k in range(i + 1, n)], dtype=int).reshape(-1, 2)
+    pairs = _pairs(n)
     if pairs.size == 0:
         z = np.zeros(0)
         return CbfRows(pairs=pairs, g=np.zeros((0, 3)), rhs=z, h=z, dist=z)
