@@ -87,26 +87,14 @@ def test_second_best_bound_is_the_best_other_assignment():
 
 
 def _closed_loop_snapshots(name: str, profile: str, seconds: float) -> tuple[list[FleetSnapshot], object, object]:
-    """A scenario flown in closed loop (gurobi, certification off): every tick's snapshot."""
-    sc = load_scenario(name)
+    """A scenario flown in closed loop (``cduuf_mav.sim.simulate``, gurobi, certification off):
+    every tick's snapshot."""
+    from cduuf_mav.sim import simulate
+
+    sc = msgspec.structs.replace(load_scenario(name), duration_s=seconds)
     cfg = load_config(overrides={**sc.controller, "profile": profile, "backend": "gurobi", "certify_assignment": False})
-    n_a, n_s = len(sc.uavs), len(sc.usvs)
-    ctl = Controller(cfg, sc.feature_rules, n_a, n_s)
-    q, p = sc.uav_initial_states(0)
-    fa = sc.uav_feature_matrix()
-    xi = np.array([u.accel_limit_mps2 for u in sc.uavs])
-    snaps = []
-    for k in range(int(round(seconds / cfg.dt_s))):
-        t = k * cfg.dt_s
-        eta, nu, tau = sc.usv_states(t)
-        snap = FleetSnapshot(
-            t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
-            uav_features=fa, uav_accel_limit_mps2=xi, usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta,
-            usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau, usv_features=sc.usv_feature_matrix(t),
-            usv_available=~sc.usv_silent(t))
-        snaps.append(snap)
-        u = ctl.tick(snap).accel_enu_mps2
-        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
+    snaps: list[FleetSnapshot] = []
+    simulate(sc, cfg, seed=0, on_tick=lambda snap, result: snaps.append(snap))
     return snaps, sc, cfg
 
 
