@@ -130,7 +130,7 @@ def refined_lower_bounds(prob: TickProblem, iters: int = 4) -> np.ndarray:
     at multipliers from a few fixed-point steps (mu_m = 2 l m_mi delta_im at the current u;
     mu_j maximising the box-free dual given the others). Every mu >= 0 gives a valid bound, so
     the steps need not converge; the best of the iterates (and of the cheap bounds) is kept."""
-    n_a, n_s = prob.n_a, prob.n_s
+    n_s = prob.n_s
     lb, ub = prob.u_bounds()
     b, rhs = prob.clf_b, prob.clf_rhs  # (n_a, n_s, 3), (n_a, n_s)
     mt = np.asarray(prob.m, dtype=float).T  # (n_a, m)
@@ -141,7 +141,6 @@ def refined_lower_bounds(prob: TickProblem, iters: int = 4) -> np.ndarray:
     c = prob.w_match + l * mt  # (i, j)
     bj = b  # (i, j, 3): matched row
     rj = rhs
-    bm = b[:, None, :, :]  # (i, 1, m, 3)
     rm = rhs[:, None, :]
     bb = np.einsum("ija,ija->ij", bj, bj)
     inv_c = np.where(c > 0, 1.0 / np.where(c > 0, c, 1.0), np.inf)

@@ -142,7 +142,7 @@ def polish_slacks(prob: TickProblem, u: np.ndarray, assign: np.ndarray) -> np.nd
     optimal ones for that u, since (17a) grows with every priced slack. An interior-point answer
     meets its rows only to ~1e-9; with these the point meets all but (17c) exactly, and its (17a)
     value bounds the QP's optimum from above (up to (17c)'s ~1e-9)."""
-    n_a, n_s = prob.n_a, prob.n_s
+    n_s = prob.n_s
     ctl = np.asarray(prob.controlled, dtype=bool)
     over = np.maximum(0.0, np.einsum("ija,ia->ij", prob.clf_b, u) - prob.clf_rhs)  # (n_a, n_s)
     delta = np.where(ctl[:, None], over, 0.0)

@@ -214,19 +214,13 @@ class ScipBackend:
                 return proven
             # not proven: bounded enumeration (QPs in increasing order of their lower bounds)
             t0 = time.perf_counter()
-            n_qp = [0]
-
-            def qp_of(assign: np.ndarray) -> Solution:
-                n_qp[0] += 1
-                return solve_fixed_qp(prob, assign)
-
-            best = best_by_enumeration(prob, qp_of, CLARABEL_CERTIFY_MARGIN, known=tried)
+            best = best_by_enumeration(prob, lambda a: solve_fixed_qp(prob, a), CLARABEL_CERTIFY_MARGIN, known=tried)
             spent += time.perf_counter() - t0
             if best is not None:
                 self.counts["enumerated"] += 1
                 self._prev = best.assignment()
                 best.solver_time_s = spent
-                best.extra.update(path="enumerated", qps=n_qp[0] + len(tried))
+                best.extra.update(path="enumerated")
                 return best
         self.counts["miqp"] += 1
         sol = self._solve_miqp(prob)
@@ -234,11 +228,12 @@ class ScipBackend:
         sol.extra["path"] = "miqp"
         return sol
 
-    def _solve_miqp(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
+    def _solve_miqp(self, prob: TickProblem) -> Solution:
+        """SCIP's branch and bound on (17), warm-started from the previous assignment's QP."""
         t_inc = 0.0
         try:
             warm = False
-            if fixed_assignment is None and self._prev is not None:
+            if self._prev is not None:
                 # incumbent: the convex QP of the previous tick's assignment, on a quarter of the
                 # time limit; SCIP keeps its solution across freeTransform()
                 self._settings("cold")
@@ -248,14 +243,14 @@ class ScipBackend:
                 t_inc = float(self.model.getSolvingTime())
                 warm = self.model.getNSols() > 0
             self._settings("warm" if warm else "cold")
-            self._update(prob, fixed_assignment)
+            self._update(prob, None)
             self.model.setParam("limits/time", max(self.cfg.time_limit_s - t_inc, 0.05 * self.cfg.time_limit_s))
             self.model.optimize()
         except Exception as exc:  # noqa: BLE001 - SCIP errors surface as generic exceptions
             return Solution(status="error", message=f"scip: {exc}")
         sol = self._result(prob)
         sol.solver_time_s += t_inc
-        if fixed_assignment is None and sol.ok:
+        if sol.ok:
             self._prev = sol.assignment()
         return sol
 
