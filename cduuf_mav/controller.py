@@ -123,37 +123,43 @@ class Controller:
     # ---- input ----------------------------------------------------------------------------------
     def _check(self, snap: FleetSnapshot) -> None:
         n_a, n_s, n_f = self.n_uav, self.n_usv, len(self.rules)
-        shapes = {
-            "uav_position_enu_m": (n_a, 3), "uav_velocity_enu_mps": (n_a, 3), "uav_features": (n_a, n_f),
-            "uav_accel_limit_mps2": (n_a,), "usv_position_enu_m": (n_s, 3), "usv_velocity_enu_mps": (n_s, 3),
-            "usv_accel_enu_mps2": (n_s, 3), "usv_features": (n_s, n_f), "usv_available": (n_s,),
-            "uav_controlled": (n_a,), "uav_margin_m": (n_a,),
-        }
-        for name, shape in shapes.items():
-            arr = np.asarray(getattr(snap, name))
-            if arr.shape != shape:
-                raise InvalidInput(f"{name}: shape {arr.shape}, expected {shape}")
+        shapes = (
+            ("uav_position_enu_m", (n_a, 3)), ("uav_velocity_enu_mps", (n_a, 3)), ("uav_features", (n_a, n_f)),
+            ("uav_accel_limit_mps2", (n_a,)), ("usv_position_enu_m", (n_s, 3)), ("usv_velocity_enu_mps", (n_s, 3)),
+            ("usv_accel_enu_mps2", (n_s, 3)), ("usv_features", (n_s, n_f)), ("usv_available", (n_s,)),
+            ("uav_controlled", (n_a,)), ("uav_margin_m", (n_a,)),
+        )
+        for name, shape in shapes:
+            arr = getattr(snap, name)
+            if getattr(arr, "shape", None) != shape and np.shape(arr) != shape:
+                raise InvalidInput(f"{name}: shape {np.shape(arr)}, expected {shape}")
         if len(snap.uav_ids) != n_a or len(snap.usv_ids) != n_s:
             raise InvalidInput(f"ids: {len(snap.uav_ids)} UAVs / {len(snap.usv_ids)} USVs, expected {n_a} / {n_s}")
         if not np.isfinite(snap.t_s):
             raise InvalidInput("t_s is not finite")
+        # every value finite (the usual case) is checked at once; the masks only when not
         ctl = np.asarray(snap.uav_controlled, dtype=bool)
         avail = np.asarray(snap.usv_available, dtype=bool)
         for name in ("uav_position_enu_m", "uav_velocity_enu_mps"):
-            if not np.all(np.isfinite(np.asarray(getattr(snap, name))[ctl])):
+            arr = np.asarray(getattr(snap, name), dtype=float)
+            if not np.isfinite(arr).all() and not np.isfinite(arr[ctl]).all():
                 raise InvalidInput(f"{name}: not finite for a controlled UAV")
         xi = np.asarray(snap.uav_accel_limit_mps2, dtype=float)
-        if not np.all(np.isfinite(xi[ctl]) & (xi[ctl] > 0)):
-            raise InvalidInput("uav_accel_limit_mps2: must be finite and > 0")
+        if not (xi > 0).all() or not np.isfinite(xi).all():  # NaN > 0 is False
+            if not np.all(np.isfinite(xi[ctl]) & (xi[ctl] > 0)):
+                raise InvalidInput("uav_accel_limit_mps2: must be finite and > 0")
         margin = np.asarray(snap.uav_margin_m, dtype=float)
-        if not np.all(np.isfinite(margin) & (margin >= 0)):
+        if not (margin >= 0).all() or not np.isfinite(margin).all():
             raise InvalidInput("uav_margin_m: must be finite and >= 0 (m)")
-        if np.any(np.isnan(np.asarray(snap.uav_features, dtype=float)[ctl])):
+        fa = np.asarray(snap.uav_features, dtype=float)
+        if np.isnan(fa).any() and np.isnan(fa[ctl]).any():
             raise InvalidInput("uav_features: NaN for a controlled UAV")
         for name in ("usv_position_enu_m", "usv_velocity_enu_mps", "usv_accel_enu_mps2"):
-            if not np.all(np.isfinite(np.asarray(getattr(snap, name))[avail])):
+            arr = np.asarray(getattr(snap, name), dtype=float)
+            if not np.isfinite(arr).all() and not np.isfinite(arr[avail]).all():
                 raise InvalidInput(f"{name}: not finite for an available USV")
-        if np.any(np.isnan(np.asarray(snap.usv_features, dtype=float)[avail])):
+        fs = np.asarray(snap.usv_features, dtype=float)
+        if np.isnan(fs).any() and np.isnan(fs[avail]).any():
             raise InvalidInput("usv_features: NaN for an available USV")
 
     def problem(self, snap: FleetSnapshot) -> TickProblem:

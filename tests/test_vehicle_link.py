@@ -220,3 +220,36 @@ def test_links_share_one_hub_and_the_loop_can_take_it_over(tmp_path):
         hub.close()
         sitl_proc.stop()
     assert not any(t.name == "t-hub" for t in threading.enumerate())
+
+
+def test_sample_arrival_is_the_kernels_receive_time(tmp_path):
+    """A datagram that waits in the socket buffer (the loop busy, nobody pumping) keeps the
+    time it arrived: the sample's ``t_recv_mono_s`` is the kernel's receive stamp, not the time
+    a later pump read it."""
+    from cduuf_mav.vehicle_link.hub import LinkHub
+
+    sitl_proc = Proc(["sitl", "--scenario", "paper-sinusoid", "--count", "1", "--api-remote-base", "22280",
+                      "--api-local-base", "22296", "--gcs-port", "0"], tmp_path / "sitl1.log")
+    hub = LinkHub(name="t-hub-stamp", max_stall_s=30.0)  # its thread never pumps for the loop here
+    link = PymavlinkLink(1, 22280, hub=hub)
+    try:
+        link.connect(15.0)
+        _wait(link.latest_sample, 5.0, "a sample")
+        assert link._kernel_stamps  # Linux
+        hub.take()
+        hub.pump_until(time.perf_counter() + 0.05)  # drain what is there
+        n0 = link.samples_received
+        t_quiet = time.perf_counter()
+        time.sleep(0.12)  # 50 Hz telemetry: ~6 samples wait in the kernel's buffer
+        t_read = time.perf_counter()
+        hub.poll()
+        assert link.samples_received - n0 >= 3
+        smp = link.latest_sample()
+        # the newest arrived before the read began, after the quiet period started
+        assert t_quiet < smp.t_recv_mono_s < t_read, (t_quiet, smp.t_recv_mono_s, t_read)
+        assert t_read - smp.t_recv_mono_s < 0.05  # it is the newest, ~20 ms apart
+    finally:
+        hub.give_back()
+        link.close()
+        hub.close()
+        sitl_proc.stop()

@@ -24,10 +24,11 @@ Prints median / p95 / max in ms of:
   controller in this process, no sockets, back to back (or ``--replay-gap S`` apart): the
   controller's own cost on those very ticks, to set against its cost inside the loop.
 
-``--prewarm S`` (default: the ground station's, ``GcsSettings.prewarm_s``; 0 = off): how long before each
-tick the loop runs the tick's side-effect-free parts once on the current data (snapshot,
-``Controller.problem``, one setpoint encoding) to bring their code and data back into the CPU
-caches; the tick itself is measured from its start as always and does all of its work again.
+Before each tick the loop runs the tick's side-effect-free parts once on the current data
+(snapshot, ``Controller.prewarm``, one setpoint encoding) to bring their code and data back into
+the CPU caches, timed to end ``--prewarm-gap S`` before the tick (default: the ground station's,
+``GcsSettings.prewarm_gap_s``); ``--no-prewarm`` turns it off. The tick itself is measured from
+its start as always and does all of its work again; ``prewarm`` is its duration.
 ``--rt-priority N``: the loop thread under SCHED_FIFO priority N (``GcsSettings.realtime_priority``,
 off by default; needs root or CAP_SYS_NICE).
 
@@ -79,7 +80,7 @@ def _stop(p: subprocess.Popen) -> None:
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
-        prewarm_s: float | None = None, replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
+        prewarm_gap_s: float | None = None, prewarm: bool = True, replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -97,7 +98,8 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
                            linger_s=1e9, align_to_telemetry=align,
                            switch_interval_s=switch_interval_s,
-                           prewarm_s=GcsSettings.prewarm_s if prewarm_s is None else prewarm_s,
+                           prewarm=prewarm,
+                           prewarm_gap_s=GcsSettings.prewarm_gap_s if prewarm_gap_s is None else prewarm_gap_s,
                            realtime_priority=rt_priority)  # fly the whole time limit
     recorder = None
     if record:
@@ -158,7 +160,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "scenario": scenario_name, "recording": record, "prewarm_s": settings.prewarm_s, "rt_priority": rt_priority, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "prewarm": settings.prewarm, "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -175,6 +177,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         "arrival_to_send_excl_solver": stats_ms(sent - arrival - solver),
         "tick_wall": stats_ms(sent - start),
         "tick_cpu": stats_ms(cpu),
+        "prewarm": stats_ms(np.array([t.prewarm_s for t in tm if t.prewarm_s > 0])) if any(t.prewarm_s > 0 for t in tm) else None,
         "tick_waited": stats_ms((sent - start) - cpu),
         "overruns": int(np.sum(start - sched > period)),
         "landed": len(outcome.touchdowns),
@@ -199,20 +202,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="afterwards, re-run the ticks' snapshots through a fresh controller in-process (no sockets) and time it")
     ap.add_argument("--replay-gap", type=float, default=0.0, metavar="S",
                     help="with --replay-ticks: sleep this long before each re-run tick (default 0: back to back)")
-    ap.add_argument("--prewarm", type=float, default=None, metavar="S",
-                    help="warm the tick's pure parts this long before each tick (default: the ground station's, 0.001; 0 = off)")
+    ap.add_argument("--prewarm-gap", type=float, default=None, metavar="S",
+                    help="end the prewarm this long before each tick (default: the ground station's, 0.0003)")
+    ap.add_argument("--no-prewarm", action="store_true", help="no prewarm before the ticks")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the loop thread under SCHED_FIFO priority N (needs root / CAP_SYS_NICE; default 0: off)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
     res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval,
-              args.replay_ticks, args.prewarm, args.replay_gap, args.rt_priority)
+              args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.replay_gap, args.rt_priority)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
+    warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm"] else "off"
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
-          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {res['prewarm_s'] * 1e3:g} ms, SCHED_FIFO {res['rt_priority'] or 'off'}")
+          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, SCHED_FIFO {res['rt_priority'] or 'off'}")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),
@@ -224,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
             ("tick start -> last send (wall)", "tick_wall"),
             ("  loop thread CPU in it", "tick_cpu"),
             ("  wall - CPU (waited)", "tick_waited"),
+            ("prewarm before the tick", "prewarm"),
             ("in-process re-run: controller.tick", "replay_controller"),
             ("  solver", "replay_solver"), ("  model update / checks", "replay_model")]
     for label, key in rows:

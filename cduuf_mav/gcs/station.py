@@ -28,6 +28,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -49,13 +50,15 @@ from cduuf_mav.zenoh_config import ZenohOptions
 log = logging.getLogger(__name__)
 
 EventSink = Callable[[dict[str, Any]], None]
-ALIGN_WINDOW = 5
+ALIGN_WINDOW = 15
 """Ticks over which the newest sample's age at tick start is measured (median) before a phase shift."""
 ALIGN_TARGET_S = 0.003
 """Aimed-for age of the newest UAV sample when a tick starts (s): a margin for arrival jitter."""
-ALIGN_TOLERANCE_S = 0.0015
+ALIGN_TOLERANCE_S = 0.0025
 """No shift while the median age is within the target +- this (s)."""
 LINKS = ("pymavlink", "mavsdk")
+PREWARM_HISTORY = 16
+"""Prewarms whose longest duration sets the next prewarm's start (``GcsSettings.prewarm_gap_s``)."""
 
 
 class GcsError(RuntimeError):
@@ -87,7 +90,11 @@ class GcsSettings:
     hold_stream_s: float = 1.0
     progress_period_s: float = 0.5
     switch_interval_s: float = 0.0005
-    prewarm_s: float = 0.001
+    prewarm: bool = True
+    """Run the tick's side-effect-free parts once just before each tick (``_prewarm``)."""
+    prewarm_gap_s: float = 0.0003
+    """The prewarm starts this long plus its own recent duration (the longest of the last
+    ``PREWARM_HISTORY`` prewarms) before the tick, so that it ends just before the tick."""
     realtime_priority: int = 0
     """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
     CAP_SYS_NICE; silently not used otherwise). Off by default."""
@@ -111,6 +118,8 @@ class TickTiming:
     cpu_s: float = 0.0
     """CPU time of the loop thread from tick start to the last send (s): wall time minus this
     is time the thread waited (for the GIL, or descheduled by the OS)."""
+    prewarm_s: float = 0.0
+    """Duration of the prewarm before this tick (s; 0: none ran)."""
 
 
 @dataclass
@@ -429,19 +438,25 @@ class GroundStation:
         limits_col = limits[:, None]
         margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
         gc_was_enabled = gc.isenabled()
+        warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
         while True:
             scheduled = t_start + k * period
             delay = scheduled - time.perf_counter()
             if delay < -period:  # overran by more than a period: skip the missed slots
                 k = int((time.perf_counter() - t_start) / period) + 1
                 continue
+            warm_s = 0.0
             if delay > 0.001:
-                warm_at = scheduled - s.prewarm_s if s.prewarm_s > 0 and delay > s.prewarm_s + 0.001 else None
+                lead = s.prewarm_gap_s + max(warm_durations) if s.prewarm else 0.0
+                warm_at = scheduled - lead if s.prewarm and delay > lead + 0.001 else None
                 until = warm_at if warm_at is not None else scheduled - 0.0005
                 stopped = (hub.pump_until(until, self.stop_event) if hub is not None
                            else self.stop_event.wait(until - time.perf_counter()))
                 if warm_at is not None and not stopped:
+                    w0 = time.perf_counter()
                     self._prewarm(period, margin_scale, last_accel)
+                    warm_s = time.perf_counter() - w0
+                    warm_durations.append(min(warm_s, 0.25 * period))
                     stopped = (hub.pump_until(scheduled - 0.0005, self.stop_event) if hub is not None
                                else self.stop_event.wait(max(0.0, scheduled - 0.0005 - time.perf_counter())))
                 if stopped:
@@ -449,6 +464,8 @@ class GroundStation:
                     break
             while time.perf_counter() < scheduled:  # spin the last half millisecond
                 pass
+            if hub is not None:
+                hub.poll()  # what arrived while spinning (or while the prewarm ran)
             if self.stop_event.is_set():
                 reason = "stopped"
                 break
@@ -493,7 +510,7 @@ class GroundStation:
             if gc_was_enabled:
                 gc.enable()
             d = result.diagnostics
-            timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0))
+            timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0, warm_s))
             if aligner is not None:
                 t_start -= aligner.update(t0 - newest, period)
             # ---- bookkeeping (after the sends: not on the latency path) ----

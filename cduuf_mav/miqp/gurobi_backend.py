@@ -33,7 +33,7 @@ from collections import OrderedDict
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.miqp.bounds import assignment_lower_bounds, certify
+from cduuf_mav.miqp.bounds import assignment_lower_bounds, certify, proves_optimal
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem, assignment_to_alpha
 
 try:  # pragma: no cover - depends on the installation
@@ -308,15 +308,27 @@ class GurobiBackend:
         return f.optimize(prob, extra)
 
     def prewarm(self, prob: TickProblem) -> None:
-        """Warm the CPU caches before a tick (``Controller.prewarm``): the bounds on ``prob``
-        (pure), and the most recently used QP model re-loaded with the numbers it already holds
-        (same values, so the model is unchanged and the next solve is as without prewarm)."""
-        if self.certify:
-            assignment_lower_bounds(prob)
-        if self._fixed:
+        """Warm the CPU caches before a tick (``Controller.prewarm``) along the path a certified
+        tick takes: the QP model of the incumbent assignment re-loaded with the numbers it
+        already holds, solved cold and reset (so its data are unchanged and the next solve,
+        which starts cold too, is as without prewarm), then the optimality proof of that value
+        on ``prob`` (pure). No LRU reordering, no counters, no incumbent change."""
+        assign = self._incumbent
+        f = self._fixed.get(tuple(int(j) for j in assign)) if assign is not None else None
+        if f is None and self._fixed:
             f = next(reversed(self._fixed.values()))
-            if f.last_prob is not None:
-                f.update(f.last_prob)
+        if f is None or f.last_prob is None:
+            if self.certify:
+                assignment_lower_bounds(prob)
+            return
+        f.update(f.last_prob)
+        f.model.reset()
+        sol = f.optimize(f.last_prob, {})
+        f.model.reset()
+        if self.certify and sol.ok and sol.objective is not None and assign is not None:
+            proves_optimal(prob, assign, sol.objective, CERTIFY_MARGIN)
+        elif self.certify:
+            assignment_lower_bounds(prob)
 
     # ---- solve ------------------------------------------------------------------------------
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:

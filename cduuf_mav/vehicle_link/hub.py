@@ -143,6 +143,12 @@ class LinkHub:
             finally:
                 self._last_loop_pump = time.perf_counter()
 
+    def poll(self) -> None:
+        """Loop mode: receive what is pending now, without waiting (and run due timers)."""
+        with self._pump_lock:
+            self._last_loop_pump = time.perf_counter()
+            self._pump_once(0.0)
+
     # ---- the pump ------------------------------------------------------------------------------
     def _pump_once(self, timeout_s: float) -> None:
         now = time.perf_counter()

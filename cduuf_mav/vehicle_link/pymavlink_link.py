@@ -33,6 +33,7 @@ import binascii
 import math
 import socket
 import struct
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -83,6 +84,11 @@ _SPT_CRC_EXTRA = ml.MAVLink_set_position_target_local_ned_message.crc_extra
 _SPT_PAYLOAD = struct.Struct("<I11fHBBB")  # time_boot_ms, x y z vx vy vz afx afy afz yaw yaw_rate, mask, sys, comp, frame
 _V2_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
 _RX_BATCH = 256
+# Linux kernel receive timestamps (SO_TIMESTAMPNS: struct timespec on CLOCK_REALTIME in an
+# SCM_TIMESTAMPNS control message); Python's socket module has no names for them
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")
+_CMSG_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
 """At most this many datagrams are read per socket per hub round (the others on the next)."""
 
 
@@ -154,6 +160,26 @@ class _Writer:
                 pass
 
 
+def _enable_kernel_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each received datagram (Linux SO_TIMESTAMPNS); False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _kernel_stamp(ancdata: list[tuple[int, int, bytes]]) -> float | None:
+    """The SCM_TIMESTAMPNS receive time in ``recvmsg``'s control data (Unix s), or None."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec + nsec * 1e-9
+    return None
+
+
 class PymavlinkLink(VehicleLink):
     """One UAV over pymavlink. ``listen_port``: the local UDP port the autopilot sends to;
     ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out. ``hub``: the
@@ -196,6 +222,7 @@ class PymavlinkLink(VehicleLink):
         self._params: dict[str, float] = {}
         self._acks: dict[int, int] = {}
         self._offset_s = math.inf
+        self._kernel_stamps = False
         self._last_boot_ms = -1
         self._setpoint: np.ndarray | None = None  # caller's last accel (ENU); None = hold
         self._setpoint_mono_s = -math.inf
@@ -218,6 +245,7 @@ class PymavlinkLink(VehicleLink):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             except OSError:
                 pass
+            self._kernel_stamps = _enable_kernel_stamps(sock)
             self._sock = sock
             self._writer = _Writer(sock, self.sysid, self.frame_hook)
             self._mav = ml.MAVLink(self._writer, srcSystem=self._src[0], srcComponent=self._src[1])
@@ -265,14 +293,34 @@ class PymavlinkLink(VehicleLink):
         sock = self._sock
         if sock is None or self._closed:
             return
+        if not self._kernel_stamps:
+            for _ in range(_RX_BATCH):
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return
+                self._process(data, addr, time.perf_counter(), time.time())
+            return
+        # arrival = the kernel's receive time, not when this drain ran (a datagram can wait in
+        # the socket buffer while a tick or a prewarm runs); mapped to perf_counter through one
+        # (time.time, perf_counter) pair per drain
+        mono_minus_unix = time.perf_counter() - time.time()
         for _ in range(_RX_BATCH):
             try:
-                data, addr = sock.recvfrom(65535)
+                data, anc, _flags, addr = sock.recvmsg(65535, _CMSG_SPACE)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
-            self._process(data, addr, time.perf_counter(), time.time())
+            t_unix = _kernel_stamp(anc)
+            if t_unix is None:
+                t_mono = time.perf_counter()
+                t_unix = t_mono - mono_minus_unix
+            else:
+                t_mono = t_unix + mono_minus_unix
+            self._process(data, addr, t_mono, t_unix)
 
     def _process(self, data: bytes, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
         if self.frame_hook is not None and self._from_vehicle(addr):
