@@ -59,6 +59,9 @@ def add_link_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--fleet", default="default", help="Zenoh fleet name (default: default)")
     ap.add_argument("--no-align", action="store_true",
                     help="do not shift the ticks' phase to just after the UAV telemetry arrives (docs/gcs.md)")
+    ap.add_argument("--tick-trigger", choices=("telemetry", "clock"), default="telemetry",
+                    help="telemetry (default, pymavlink link): start each tick as soon as every live UAV's new "
+                         "sample is in (within 3 ms of its scheduled time); clock: at the scheduled time (docs/gcs.md)")
     ap.add_argument("--no-record", action="store_true", help="do not write the recording (tlog + MCAP)")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the control loop thread under SCHED_FIFO at priority N (1-99; needs root or "
@@ -173,6 +176,7 @@ def main(argv: list[str]) -> int:
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
         require_vehicle_features=args.scenario is None, align_to_telemetry=not args.no_align,
+        tick_trigger=args.tick_trigger,
         realtime_priority=max(0, min(99, args.rt_priority)),
     )
     printer = _Printer(args.events)

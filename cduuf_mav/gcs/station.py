@@ -57,6 +57,10 @@ ALIGN_TARGET_S = 0.003
 ALIGN_TOLERANCE_S = 0.0025
 """No shift while the median age is within the target +- this (s)."""
 LINKS = ("pymavlink", "mavsdk")
+TICK_TRIGGERS = ("telemetry", "clock")
+TRIGGER_ALIGN_TOLERANCE_S = 0.0015
+"""Telemetry-triggered ticks: no phase shift while the telemetry bursts' median arrival is
+within this of the scheduled times (s)."""
 PREWARM_HISTORY = 16
 """Prewarms whose longest duration sets the next prewarm's start (``GcsSettings.prewarm_gap_s``)."""
 
@@ -99,6 +103,14 @@ class GcsSettings:
     """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
     CAP_SYS_NICE; silently not used otherwise). Off by default."""
     align_to_telemetry: bool = True
+    tick_trigger: str = "telemetry"
+    """``telemetry`` (pymavlink links): a tick starts as soon as every live UAV has a sample that
+    arrived from ``trigger_early_s`` before its scheduled time on, at the latest
+    ``trigger_late_s`` after it; the schedule's phase follows the telemetry bursts. ``clock``:
+    ticks start at their scheduled time (phase aligned to the telemetry, ``align_to_telemetry``).
+    MAVSDK links always run on the clock."""
+    trigger_early_s: float = 0.003
+    trigger_late_s: float = 0.003
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
@@ -220,6 +232,12 @@ class GroundStation:
             raise GcsError(f"unknown link {settings.link!r}: use one of {LINKS}")
         if not 1.0 <= settings.rate_hz <= 500.0:
             raise GcsError(f"rate must be within 1..500 Hz, got {settings.rate_hz}")
+        if settings.tick_trigger not in TICK_TRIGGERS:
+            raise GcsError(f"unknown tick trigger {settings.tick_trigger!r}: use one of {TICK_TRIGGERS}")
+        slot = settings.trigger_early_s + settings.trigger_late_s
+        if not (settings.trigger_early_s >= 0 and settings.trigger_late_s >= 0 and slot < 0.5 / settings.rate_hz):
+            raise GcsError(f"trigger slot {settings.trigger_early_s} + {settings.trigger_late_s} s must be >= 0 and under "
+                           f"half the period ({0.5 / settings.rate_hz:g} s)")
         self.scenario = scenario
         self.config = config
         self.settings = settings
@@ -428,9 +446,13 @@ class GroundStation:
         self._emit("started", epoch_unix_s=epoch, rate_hz=s.rate_hz, time_limit_s=limit)
         t_start = time.perf_counter()
         k = 0
-        aligner = PhaseAligner() if s.align_to_telemetry else None
         self.phase_shifts = 0
         hub = self.hub
+        trigger = s.tick_trigger == "telemetry" and hub is not None
+        if trigger:  # aim the slots at the bursts: the newest arrival at the scheduled time
+            aligner = PhaseAligner(target_s=0.0, tolerance_s=TRIGGER_ALIGN_TOLERANCE_S) if s.align_to_telemetry else None
+        else:
+            aligner = PhaseAligner() if s.align_to_telemetry else None
         if hub is not None:
             hub.take()  # the loop receives from now on, between ticks
         links = self.links
@@ -439,17 +461,27 @@ class GroundStation:
         margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
         gc_was_enabled = gc.isenabled()
         warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
+        opens = 0.0
+
+        def burst_in() -> bool:  # every live UAV has a sample that arrived since the slot opened
+            for ln in links:
+                smp = ln.latest_sample()
+                if (smp is None or smp.t_recv_mono_s < opens) and ln.link_alive():
+                    return False
+            return True
+
         while True:
             scheduled = t_start + k * period
-            delay = scheduled - time.perf_counter()
+            opens = scheduled - s.trigger_early_s if trigger else scheduled
+            delay = opens - time.perf_counter()
             if delay < -period:  # overran by more than a period: skip the missed slots
                 k = int((time.perf_counter() - t_start) / period) + 1
                 continue
             warm_s = 0.0
             if delay > 0.001:
                 lead = s.prewarm_gap_s + max(warm_durations) if s.prewarm else 0.0
-                warm_at = scheduled - lead if s.prewarm and delay > lead + 0.001 else None
-                until = warm_at if warm_at is not None else scheduled - 0.0005
+                warm_at = opens - lead if s.prewarm and delay > lead + 0.001 else None
+                until = warm_at if warm_at is not None else opens - 0.0005
                 stopped = (hub.pump_until(until, self.stop_event) if hub is not None
                            else self.stop_event.wait(until - time.perf_counter()))
                 if warm_at is not None and not stopped:
@@ -457,15 +489,22 @@ class GroundStation:
                     self._prewarm(period, margin_scale, last_accel)
                     warm_s = time.perf_counter() - w0
                     warm_durations.append(min(warm_s, 0.25 * period))
-                    stopped = (hub.pump_until(scheduled - 0.0005, self.stop_event) if hub is not None
-                               else self.stop_event.wait(max(0.0, scheduled - 0.0005 - time.perf_counter())))
+                    stopped = (hub.pump_until(opens - 0.0005, self.stop_event) if hub is not None
+                               else self.stop_event.wait(max(0.0, opens - 0.0005 - time.perf_counter())))
                 if stopped:
                     reason = "stopped"
                     break
-            while time.perf_counter() < scheduled:  # spin the last half millisecond
-                pass
-            if hub is not None:
-                hub.poll()  # what arrived while spinning (or while the prewarm ran)
+            if trigger:  # start when the burst is in (kernel arrival stamps), at the latest at the deadline
+                while time.perf_counter() < opens:
+                    pass
+                if not burst_in() and hub.pump_until(scheduled + s.trigger_late_s, self.stop_event, ready=burst_in):
+                    reason = "stopped"
+                    break
+            else:
+                while time.perf_counter() < scheduled:  # spin the last half millisecond
+                    pass
+                if hub is not None:
+                    hub.poll()  # what arrived while spinning (or while the prewarm ran)
             if self.stop_event.is_set():
                 reason = "stopped"
                 break
@@ -512,7 +551,7 @@ class GroundStation:
             d = result.diagnostics
             timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0, warm_s))
             if aligner is not None:
-                t_start -= aligner.update(t0 - newest, period)
+                t_start -= aligner.update((scheduled if trigger else t0) - newest, period)
             # ---- bookkeeping (after the sends: not on the latency path) ----
             if d.fallback:
                 fallback_counts[d.status] = fallback_counts.get(d.status, 0) + 1

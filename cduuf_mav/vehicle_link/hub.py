@@ -29,6 +29,7 @@ import os
 import selectors
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 log = logging.getLogger(__name__)
@@ -125,9 +126,11 @@ class LinkHub:
         self._loop_pumping.set()
         self._kick()
 
-    def pump_until(self, deadline_mono_s: float, stop: threading.Event | None = None) -> bool:
-        """Loop mode: receive and run timers until ``deadline_mono_s`` (perf_counter s), or until
-        ``stop`` is set (then returns True). Waits in ``select`` (GIL released) between datagrams."""
+    def pump_until(self, deadline_mono_s: float, stop: threading.Event | None = None,
+                   ready: Callable[[], bool] | None = None) -> bool:
+        """Loop mode: receive and run timers until ``deadline_mono_s`` (perf_counter s), until
+        ``ready()`` (asked after each round of datagrams) is true, or until ``stop`` is set (then
+        returns True). Waits in ``select`` (GIL released) between datagrams."""
         self._loop_pumping.set()  # wakes the stall guard now, outside the tick
         with self._pump_lock:
             try:
@@ -140,6 +143,8 @@ class LinkHub:
                     if left <= 0:
                         return False
                     self._pump_once(min(left, 0.02))
+                    if ready is not None and ready():
+                        return False
             finally:
                 self._last_loop_pump = time.perf_counter()
 

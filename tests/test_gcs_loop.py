@@ -1,0 +1,80 @@
+"""The ground station's loop timing, in-process against real emulators over loopback: ticks
+triggered by the telemetry burst start right after the newest UAV sample arrives (kernel receive
+stamps) while keeping the nominal rate; clock-scheduled ticks start on their schedule.
+Ports 22700-22799."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from cduuf_mav.config import load_config
+from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation
+from cduuf_mav.scenario import load_scenario
+from cduuf_mav.zenoh_config import ZenohOptions
+from gcs_procs import Proc
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+
+def _fly(tmp_path, port: int, trigger: str, mission_s: float = 5.0):
+    sc = load_scenario("paper-sinusoid")
+    cfg = load_config(overrides=sc.controller)
+    zen = f"tcp/127.0.0.1:{port + 40}"
+    fleet = f"tloop{port}"
+    settings = GcsSettings(rate_hz=25.0, api_port_base=port, fleet=fleet, zenoh=ZenohOptions(connect=(zen,), listen=(zen,)),
+                           time_limit_s=mission_s, linger_s=1e9, tick_trigger=trigger)
+    sitl = Proc(["sitl", "--scenario", "paper-sinusoid", "--api-remote-base", str(port), "--api-local-base", str(port + 20),
+                 "--gcs-port", "0", "--log-level", "WARNING"], tmp_path / "sitl.log")
+    usv = None
+    station = GroundStation(sc, cfg, settings)
+    try:
+        station.setup()
+        usv = Proc(["usv", "--scenario", "paper-sinusoid", "--fleet", fleet, "--epoch", repr(time.time()),
+                    "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log")
+        outcome = station.run()
+    finally:
+        station.close()
+        for p in (usv, sitl):
+            if p is not None:
+                p.stop()
+    tm = outcome.timings
+    start = np.array([t.start for t in tm])
+    sched = np.array([t.scheduled for t in tm])
+    wait = start - np.array([t.newest_arrival for t in tm])
+    return settings, start, sched, wait, outcome
+
+
+def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path):
+    settings, start, sched, wait, outcome = _fly(tmp_path, 22700, "telemetry")
+    assert outcome.fallback_counts == {}
+    n = len(start)
+    assert n >= 0.9 * 5.0 * 25.0
+    # the nominal rate holds on average (the phase follows the bursts, the period does not drift)
+    mean_period = (start[-1] - start[10]) / (n - 11)
+    assert mean_period == pytest.approx(0.04, rel=0.02)
+    # most ticks start on the burst, before the deadline, within the slot
+    late = start - sched
+    assert np.all(late >= -settings.trigger_early_s - 1e-4)
+    assert np.mean(late < settings.trigger_late_s - 2e-4) > 0.8, np.percentile(late, [5, 50, 95])
+    # ... right after the newest sample's arrival (the kernel's stamp, not the read time)
+    assert np.median(wait) < 0.0015, np.percentile(wait, [5, 50, 95])
+
+
+def test_clock_ticks_start_on_schedule(tmp_path):
+    settings, start, sched, wait, outcome = _fly(tmp_path, 22750, "clock")
+    assert outcome.fallback_counts == {}
+    late = start - sched
+    assert np.median(np.abs(late)) < 5e-4 and np.all(late > -1e-4), np.percentile(late, [5, 50, 95])
+    assert 0.0 < np.median(wait) < 0.02  # samples are older at tick start than with the trigger
+
+
+def test_bad_trigger_settings_are_refused():
+    sc = load_scenario("paper-sinusoid")
+    cfg = load_config(overrides=sc.controller)
+    with pytest.raises(GcsError, match="tick trigger"):
+        GroundStation(sc, cfg, GcsSettings(tick_trigger="sometimes"))
+    with pytest.raises(GcsError, match="half the period"):
+        GroundStation(sc, cfg, GcsSettings(trigger_early_s=0.01, trigger_late_s=0.02))
