@@ -98,6 +98,11 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     # (its convex QP against lower bounds of every other assignment, cduuf_mav/miqp/bounds.py);
     # an exact shortcut: same answer as the MIQP, about 5x faster per tick when it holds
     certify_assignment: bool = True
+    # the convex QP of one assignment (certificate, switch checks, enumeration): "dual" = the
+    # Goldfarb-Idnani dual active-set method (quadprog) on an equivalent reduced form, exact,
+    # no model update (cduuf_mav/miqp/dual_qp.py), the backend's own QP where it does not apply;
+    # "backend" = always the backend's own (gurobi's QP model, Clarabel on the scip backend)
+    assignment_qp: Literal["dual", "backend"] = "dual"
     feasibility_tol: float = 1e-9
     integrality_tol: float = 1e-9
     optimality_tol: float = 1e-9

@@ -34,6 +34,7 @@ import numpy as np
 
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.miqp.bounds import assignment_lower_bounds, certify, proves_optimal
+from cduuf_mav.miqp.dual_qp import DualQPs
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem, assignment_to_alpha
 
 try:  # pragma: no cover - depends on the installation
@@ -252,6 +253,9 @@ class GurobiBackend:
         # paper-sinusoid 5 x 6: the same node counts and +0.7 ms per solve); kept for benchmarks
         self.mip_start = False
         self.certify = bool(getattr(config, "certify_assignment", True))
+        # the QP of one assignment on the dual active-set method where it applies (exact, no
+        # model update), on this backend's QP model otherwise
+        self._dual = DualQPs() if getattr(config, "assignment_qp", "dual") == "dual" else None
         self.builds = 0
         self.counts = {"certified": 0, "miqp": 0, "fixed": 0}
         try:
@@ -297,6 +301,13 @@ class GurobiBackend:
         return f
 
     def _solve_fixed(self, prob: TickProblem, assign: np.ndarray, extra: dict) -> Solution:
+        if self._dual is not None:
+            sol = self._dual.solve(prob, assign)
+            if sol is not None:
+                extra["update_s"] = extra.get("update_s", 0.0) + sol.extra.pop("setup_s", 0.0)
+                extra.update(sol.extra)
+                sol.extra = extra
+                return sol
         f = self._fixed_model(prob, assign)
         t0 = time.perf_counter()
         f.update(prob)
@@ -309,11 +320,18 @@ class GurobiBackend:
 
     def prewarm(self, prob: TickProblem) -> None:
         """Warm the CPU caches before a tick (``Controller.prewarm``) along the path a certified
-        tick takes: the QP model of the incumbent assignment re-loaded with the numbers it
-        already holds, solved cold and reset (so its data are unchanged and the next solve,
-        which starts cold too, is as without prewarm), then the optimality proof of that value
-        on ``prob`` (pure). No LRU reordering, no counters, no incumbent change."""
+        tick takes: the incumbent assignment's QP on ``prob`` by the dual method (pure), or, where
+        that does not apply, its QP model re-loaded with the numbers it already holds, solved
+        cold and reset (so its data are unchanged and the next solve, which starts cold too, is
+        as without prewarm); then the optimality proof of that value on ``prob`` (pure). No
+        LRU reordering of the QP models, no counters, no incumbent change."""
         assign = self._incumbent
+        if self._dual is not None and assign is not None and prob.admits_assignment(assign):
+            sol = self._dual.solve(prob, assign)  # pure: the layout is kept, nothing else changes
+            if sol is not None:
+                if self.certify and sol.ok and sol.objective is not None:
+                    proves_optimal(prob, assign, sol.objective, CERTIFY_MARGIN)
+                return
         f = self._fixed.get(tuple(int(j) for j in assign)) if assign is not None else None
         if f is None and self._fixed:
             f = next(reversed(self._fixed.values()))

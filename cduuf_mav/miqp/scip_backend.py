@@ -32,6 +32,7 @@ import numpy as np
 
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.miqp.bounds import best_by_enumeration, certify
+from cduuf_mav.miqp.dual_qp import DualQPs
 from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
 
@@ -63,6 +64,7 @@ class ScipBackend:
         self.builds = 0
         self._prev: np.ndarray | None = None
         self.certify = bool(getattr(config, "certify_assignment", True))
+        self._dual = DualQPs() if getattr(config, "assignment_qp", "dual") == "dual" else None
         self.counts = {"certified": 0, "enumerated": 0, "miqp": 0, "fixed": 0}
 
     def _build(self, prob: TickProblem) -> None:
@@ -204,17 +206,17 @@ class ScipBackend:
             if not prob.admits_assignment(fixed):
                 return Solution(status="infeasible", message=f"scip: assignment {fixed.tolist()} breaks (17e)/(17f), "
                                 "availability or compatibility", extra={"path": "fixed"})
-            return solve_fixed_qp(prob, fixed)
+            return self._qp(prob, fixed)
         spent = 0.0
         if self.certify:
-            proven, spent, tried = certify(prob, self._prev, lambda a: solve_fixed_qp(prob, a), CLARABEL_CERTIFY_MARGIN)
+            proven, spent, tried = certify(prob, self._prev, lambda a: self._qp(prob, a), CLARABEL_CERTIFY_MARGIN)
             if proven is not None:
                 self.counts["certified"] += 1
                 self._prev = proven.assignment()
                 return proven
             # not proven: bounded enumeration (QPs in increasing order of their lower bounds)
             t0 = time.perf_counter()
-            best = best_by_enumeration(prob, lambda a: solve_fixed_qp(prob, a), CLARABEL_CERTIFY_MARGIN, known=tried)
+            best = best_by_enumeration(prob, lambda a: self._qp(prob, a), CLARABEL_CERTIFY_MARGIN, known=tried)
             spent += time.perf_counter() - t0
             if best is not None:
                 self.counts["enumerated"] += 1
@@ -227,6 +229,16 @@ class ScipBackend:
         sol.solver_time_s += spent
         sol.extra["path"] = "miqp"
         return sol
+
+    def _qp(self, prob: TickProblem, assign: np.ndarray) -> Solution:
+        """The QP of one assignment: the dual active-set method where it applies, Clarabel
+        otherwise (``assignment_qp``)."""
+        if self._dual is not None:
+            sol = self._dual.solve(prob, assign)
+            if sol is not None:
+                sol.extra.pop("setup_s", None)
+                return sol
+        return solve_fixed_qp(prob, assign)
 
     def _solve_miqp(self, prob: TickProblem) -> Solution:
         """SCIP's branch and bound on (17), warm-started from the previous assignment's QP."""

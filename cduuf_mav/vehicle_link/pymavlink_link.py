@@ -84,12 +84,12 @@ _SPT_CRC_EXTRA = ml.MAVLink_set_position_target_local_ned_message.crc_extra
 _SPT_PAYLOAD = struct.Struct("<I11fHBBB")  # time_boot_ms, x y z vx vy vz afx afy afz yaw yaw_rate, mask, sys, comp, frame
 _V2_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
 _RX_BATCH = 256
+"""At most this many datagrams are read per socket per hub round (the others on the next)."""
 # Linux kernel receive timestamps (SO_TIMESTAMPNS: struct timespec on CLOCK_REALTIME in an
 # SCM_TIMESTAMPNS control message); Python's socket module has no names for them
 _SO_TIMESTAMPNS = 35
 _TIMESPEC = struct.Struct("@qq")
 _CMSG_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
-"""At most this many datagrams are read per socket per hub round (the others on the next)."""
 
 
 def mavlink_crc(data: bytes, crc_extra: int | None = None) -> int:
@@ -99,6 +99,27 @@ def mavlink_crc(data: bytes, crc_extra: int | None = None) -> int:
         data = data + bytes((crc_extra,))
     r = binascii.crc_hqx(data.translate(_REV8), 0xFFFF)
     return _REV8[r >> 8] | (_REV8[r & 0xFF] << 8)
+
+
+_LPN_ID = ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_LPN_CRC_EXTRA = ml.MAVLink_local_position_ned_message.crc_extra
+_LPN_PAYLOAD = struct.Struct("<I6f")  # time_boot_ms, x y z (m), vx vy vz (m/s), NED
+
+
+def decode_local_position_ned(data: bytes) -> tuple[int, int, int, tuple[float, ...]] | None:
+    """(system id, component id, time_boot_ms, (x, y, z, vx, vy, vz) NED) when ``data`` is
+    exactly one unsigned MAVLink 2 LOCAL_POSITION_NED frame with a valid CRC; None otherwise
+    (anything else goes to pymavlink's parser). MAVLink 2 trims trailing zero bytes of the
+    payload: they are put back."""
+    if len(data) < 12 or data[0] != 0xFD or data[2] != 0 or data[7] != _LPN_ID or data[8] or data[9]:
+        return None
+    n = data[1]
+    if len(data) != 12 + n or n > _LPN_PAYLOAD.size:
+        return None
+    if mavlink_crc(data[1:10 + n], _LPN_CRC_EXTRA) != (data[10 + n] | data[11 + n] << 8):
+        return None
+    fields = _LPN_PAYLOAD.unpack(data[10:10 + n] + bytes(_LPN_PAYLOAD.size - n))
+    return data[5], data[6], fields[0], fields[1:]
 
 
 def encode_accel_setpoint(seq: int, src_system: int, src_component: int, target_system: int, target_component: int,
@@ -332,6 +353,12 @@ class PymavlinkLink(VehicleLink):
             if data[5] == self.sysid:
                 self._touch(t_mono)
             return
+        lpn = decode_local_position_ned(data)  # the 50 Hz state stream, without pymavlink's parser
+        if lpn is not None:
+            if lpn[0] == self.sysid:
+                self.frames_in += 1
+                self._local_position(lpn[2], lpn[3], t_mono, t_unix)
+            return
         try:
             msgs = self._mav.parse_buffer(data) or []  # type: ignore[union-attr]
         except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
@@ -341,6 +368,18 @@ class PymavlinkLink(VehicleLink):
                 self._handle(msg, addr, t_mono, t_unix)
             except Exception:  # noqa: BLE001
                 continue
+
+    def _local_position(self, boot_ms: int, ned: Sequence[float], t_mono: float, t_unix: float) -> None:
+        """A LOCAL_POSITION_NED of our vehicle: the boot clock mapped to the wall clock, ENU sample."""
+        if boot_ms < self._last_boot_ms:
+            self._offset_s = math.inf  # autopilot rebooted
+        self._last_boot_ms = boot_ms
+        self._offset_s = min(self._offset_s, t_unix - boot_ms / 1000.0)
+        x, y, z = ned_to_enu_scalar(ned[0], ned[1], ned[2])
+        vx, vy, vz = ned_to_enu_scalar(ned[3], ned[4], ned[5])
+        self._offer_sample(UavSample(self.uav_id, boot_ms / 1000.0 + self._offset_s, t_mono, np.array((x, y, z)),
+                                     np.array((vx, vy, vz))))
+        self._touch(t_mono)
 
     def _from_vehicle(self, addr: tuple[str, int]) -> bool:
         w = self._writer
@@ -352,17 +391,8 @@ class PymavlinkLink(VehicleLink):
         self.frames_in += 1
         mid = msg.get_msgId()  # type: ignore[attr-defined]
         if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            boot_ms = int(msg.time_boot_ms)  # type: ignore[attr-defined]
-            if boot_ms < self._last_boot_ms:
-                self._offset_s = math.inf  # autopilot rebooted
-            self._last_boot_ms = boot_ms
-            self._offset_s = min(self._offset_s, t_unix - boot_ms / 1000.0)
-            x, y, z = ned_to_enu_scalar(msg.x, msg.y, msg.z)  # type: ignore[attr-defined]
-            vx, vy, vz = ned_to_enu_scalar(msg.vx, msg.vy, msg.vz)  # type: ignore[attr-defined]
-            self._offer_sample(
-                UavSample(self.uav_id, boot_ms / 1000.0 + self._offset_s, t_mono, np.array((x, y, z)), np.array((vx, vy, vz)))
-            )
-            self._touch(t_mono)
+            m = msg
+            self._local_position(int(m.time_boot_ms), (m.x, m.y, m.z, m.vx, m.vy, m.vz), t_mono, t_unix)  # type: ignore[attr-defined]
             return
         if msg.get_srcComponent() != self.compid:  # type: ignore[attr-defined]
             return
