@@ -83,14 +83,18 @@ def clf_rows(
     w3_rate_far: float = 0.5,
 ) -> ClfRows:
     """(17b) in linear form for every UAV-USV pair (arrays (n_a, 3) and (n_s, 3), ENU)."""
-    e = uav_pos[:, None, :] - usv_pos[None, :, :]
-    edot = uav_vel[:, None, :] - usv_vel[None, :, :]
-    b = e @ p2 + edot @ p3.T  # rows of b^T = e^T P2 + e-dot^T P3^T
-    drift = np.einsum("ija,ab,ijb->ij", e, p1, edot) + np.einsum("ija,ba,ijb->ij", edot, p2, edot)
-    drift = drift - np.einsum("ija,ja->ij", b, usv_acc)
-    v = clf_value(e, edot, p1, p2, p3)
+    e = (uav_pos[:, None, :] - usv_pos[None, :, :]).reshape(-1, 3)  # (n_a n_s, 3) rows (i, j)
+    edot = (uav_vel[:, None, :] - usv_vel[None, :, :]).reshape(-1, 3)
+    e_p1, e_p2 = e @ p1, e @ p2
+    b = e_p2 + edot @ p3.T  # rows of b^T = e^T P2 + e-dot^T P3^T
+    acc = np.broadcast_to(usv_acc[None, :, :], (uav_pos.shape[0], usv_pos.shape[0], 3)).reshape(-1, 3)
+    # e^T P1 e-dot + e-dot^T P2^T e-dot - b^T tau, and V = 1/2 (e^T P1 e + 2 e^T P2 e-dot + e-dot^T P3 e-dot)
+    drift = (e_p1 * edot).sum(axis=1) + ((edot @ p2) * edot).sum(axis=1) - (b * acc).sum(axis=1)
+    v = 0.5 * ((e_p1 * e).sum(axis=1) + 2.0 * (e_p2 * edot).sum(axis=1) + ((edot @ p3) * edot).sum(axis=1))
+    shape = (uav_pos.shape[0], usv_pos.shape[0])
+    v = v.reshape(shape)
     w3 = w3_value(v, w3_form, w3_rate, w3_sat_v, w3_rate_far)
-    return ClfRows(b=b, rhs=-drift - w3, v=v, w3=w3)
+    return ClfRows(b=b.reshape(*shape, 3), rhs=-drift.reshape(shape) - w3, v=v, w3=w3)
 
 
 def h_value(q: np.ndarray, p: np.ndarray, xi_sum: np.ndarray | float, d_min: np.ndarray | float) -> np.ndarray:
@@ -129,7 +133,7 @@ def cbf_rows(
         return CbfRows(pairs=pairs, g=np.zeros((0, 3)), rhs=z, h=z, dist=z)
     q = uav_pos[pairs[:, 0]] - uav_pos[pairs[:, 1]]
     p = uav_vel[pairs[:, 0]] - uav_vel[pairs[:, 1]]
-    dist = np.linalg.norm(q, axis=1)
+    dist = np.sqrt((q * q).sum(axis=1))
     safe = np.maximum(dist, 1e-9)
     nvec = np.where(dist[:, None] > 1e-9, q / safe[:, None], np.array([0.0, 0.0, 1.0]))
     pbar = np.einsum("pa,pa->p", nvec, p)

@@ -56,9 +56,7 @@ def surface_lower_bound(q: np.ndarray, p: np.ndarray, xi: np.ndarray, z_floor: f
     (|v_z| <= gamma (z - z_floor)); the paper's eps h^3 would stall it centimetres above."""
     vz = p[:, 2]
     h = 2.0 * xi * (q[:, 2] - z_floor) - vz**2
-    desc = vz < -1e-9
-    lb = np.full(len(vz), -np.inf)
-    lb[desc] = xi[desc] - gamma * h[desc] / (2.0 * -vz[desc])
+    lb = np.where(vz < -1e-9, xi - gamma * h / (2.0 * np.maximum(-vz, 1e-9)), -np.inf)
     return np.clip(lb, -xi, xi)
 
 
@@ -196,8 +194,12 @@ class Controller:
         cbf = cbf_rows(qa, pa, np.where(ctl, xi, 0.0), cfg.d_min_m, cfg.eps, clip=cfg.cbf_rhs_clip,
                        margin=np.asarray(snap.uav_margin_m, dtype=float))
         g, crhs = cbf.g.copy(), cbf.rhs.copy()
-        finite = np.all(np.isfinite(snap.uav_position_enu_m), axis=1) & np.all(np.isfinite(snap.uav_velocity_enu_mps), axis=1)
-        if cbf.pairs.size:
+        # rows to drop: a pair with a non-finite state, or with nobody to command (none when every
+        # UAV is controlled and the states came in finite: _finite returned the snapshot's arrays)
+        if cbf.pairs.size and not (ctl.all() and qa is snap.uav_position_enu_m and pa is snap.uav_velocity_enu_mps):
+            raw_q = np.asarray(snap.uav_position_enu_m, dtype=float)
+            raw_p = np.asarray(snap.uav_velocity_enu_mps, dtype=float)
+            finite = np.all(np.isfinite(raw_q), axis=1) & np.all(np.isfinite(raw_p), axis=1)
             drop = ~(finite[cbf.pairs[:, 0]] & finite[cbf.pairs[:, 1]])
             drop |= ~(ctl[cbf.pairs[:, 0]] | ctl[cbf.pairs[:, 1]])  # nobody to command
             g[drop] = 0.0
