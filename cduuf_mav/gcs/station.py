@@ -111,6 +111,10 @@ class GcsSettings:
     MAVSDK links always run on the clock."""
     trigger_early_s: float = 0.003
     trigger_late_s: float = 0.003
+    trigger_spin: bool = True
+    """Telemetry-triggered ticks: poll the sockets without sleeping while waiting for the burst
+    (the slot is at most trigger_early_s + trigger_late_s, typically ~3 ms of a 40 ms period):
+    the tick then starts without the scheduler's wake-up latency (~0.1-0.2 ms on this VM)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
@@ -497,7 +501,8 @@ class GroundStation:
             if trigger:  # start when the burst is in (kernel arrival stamps), at the latest at the deadline
                 while time.perf_counter() < opens:
                     pass
-                if not burst_in() and hub.pump_until(scheduled + s.trigger_late_s, self.stop_event, ready=burst_in):
+                if not burst_in() and hub.pump_until(scheduled + s.trigger_late_s, self.stop_event, ready=burst_in,
+                                                     spin=s.trigger_spin):
                     reason = "stopped"
                     break
             else:

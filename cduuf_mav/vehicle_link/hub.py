@@ -127,10 +127,11 @@ class LinkHub:
         self._kick()
 
     def pump_until(self, deadline_mono_s: float, stop: threading.Event | None = None,
-                   ready: Callable[[], bool] | None = None) -> bool:
+                   ready: Callable[[], bool] | None = None, spin: bool = False) -> bool:
         """Loop mode: receive and run timers until ``deadline_mono_s`` (perf_counter s), until
         ``ready()`` (asked after each round of datagrams) is true, or until ``stop`` is set (then
-        returns True). Waits in ``select`` (GIL released) between datagrams."""
+        returns True). Waits in ``select`` (GIL released) between datagrams; with ``spin`` it
+        polls without sleeping instead (no wake-up latency when a datagram comes; a core busy)."""
         self._loop_pumping.set()  # wakes the stall guard now, outside the tick
         with self._pump_lock:
             try:
@@ -142,7 +143,7 @@ class LinkHub:
                     left = deadline_mono_s - now
                     if left <= 0:
                         return False
-                    self._pump_once(min(left, 0.02))
+                    self._pump_once(0.0 if spin else min(left, 0.02))
                     if ready is not None and ready():
                         return False
             finally:
