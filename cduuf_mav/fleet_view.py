@@ -18,6 +18,7 @@ clocks are not synchronised). A USV is stale when its age exceeds ``stale_after_
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -244,28 +245,29 @@ class FleetView:
             counters = dict(self._counters)
         ids = self.usv_ids if self.usv_ids is not None else tuple(sorted(held))
         n, nf = len(ids), len(self.feature_names)
-        pos, vel, acc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-        acc_known = np.zeros(n, dtype=bool)
-        feats = np.full((n, nf), np.nan)
-        available, stale = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
-        age, t_s = np.full(n, np.inf), np.full(n, np.nan)
-        status = []
-        for k, uid in enumerate(ids):
+        names = self.feature_names
+        zero3, nan_f = (0.0, 0.0, 0.0), (math.nan,) * nf
+        pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status = [], [], [], [], [], [], [], []
+        for uid in ids:  # plain lists, one array per field after the loop
             h = held.get(uid)
             if h is None:
-                status.append("unheard")
+                pos_l.append(zero3), vel_l.append(zero3), acc_l.append(zero3), feat_l.append(nan_f)
+                known_l.append(False), age_l.append(math.inf), t_l.append(math.nan), status.append("unheard")
                 continue
             st = h.state
-            pos[k], vel[k] = st.position_enu_m, st.velocity_enu_mps
-            if st.accel_enu_mps2 is not None:
-                acc[k], acc_known[k] = st.accel_enu_mps2, True
-            for c, name in enumerate(self.feature_names):
-                feats[k, c] = st.features[name]
-            age[k] = self._age(h, now)
-            t_s[k] = st.t_s
-            stale[k] = age[k] > self.stale_after_s
-            available[k] = not stale[k] and st.status != "unavailable"
-            status.append(st.status)
+            pos_l.append(st.position_enu_m), vel_l.append(st.velocity_enu_mps)
+            known_l.append(st.accel_enu_mps2 is not None)
+            acc_l.append(st.accel_enu_mps2 if st.accel_enu_mps2 is not None else zero3)
+            feat_l.append(tuple(st.features[name] for name in names))
+            age_l.append(self._age(h, now)), t_l.append(st.t_s), status.append(st.status)
+        pos = np.array(pos_l, dtype=float).reshape(n, 3)
+        vel = np.array(vel_l, dtype=float).reshape(n, 3)
+        acc = np.array(acc_l, dtype=float).reshape(n, 3)
+        acc_known = np.array(known_l, dtype=bool)
+        feats = np.array(feat_l, dtype=float).reshape(n, nf)
+        age, t_s = np.array(age_l, dtype=float), np.array(t_l, dtype=float)
+        stale = age > self.stale_after_s  # never heard: age inf, stale
+        available = ~stale & np.array([st != "unavailable" and st != "unheard" for st in status], dtype=bool)
         return FleetViewSnapshot(
             now_unix_s=now,
             usv_ids=tuple(ids),

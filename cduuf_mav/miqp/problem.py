@@ -107,14 +107,18 @@ class TickProblem:
         USVs' availability and ``forbid``?"""
         if assign is None or len(assign) != self.n_a:
             return False
-        assign = np.asarray(assign, dtype=int)
-        on = assign >= 0
-        if not np.array_equal(on, np.asarray(self.controlled, dtype=bool)) or np.any(assign >= self.n_s):
-            return False
-        js = assign[on]
-        if len(set(js.tolist())) != js.size or not np.all(np.asarray(self.available, dtype=bool)[js]):
-            return False
-        return not (self.forbid is not None and np.any(np.asarray(self.forbid)[js, np.flatnonzero(on)]))
+        ctl = np.asarray(self.controlled, dtype=bool).tolist()
+        avail = np.asarray(self.available, dtype=bool).tolist()
+        forbid = None if self.forbid is None else np.asarray(self.forbid, dtype=bool)
+        n_s, seen = self.n_s, set()
+        for i, j in enumerate(np.asarray(assign, dtype=int).tolist()):  # a handful of UAVs: plain Python
+            if (j >= 0) != ctl[i] or j >= n_s:
+                return False
+            if j >= 0:
+                if j in seen or not avail[j] or (forbid is not None and forbid[j, i]):
+                    return False
+                seen.add(j)
+        return True
 
     def matched_slack(self, delta: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         """(n_a,) the matched slack s_i = max_j alpha[j, i] delta[i, j] (0 if unassigned)."""
