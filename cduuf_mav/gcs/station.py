@@ -58,9 +58,12 @@ ALIGN_TOLERANCE_S = 0.0025
 """No shift while the median age is within the target +- this (s)."""
 LINKS = ("pymavlink", "mavsdk")
 TICK_TRIGGERS = ("telemetry", "clock")
-TRIGGER_ALIGN_TOLERANCE_S = 0.0015
-"""Telemetry-triggered ticks: no phase shift while the telemetry bursts' median arrival is
-within this of the scheduled times (s)."""
+TRIGGER_ALIGN_TARGET_S = 0.001
+"""Telemetry-triggered ticks: the bursts are aimed at this long before the scheduled time (s),
+early in the slot (the prewarm ends just before the slot opens)."""
+TRIGGER_ALIGN_TOLERANCE_S = 0.001
+"""Telemetry-triggered ticks: no phase shift while the bursts' median phase is within this of
+the target (s)."""
 PREWARM_HISTORY = 16
 """Prewarms whose longest duration sets the next prewarm's start (``GcsSettings.prewarm_gap_s``)."""
 
@@ -104,11 +107,13 @@ class GcsSettings:
     CAP_SYS_NICE; silently not used otherwise). Off by default."""
     align_to_telemetry: bool = True
     tick_trigger: str = "telemetry"
-    """``telemetry`` (pymavlink links): a tick starts as soon as every live UAV has a sample that
-    arrived from ``trigger_early_s`` before its scheduled time on, at the latest
-    ``trigger_late_s`` after it; the schedule's phase follows the telemetry bursts. ``clock``:
-    ticks start at their scheduled time (phase aligned to the telemetry, ``align_to_telemetry``).
-    MAVSDK links always run on the clock."""
+    """``telemetry`` (pymavlink links): the slot of a tick opens ``trigger_early_s`` before its
+    scheduled time; the tick starts as soon as every live UAV whose next sample is due within
+    the slot (its last arrival plus its smoothed arrival interval) has one that arrived since the
+    slot opened, at the latest ``trigger_late_s`` after the scheduled time; the slots follow the
+    telemetry's phase (modulo its interval). ``clock``: ticks start at their scheduled time
+    (phase aligned to the telemetry, ``align_to_telemetry``). MAVSDK links always run on the
+    clock."""
     trigger_early_s: float = 0.003
     trigger_late_s: float = 0.003
     trigger_spin: bool = True
@@ -454,7 +459,8 @@ class GroundStation:
         hub = self.hub
         trigger = s.tick_trigger == "telemetry" and hub is not None
         if trigger:  # aim the slots at the bursts: the newest arrival at the scheduled time
-            aligner = PhaseAligner(target_s=0.0, tolerance_s=TRIGGER_ALIGN_TOLERANCE_S) if s.align_to_telemetry else None
+            aligner = (PhaseAligner(target_s=TRIGGER_ALIGN_TARGET_S, tolerance_s=TRIGGER_ALIGN_TOLERANCE_S)
+                       if s.align_to_telemetry else None)
         else:
             aligner = PhaseAligner() if s.align_to_telemetry else None
         if hub is not None:
@@ -465,12 +471,18 @@ class GroundStation:
         margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
         gc_was_enabled = gc.isenabled()
         warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
-        opens = 0.0
+        opens = deadline = 0.0
 
-        def burst_in() -> bool:  # every live UAV has a sample that arrived since the slot opened
+        def burst_in() -> bool:
+            """Every live UAV whose next sample is due within the slot (last arrival + its
+            smoothed interval <= the deadline) has one that arrived since the slot opened; UAVs
+            whose telemetry phase falls outside the slot are not waited for."""
             for ln in links:
                 smp = ln.latest_sample()
-                if (smp is None or smp.t_recv_mono_s < opens) and ln.link_alive():
+                if smp is None or smp.t_recv_mono_s >= opens or not ln.link_alive():
+                    continue
+                step = ln.arrival_interval_s
+                if not step == step or smp.t_recv_mono_s + step <= deadline:  # unknown interval: wait
                     return False
             return True
 
@@ -498,11 +510,11 @@ class GroundStation:
                 if stopped:
                     reason = "stopped"
                     break
-            if trigger:  # start when the burst is in (kernel arrival stamps), at the latest at the deadline
+            if trigger:  # start when the slot's samples are in (kernel arrival stamps), at the latest at the deadline
+                deadline = scheduled + s.trigger_late_s
                 while time.perf_counter() < opens:
                     pass
-                if not burst_in() and hub.pump_until(scheduled + s.trigger_late_s, self.stop_event, ready=burst_in,
-                                                     spin=s.trigger_spin):
+                if not burst_in() and hub.pump_until(deadline, self.stop_event, ready=burst_in, spin=s.trigger_spin):
                     reason = "stopped"
                     break
             else:
@@ -556,7 +568,16 @@ class GroundStation:
             d = result.diagnostics
             timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0, warm_s))
             if aligner is not None:
-                t_start -= aligner.update((scheduled if trigger else t0) - newest, period)
+                if trigger:  # the bursts' phase, modulo their interval (a burst just past the slot is
+                    # the same phase as one a whole interval earlier: no wrap, and the median hunts)
+                    steps = [ln.arrival_interval_s for ln in links]
+                    step = float(np.nanmedian(steps)) if any(x == x for x in steps) else math.nan
+                    age = scheduled - newest
+                    if step == step and 0.0 < step < period:
+                        age = (age + 0.5 * step) % step - 0.5 * step
+                    t_start -= aligner.update(age, period)
+                else:
+                    t_start -= aligner.update(t0 - newest, period)
             # ---- bookkeeping (after the sends: not on the latency path) ----
             if d.fallback:
                 fallback_counts[d.status] = fallback_counts.get(d.status, 0) + 1

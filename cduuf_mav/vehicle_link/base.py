@@ -98,6 +98,7 @@ class VehicleLink(abc.ABC):
         self._lock = threading.Lock()
         self._sample: UavSample | None = None
         self._samples_received = 0
+        self._arrival_interval_s = math.nan
 
     # ---- lifecycle -----------------------------------------------------------------------
     @abc.abstractmethod
@@ -123,11 +124,21 @@ class VehicleLink(abc.ABC):
     def samples_received(self) -> int:
         return self._samples_received
 
+    @property
+    def arrival_interval_s(self) -> float:
+        """Smoothed interval between state samples' arrivals (s; nan before two samples)."""
+        return self._arrival_interval_s
+
     def _offer_sample(self, sample: UavSample) -> None:
         """Keep ``sample`` if it is newer (by measurement time) than the one held."""
         with self._lock:
             cur = self._sample
             if cur is None or sample.t_meas_unix_s >= cur.t_meas_unix_s:
+                if cur is not None:
+                    dt = sample.t_recv_mono_s - cur.t_recv_mono_s
+                    if 0.0 < dt < 1.0:  # EWMA of the arrival interval (a gap of >= 1 s is an outage)
+                        prev = self._arrival_interval_s
+                        self._arrival_interval_s = dt if prev != prev else prev + 0.1 * (dt - prev)
                 self._sample = sample
             self._samples_received += 1
 
