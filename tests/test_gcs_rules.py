@@ -221,3 +221,15 @@ def test_realtime_priority_is_best_effort_and_restored():
     finally:
         _leave_realtime(old)
     assert os.sched_getscheduler(0) == before
+
+
+def test_telemetry_phase_wraps_on_the_arrival_interval():
+    from cduuf_mav.gcs.station import telemetry_phase_s
+
+    # 50 Hz telemetry (20 ms): 17 ms old at the scheduled time is the phase of one arriving 3 ms after it
+    assert telemetry_phase_s(0.017, [0.02, 0.02, float("nan")], 0.04) == pytest.approx(-0.003)
+    assert telemetry_phase_s(-0.003, [0.02], 0.04) == pytest.approx(-0.003)
+    assert telemetry_phase_s(0.001, [0.02], 0.04) == pytest.approx(0.001)
+    # nothing known, or telemetry slower than the ticks: unchanged
+    assert telemetry_phase_s(0.017, [float("nan")], 0.04) == 0.017
+    assert telemetry_phase_s(0.017, [0.05], 0.04) == 0.017

@@ -191,6 +191,20 @@ class PhaseAligner:
         return 0.0
 
 
+def telemetry_phase_s(age_s: float, intervals_s: Sequence[float], period_s: float) -> float:
+    """The newest sample's age at a tick's scheduled time (s), wrapped into +- half the UAVs'
+    median arrival interval: a sample that came just after the slot and one a whole interval
+    earlier are the same telemetry phase (unwrapped, their ages read -3 and +17 ms and the
+    median hunts). Unchanged when no interval is known or it is not below the period."""
+    known = [x for x in intervals_s if x == x]
+    if not known:
+        return age_s
+    step = float(np.median(known))
+    if not 0.0 < step < period_s:
+        return age_s
+    return (age_s + 0.5 * step) % step - 0.5 * step
+
+
 def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
               frame_hook: Any = None, hub: Any = None) -> VehicleLink:
     """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
@@ -458,7 +472,7 @@ class GroundStation:
         self.phase_shifts = 0
         hub = self.hub
         trigger = s.tick_trigger == "telemetry" and hub is not None
-        if trigger:  # aim the slots at the bursts: the newest arrival at the scheduled time
+        if trigger:  # aim the slots at the telemetry: the newest arrival just before the scheduled time
             aligner = (PhaseAligner(target_s=TRIGGER_ALIGN_TARGET_S, tolerance_s=TRIGGER_ALIGN_TOLERANCE_S)
                        if s.align_to_telemetry else None)
         else:
@@ -568,13 +582,8 @@ class GroundStation:
             d = result.diagnostics
             timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0, warm_s))
             if aligner is not None:
-                if trigger:  # the bursts' phase, modulo their interval (a burst just past the slot is
-                    # the same phase as one a whole interval earlier: no wrap, and the median hunts)
-                    steps = [ln.arrival_interval_s for ln in links]
-                    step = float(np.nanmedian(steps)) if any(x == x for x in steps) else math.nan
-                    age = scheduled - newest
-                    if step == step and 0.0 < step < period:
-                        age = (age + 0.5 * step) % step - 0.5 * step
+                if trigger:
+                    age = telemetry_phase_s(scheduled - newest, [ln.arrival_interval_s for ln in links], period)
                     t_start -= aligner.update(age, period)
                 else:
                     t_start -= aligner.update(t0 - newest, period)

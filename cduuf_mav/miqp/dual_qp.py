@@ -36,18 +36,10 @@ import numpy as np
 
 from cduuf_mav.miqp.problem import Solution, TickProblem, assignment_to_alpha
 
-try:  # pragma: no cover - depends on the installation
+try:  # pragma: no cover - depends on the installation (a dependency; without it the backends' own QPs answer)
     import quadprog
-
-    IMPORT_ERROR: str | None = None
-except Exception as exc:  # noqa: BLE001
+except Exception:  # noqa: BLE001
     quadprog = None  # type: ignore[assignment]
-    IMPORT_ERROR = f"quadprog not importable: {exc}"
-
-
-def available() -> bool:
-    """Is the dual active-set solver installed?"""
-    return quadprog is not None
 
 
 def layout_key(prob: TickProblem, assign: np.ndarray) -> tuple:

@@ -1,11 +1,13 @@
-"""PySCIPOpt backend: the MIQP (17) licence-free: SCIP for branch and bound, Clarabel for QPs.
+"""PySCIPOpt backend: the MIQP (17) licence-free: SCIP for branch and bound; the QPs of single
+assignments by the dual active-set method (cduuf_mav/miqp/dual_qp.py), on Clarabel
+(cduuf_mav/miqp/fixed_qp.py) where that does not apply or ``assignment_qp = "backend"``.
 
 Per tick, in order: (1) the certified shortcut of cduuf_mav/miqp/bounds.py (the previous
-assignment's QP, then the lower bounds' minimiser's, each on Clarabel through
-cduuf_mav/miqp/fixed_qp.py, proven optimal against lower bounds of every other assignment);
-(2) bounded enumeration (assignments in increasing order of their lower bounds, QPs on Clarabel,
-until no bound is left below the best value); (3) SCIP's MIQP, as below. Fixed-assignment solves
-(the controller's switch checks) are Clarabel QPs. ``Solution.extra["path"]`` says which.
+assignment's QP, then the lower bounds' minimiser's, proven optimal against lower bounds of
+every other assignment); (2) bounded enumeration (assignments in increasing order of their
+lower bounds, their QPs until no bound is left below the best value); (3) SCIP's MIQP, as below.
+Fixed-assignment solves (the controller's switch checks) are the same QPs.
+``Solution.extra["path"]`` says which.
 
 The SCIP model:
 
