@@ -155,6 +155,15 @@ def test_no_vehicle_times_out_quickly():
     assert time.monotonic() - t0 < 3.0
 
 
+class _Sink:
+    """A pymavlink output file that keeps the last frame written."""
+
+    last = b""
+
+    def write(self, buf: bytes) -> None:
+        self.last = buf
+
+
 def test_setpoint_encoder_is_pymavlinks_byte_for_byte():
     """The link's own SET_POSITION_TARGET_LOCAL_NED encoder (no pymavlink message object) gives
     exactly pymavlink's frame; its C-computed CRC equals pymavlink's x25crc."""
@@ -163,12 +172,6 @@ def test_setpoint_encoder_is_pymavlinks_byte_for_byte():
     from pymavlink.dialects.v20 import common as ml
 
     from cduuf_mav.vehicle_link.pymavlink_link import ACCEL_TYPE_MASK, encode_accel_setpoint, mavlink_crc
-
-    class _Sink:
-        last = b""
-
-        def write(self, buf: bytes) -> None:
-            self.last = buf
 
     rnd = random.Random(5)
     mav = ml.MAVLink(_Sink(), srcSystem=245, srcComponent=190)
@@ -192,12 +195,6 @@ def test_local_position_decoder_agrees_with_pymavlink():
     from pymavlink.dialects.v20 import common as ml
 
     from cduuf_mav.vehicle_link.pymavlink_link import decode_local_position_ned
-
-    class _Sink:
-        last = b""
-
-        def write(self, buf: bytes) -> None:
-            self.last = buf
 
     rnd = random.Random(8)
     mav = ml.MAVLink(_Sink(), srcSystem=3, srcComponent=1)
