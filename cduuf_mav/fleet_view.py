@@ -251,15 +251,14 @@ class FleetView:
         for uid in ids:  # plain lists, one array per field after the loop
             h = held.get(uid)
             if h is None:
-                pos_l.append(zero3), vel_l.append(zero3), acc_l.append(zero3), feat_l.append(nan_f)
-                known_l.append(False), age_l.append(math.inf), t_l.append(math.nan), status.append("unheard")
-                continue
-            st = h.state
-            pos_l.append(st.position_enu_m), vel_l.append(st.velocity_enu_mps)
-            known_l.append(st.accel_enu_mps2 is not None)
-            acc_l.append(st.accel_enu_mps2 if st.accel_enu_mps2 is not None else zero3)
-            feat_l.append(tuple(st.features[name] for name in names))
-            age_l.append(self._age(h, now)), t_l.append(st.t_s), status.append(st.status)
+                row = (zero3, zero3, zero3, nan_f, False, math.inf, math.nan, "unheard")
+            else:
+                st = h.state
+                known = st.accel_enu_mps2 is not None
+                row = (st.position_enu_m, st.velocity_enu_mps, st.accel_enu_mps2 if known else zero3,
+                       tuple(st.features[name] for name in names), known, self._age(h, now), st.t_s, st.status)
+            for out, value in zip((pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status), row):
+                out.append(value)
         pos = np.array(pos_l, dtype=float).reshape(n, 3)
         vel = np.array(vel_l, dtype=float).reshape(n, 3)
         acc = np.array(acc_l, dtype=float).reshape(n, 3)
