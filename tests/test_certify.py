@@ -47,6 +47,18 @@ def _random_assignments(prob, rng, n):
                 return
 
 
+def with_silent_usv_and_lost_uav(snap, rng, p: float = 0.4):
+    """``snap``, or with probability ``p`` one USV silent and one UAV lost (its rows off, no
+    assignment; kept controlled when it is the only UAV)."""
+    if rng.random() >= p:
+        return snap
+    n_a, n_s = snap.n_uav, snap.n_usv
+    avail, ctl_mask = np.ones(n_s, dtype=bool), np.ones(n_a, dtype=bool)
+    avail[rng.integers(n_s)] = False
+    ctl_mask[rng.integers(n_a)] = n_a == 1
+    return dataclasses.replace(snap, usv_available=avail, uav_controlled=ctl_mask)
+
+
 @pytest.mark.parametrize("profile", ["default", "literal"])
 def test_lower_bounds_never_exceed_the_qp_of_an_assignment(profile):
     cfg = load_config(overrides={"profile": profile, "backend": "gurobi", "certify_assignment": False})
@@ -57,12 +69,7 @@ def test_lower_bounds_never_exceed_the_qp_of_an_assignment(profile):
         ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
         for _ in range(15):
             snap = random_snapshot(rng, n_a, n_s, spread=float(rng.uniform(5, 60)))
-            if rng.random() < 0.4:  # a silent USV and a lost UAV (its rows off, no assignment)
-                avail, ctl_mask = np.ones(n_s, dtype=bool), np.ones(n_a, dtype=bool)
-                avail[rng.integers(n_s)] = False
-                ctl_mask[rng.integers(n_a)] = n_a == 1
-                snap = dataclasses.replace(snap, usv_available=avail, uav_controlled=ctl_mask)
-            prob = ctl.problem(snap)
+            prob = ctl.problem(with_silent_usv_and_lost_uav(snap, rng))
             cheap, refined = assignment_lower_bounds(prob), refined_lower_bounds(prob)
             assert np.all(refined[np.isfinite(cheap)] >= cheap[np.isfinite(cheap)] - 1e-12)
             for a in _random_assignments(prob, rng, 25):

@@ -5,8 +5,6 @@ apply it says so (None) instead of answering."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -15,7 +13,7 @@ from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp import make_backend
 from cduuf_mav.miqp.dual_qp import DualQPs, build, solve_assignment_qp
-from tests.test_certify import OBJ_REL, U_TOL, _random_assignments
+from tests.test_certify import OBJ_REL, U_TOL, _random_assignments, with_silent_usv_and_lost_uav
 from tests.test_miqp_backends import random_snapshot
 
 
@@ -29,12 +27,7 @@ def test_dual_qp_equals_gurobis_qp_of_the_assignment(profile):
         ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
         for _ in range(12):
             snap = random_snapshot(rng, n_a, n_s, spread=float(rng.uniform(3, 60)))
-            if rng.random() < 0.4:  # a silent USV and a lost UAV
-                avail, ctl_mask = np.ones(n_s, dtype=bool), np.ones(n_a, dtype=bool)
-                avail[rng.integers(n_s)] = False
-                ctl_mask[rng.integers(n_a)] = n_a == 1
-                snap = dataclasses.replace(snap, usv_available=avail, uav_controlled=ctl_mask)
-            prob = ctl.problem(snap)
+            prob = ctl.problem(with_silent_usv_and_lost_uav(snap, rng))
             for a in _random_assignments(prob, rng, 8):
                 g, d = grb.solve(prob, fixed_assignment=a), solve_assignment_qp(prob, a)
                 if d is None:

@@ -204,6 +204,12 @@ class DualQPs:
     assignment the method does not apply to is remembered as such). ``solve(prob, assign)``:
     a Solution, or None where the caller's own QP solver must answer."""
 
+    @classmethod
+    def for_config(cls, config: object) -> DualQPs | None:
+        """The cache a backend uses with ``assignment_qp = "dual"`` (the default), None with
+        ``"backend"`` (the backend's own QP answers every assignment)."""
+        return cls() if getattr(config, "assignment_qp", "dual") == "dual" else None
+
     def __init__(self, kept: int = 8) -> None:
         self.kept = int(kept)
         self._layouts: dict[tuple, AssignmentQP | None] = {}

@@ -255,7 +255,7 @@ class GurobiBackend:
         self.certify = bool(getattr(config, "certify_assignment", True))
         # the QP of one assignment on the dual active-set method where it applies (exact, no
         # model update), on this backend's QP model otherwise
-        self._dual = DualQPs() if getattr(config, "assignment_qp", "dual") == "dual" else None
+        self._dual = DualQPs.for_config(config)
         self.builds = 0
         self.counts = {"certified": 0, "miqp": 0, "fixed": 0}
         try:

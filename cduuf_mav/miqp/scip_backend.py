@@ -66,7 +66,7 @@ class ScipBackend:
         self.builds = 0
         self._prev: np.ndarray | None = None
         self.certify = bool(getattr(config, "certify_assignment", True))
-        self._dual = DualQPs() if getattr(config, "assignment_qp", "dual") == "dual" else None
+        self._dual = DualQPs.for_config(config)
         self.counts = {"certified": 0, "enumerated": 0, "miqp": 0, "fixed": 0}
 
     def _build(self, prob: TickProblem) -> None:
