@@ -114,6 +114,9 @@ class Link:
         self.peers: dict[tuple[str, int], float] = {}  # extra GCS peers heard, -> last heartbeat t
         # [next_due_s, interval_s, message name]; interval 0 = off
         self.streams: dict[str, list[float]] = {}
+        self.epoch_s = now
+        """Stream schedules' anchor (s, the node's clock): a stream of interval T is due at
+        epoch_s + k T (the host sets it to its own start, so all its vehicles' streams share it)."""
         for name, hz in spec.rates_hz.items():
             self.set_rate(name, hz, now)
         self.tx = 0
@@ -203,7 +206,7 @@ class MavlinkNode:
             lk.close()
 
     def time_boot_ms(self, now: float) -> int:
-        return int((now - self.t_boot) * 1000.0) & 0xFFFFFFFF
+        return int(round((now - self.t_boot) * 1000.0)) & 0xFFFFFFFF  # nearest ms: step times are sums of dt
 
     def _reject(self, kind: str, now: float) -> None:
         self.counters[kind] += 1
@@ -473,8 +476,11 @@ class MavlinkNode:
             link.send(self._param_msg(link, n), addr)
 
     # ---- telemetry ------------------------------------------------------------------------
-    def send_due(self, now: float) -> None:
-        """Send every stream whose time has come, and queued STATUSTEXTs."""
+    def send_due(self, now: float, tolerance_s: float = 0.0) -> None:
+        """Send every stream due by ``now + tolerance_s``, and queued STATUSTEXTs. The host passes
+        the time of the physics state just computed as ``now`` (so stamps are the state's time) and
+        half a physics step as the tolerance: a stream then fires on the step nearest its due time,
+        the same step every period, whatever the loop's wake-up jitter."""
         v = self.vehicle
         if v.events:
             events, v.events[:] = list(v.events), []
@@ -500,11 +506,14 @@ class MavlinkNode:
             if lk.peers:
                 for addr in [a for a, t in lk.peers.items() if now - t > 5.0]:
                     del lk.peers[addr]
+            limit = now + tolerance_s
+            epoch = lk.epoch_s
             for name, st in lk.streams.items():
-                if st[0] <= now:
+                if st[0] <= limit:
                     interval = st[1]
-                    # keep the cadence, but never burst to catch up after a stall
-                    st[0] = st[0] + interval if st[0] + interval > now else now + interval
+                    # next due: the stream's grid anchored at the link's epoch (streams of one rate
+                    # leave together, on the same physics step), never a burst to catch up a stall
+                    st[0] = epoch + (math.floor((limit - epoch) / interval) + 1) * interval
                     sender = SENDERS[name]
                     lk.send(sender(self, lk, now))
 

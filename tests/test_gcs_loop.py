@@ -55,11 +55,12 @@ def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path):
     # the nominal rate holds on average (the phase follows the bursts, the period does not drift)
     mean_period = (start[-1] - start[10]) / (n - 11)
     assert mean_period == pytest.approx(0.04, rel=0.02)
-    # most ticks start on the burst, before the deadline, within the slot
+    # no tick starts before its slot opens, and most start on the burst (before the deadline) ...
     late = start - sched
     assert np.all(late >= -settings.trigger_early_s - 1e-4)
-    assert np.mean(late < settings.trigger_late_s - 2e-4) > 0.8, np.percentile(late, [5, 50, 95])
-    # ... right after the newest sample's arrival (the kernel's stamp, not the read time)
+    assert np.mean(late < settings.trigger_late_s - 2e-4) > 0.6, np.percentile(late, [5, 50, 95])
+    # ... right after the newest sample's arrival (the kernel's stamp, not the read time): clock
+    # ticks start 2-5 ms after it (median, aligned), triggered ones ~0.2 ms
     assert np.median(wait) < 0.0015, np.percentile(wait, [5, 50, 95])
 
 

@@ -114,3 +114,59 @@ def test_late_loop_catches_up_exactly_and_a_stall_jumps_the_clock():
         assert v.pos[0] == pytest.approx(0.5 * 0.7**2, abs=1e-9)
     finally:
         host.stop()
+
+
+def test_telemetry_leaves_on_the_physics_grid_in_one_burst():
+    """Streams are stamped with the state's step time and anchored at the host's start: a 50 Hz
+    stream of every vehicle leaves on the same 100 Hz step, exactly 20 ms apart, also for a
+    stream whose rate was set later by MAV_CMD_SET_MESSAGE_INTERVAL at an arbitrary moment."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import common as ml
+
+    remote, local = BASE + 50, BASE + 60
+    socks = []
+    for i in range(3):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", remote + i))
+        s.settimeout(0.5)
+        socks.append(s)
+    cfgs = [UavConfig(instance=i, api_remote_base=remote, api_local_base=local, gcs_port=0,
+                      api_rates_hz={"LOCAL_POSITION_NED": 50.0 if i < 2 else 30.0}) for i in range(3)]
+    host = start_uavs(cfgs)
+    try:
+        time.sleep(0.137)  # an arbitrary phase: UAV 2 goes from 30 to 50 Hz now
+        mav = ml.MAVLink(None, 255, 190)
+        cmd = mav.command_long_encode(3, 1, ml.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                      ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000, 0, 0, 0, 0, 0)
+        socks[2].sendto(cmd.pack(mav), ("127.0.0.1", local + 2))
+        time.sleep(0.1)
+        for s in socks:  # drop what came before the change
+            s.setblocking(False)
+            try:
+                while s.recv(4096):
+                    pass
+            except BlockingIOError:
+                pass
+            s.settimeout(0.5)
+        stamps: list[list[int]] = [[] for _ in socks]
+        deadline = time.monotonic() + 5.0
+        while min(len(x) for x in stamps) < 40 and time.monotonic() < deadline:
+            for i, s in enumerate(socks):
+                try:
+                    data = s.recv(4096)
+                except (socket.timeout, BlockingIOError):
+                    continue
+                for m in ml.MAVLink(None).parse_buffer(data) or []:
+                    if m.get_type() == "LOCAL_POSITION_NED":
+                        stamps[i].append(m.time_boot_ms)
+        for i, st in enumerate(stamps):
+            assert len(st) >= 40, f"UAV {i}: {len(st)} samples"
+            diffs = {b - a for a, b in zip(st[1:], st[2:])}
+            assert diffs == {20}, f"UAV {i}: intervals {sorted(diffs)} ms"
+        assert len({st[-1] % 20 for st in stamps}) == 1, [st[-1] for st in stamps]  # one burst
+    finally:
+        host.stop()
+        for s in socks:
+            s.close()

@@ -115,10 +115,12 @@ class GcsSettings:
     telemetry's phase (modulo its interval). MAVSDK links always run on the clock."""
     trigger_early_s: float = 0.003
     trigger_late_s: float = 0.003
-    trigger_spin: bool = True
+    trigger_spin: bool = False
     """Telemetry-triggered ticks: poll the sockets without sleeping while waiting for the burst
-    (the slot is at most trigger_early_s + trigger_late_s, typically ~3 ms of a 40 ms period):
-    the tick then starts without the scheduler's wake-up latency (~0.1-0.2 ms on this VM)."""
+    (the slot is at most trigger_early_s + trigger_late_s) instead of sleeping in select. Off by
+    default: on a 2-core machine shared with the emulators the spinning core delays their bursts
+    (measured: in 2 of 8 runs a quarter of the bursts left 4-5 ms late, so the slot missed them;
+    sleeping: 0 of 4 runs, the wake-up costs ~0.1-0.2 ms)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
