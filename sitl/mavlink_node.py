@@ -93,6 +93,10 @@ class LinkSpec:
     rates_hz: dict[str, float] = field(default_factory=dict)
 
 
+STATE_STREAMS = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"})
+"""Streams a ground station controls from: anchored at the link's epoch, not staggered."""
+
+
 class Link:
     """A bound UDP socket with its remote, its own MAVLink sequence and stream schedule."""
 
@@ -115,8 +119,11 @@ class Link:
         # [next_due_s, interval_s, message name]; interval 0 = off
         self.streams: dict[str, list[float]] = {}
         self.epoch_s = now
-        """Stream schedules' anchor (s, the node's clock): a stream of interval T is due at
-        epoch_s + k T (the host sets it to its own start, so all its vehicles' streams share it)."""
+        """Stream schedules' anchor (s, the node's clock): a state stream (``STATE_STREAMS``) of
+        interval T is due at epoch_s + k T, the others at epoch_s + stagger_s + k T (the host sets
+        the epoch to its own start, so all its vehicles' streams share it, and the stagger to one
+        physics step, so status messages do not ride in the position burst)."""
+        self.stagger_s = 0.0
         for name, hz in spec.rates_hz.items():
             self.set_rate(name, hz, now)
         self.tx = 0
@@ -507,12 +514,13 @@ class MavlinkNode:
                 for addr in [a for a, t in lk.peers.items() if now - t > 5.0]:
                     del lk.peers[addr]
             limit = now + tolerance_s
-            epoch = lk.epoch_s
             for name, st in lk.streams.items():
                 if st[0] <= limit:
                     interval = st[1]
-                    # next due: the stream's grid anchored at the link's epoch (streams of one rate
-                    # leave together, on the same physics step), never a burst to catch up a stall
+                    # next due: the stream's grid anchored at the link's epoch (state streams of one
+                    # rate leave together, on the same physics step; the others one step later),
+                    # never a burst to catch up a stall
+                    epoch = lk.epoch_s if name in STATE_STREAMS else lk.epoch_s + lk.stagger_s
                     st[0] = epoch + (math.floor((limit - epoch) / interval) + 1) * interval
                     sender = SENDERS[name]
                     lk.send(sender(self, lk, now))

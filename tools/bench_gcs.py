@@ -80,7 +80,7 @@ def _stop(p: subprocess.Popen) -> None:
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
-        prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "clock", replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
+        prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -205,8 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--prewarm-gap", type=float, default=None, metavar="S",
                     help="end the prewarm this long before each tick (default: the ground station's, 0.0003)")
     ap.add_argument("--no-prewarm", action="store_true", help="no prewarm before the ticks")
-    ap.add_argument("--tick-trigger", choices=("clock", "telemetry"), default="clock",
-                    help="tick start: at the scheduled time (default, as the ground station) or when the slot's telemetry is in")
+    ap.add_argument("--tick-trigger", choices=("telemetry", "clock"), default="telemetry",
+                    help="tick start: when the slot's telemetry is in (default, as the ground station) or at the scheduled time")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the loop thread under SCHED_FIFO priority N (needs root / CAP_SYS_NICE; default 0: off)")
     ap.add_argument("--json", action="store_true", help="print JSON")

@@ -59,9 +59,10 @@ def add_link_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--fleet", default="default", help="Zenoh fleet name (default: default)")
     ap.add_argument("--no-align", action="store_true",
                     help="do not shift the ticks' phase to just after the UAV telemetry arrives (docs/gcs.md)")
-    ap.add_argument("--tick-trigger", choices=("clock", "telemetry"), default="clock",
-                    help="clock (default): start each tick at its scheduled time; telemetry (pymavlink link): as soon "
-                         "as the UAV samples due in its slot are in, within 3 ms of the scheduled time (docs/gcs.md)")
+    ap.add_argument("--tick-trigger", choices=("telemetry", "clock"), default="telemetry",
+                    help="telemetry (default, pymavlink link): start each tick as soon as the UAV samples due in its "
+                         "slot are in, within 3 ms of its scheduled time; clock: at its scheduled time, ~3 ms after "
+                         "the telemetry burst (docs/gcs.md)")
     ap.add_argument("--no-record", action="store_true", help="do not write the recording (tlog + MCAP)")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the control loop thread under SCHED_FIFO at priority N (1-99; needs root or "

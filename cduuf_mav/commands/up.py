@@ -174,8 +174,7 @@ def main(argv: list[str]) -> int:
         gcs_argv.append("--no-record")
     if args.no_align:
         gcs_argv.append("--no-align")
-    if args.tick_trigger != "clock":
-        gcs_argv += ["--tick-trigger", args.tick_trigger]
+    gcs_argv += ["--tick-trigger", args.tick_trigger]
     if args.no_figures:
         gcs_argv.append("--no-figures")
     if args.rt_priority:

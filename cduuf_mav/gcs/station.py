@@ -106,13 +106,14 @@ class GcsSettings:
     """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
     CAP_SYS_NICE; silently not used otherwise). Off by default."""
     align_to_telemetry: bool = True
-    tick_trigger: str = "clock"
-    """``clock`` (default): ticks start at their scheduled time (phase aligned to the telemetry,
-    ``align_to_telemetry``). ``telemetry`` (pymavlink links, opt-in): the slot of a tick opens ``trigger_early_s`` before its
+    tick_trigger: str = "telemetry"
+    """``telemetry`` (default; pymavlink links): the slot of a tick opens ``trigger_early_s`` before its
     scheduled time; the tick starts as soon as every live UAV whose next sample is due within
     the slot (its last arrival plus its smoothed arrival interval) has one that arrived since the
     slot opened, at the latest ``trigger_late_s`` after the scheduled time; the slots follow the
-    telemetry's phase (modulo its interval). MAVSDK links always run on the clock."""
+    telemetry's phase (modulo its interval). ``clock``: ticks start at their scheduled time
+    (phase aligned to the telemetry, ``align_to_telemetry``), ~3 ms after the burst. MAVSDK links
+    always run on the clock (no kernel receive stamps there)."""
     trigger_early_s: float = 0.003
     trigger_late_s: float = 0.003
     trigger_spin: bool = False
