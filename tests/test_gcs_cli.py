@@ -64,3 +64,13 @@ def test_rt_priority_option_reaches_the_settings():
     args = build_parser().parse_args(["--scenario", "paper-sinusoid", "--rt-priority", "10"])
     assert args.rt_priority == 10
     assert build_parser().parse_args(["--scenario", "paper-sinusoid"]).rt_priority == 0
+
+
+def test_loop_cpu_option_reaches_the_settings(capsys):
+    from cduuf_mav.commands.gcs import build_parser
+
+    assert build_parser().parse_args(["--scenario", "paper-sinusoid", "--loop-cpu", "1"]).loop_cpu == 1
+    assert build_parser().parse_args(["--scenario", "paper-sinusoid"]).loop_cpu is None
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--scenario", "paper-sinusoid", "--loop-cpu", "-1"])
+    assert "CPU numbers are >= 0" in capsys.readouterr().err

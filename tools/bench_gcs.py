@@ -29,6 +29,8 @@ Before each tick the loop runs the tick's side-effect-free parts once on the cur
 the CPU caches, timed to end ``--prewarm-gap S`` before the tick (default: the ground station's,
 ``GcsSettings.prewarm_gap_s``); ``--no-prewarm`` turns it off. The tick itself is measured from
 its start as always and does all of its work again; ``prewarm`` is its duration.
+The stack is laid out as ``cduuf up`` lays it out (``cduuf_mav.cpu_layout``): the loop thread
+pinned to the last CPU, the emulators on the others; ``--no-pin`` leaves all on every CPU.
 ``--rt-priority N``: the loop thread under SCHED_FIFO priority N (``GcsSettings.realtime_priority``,
 off by default; needs root or CAP_SYS_NICE).
 
@@ -61,10 +63,13 @@ def stats_ms(x: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
 
 
-def _child(argv: list[str], log: Path) -> subprocess.Popen:
+def _child(argv: list[str], log: Path, cpus: set[int] | None = None) -> subprocess.Popen:
+    from cduuf_mav.cpu_layout import restrict_self
+
     fh = open(log, "wb")  # noqa: SIM115 - lives as long as the child
     return subprocess.Popen([sys.executable, "-m", "cduuf_mav.cli", *argv], stdout=fh, stderr=fh,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
+                            stdin=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=(lambda: restrict_self(cpus)) if cpus else None)
 
 
 def _stop(p: subprocess.Popen) -> None:
@@ -80,7 +85,8 @@ def _stop(p: subprocess.Popen) -> None:
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
-        prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0) -> dict:
+        prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0,
+        pin: bool = True) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -91,8 +97,14 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     fleet = f"bench{port}"
     zen = f"tcp/127.0.0.1:{port + 40}"
     logs = Path(tempfile.mkdtemp(prefix="bench_gcs_"))
+    from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu
+
+    loop_cpu = default_loop_cpu() if pin else None  # as cduuf up lays the stack out
+    emulator_cpus = cpus_except(loop_cpu)
+    if emulator_cpus is None:
+        loop_cpu = None
     sitl = _child(["sitl", "--scenario", scenario_name, "--api-remote-base", str(port), "--api-local-base", str(port + 20),
-                   "--gcs-port", "0", "--log-level", "WARNING"], logs / "sitl.log")
+                   "--gcs-port", "0", "--log-level", "WARNING"], logs / "sitl.log", emulator_cpus)
     usv = None
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
@@ -100,7 +112,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
                            switch_interval_s=switch_interval_s,
                            prewarm=prewarm, tick_trigger=tick_trigger,
                            prewarm_gap_s=GcsSettings.prewarm_gap_s if prewarm_gap_s is None else prewarm_gap_s,
-                           realtime_priority=rt_priority)  # fly the whole time limit
+                           realtime_priority=rt_priority, loop_cpu=loop_cpu)  # fly the whole time limit
     recorder = None
     if record:
         from cduuf_mav.recording import Recorder
@@ -119,7 +131,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
 
             station.controller.tick = keep
         usv = _child(["usv", "--scenario", scenario_name, "--fleet", fleet, "--epoch", repr(time.time()),
-                      "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], logs / "usv.log")
+                      "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], logs / "usv.log", emulator_cpus)
         outcome = station.run()
     finally:
         station.close()
@@ -160,7 +172,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "scenario": scenario_name, "recording": record, "prewarm": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "prewarm": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -209,17 +221,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="tick start: when the slot's telemetry is in (default, as the ground station) or at the scheduled time")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the loop thread under SCHED_FIFO priority N (needs root / CAP_SYS_NICE; default 0: off)")
+    ap.add_argument("--no-pin", action="store_true",
+                    help="no CPU layout (default, as cduuf up: the loop thread on the last CPU, the emulators on the others)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
     res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval,
-              args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger, args.replay_gap, args.rt_priority)
+              args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger, args.replay_gap, args.rt_priority,
+              pin=not args.no_pin)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
     warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm"] else "off"
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
-          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}")
+          f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
+          f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),

@@ -71,6 +71,16 @@ def add_link_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
 
 
+def _cpu(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a CPU number: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"CPU numbers are >= 0, got {v}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     from cduuf_mav.zenoh_config import add_zenoh_arguments
 
@@ -101,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--events", choices=("text", "json"), default="text",
                     help="text lines on stderr (default) or JSON lines on stdout")
     add_zenoh_arguments(ap)
+    ap.add_argument("--loop-cpu", type=_cpu, default=None, metavar="N",
+                    help="pin the control loop's thread to CPU N while the mission runs (default: not pinned; "
+                         "cduuf up pins it to the last CPU and keeps the emulators off it)")
     return ap
 
 
@@ -178,7 +191,7 @@ def main(argv: list[str]) -> int:
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,
         require_vehicle_features=args.scenario is None, align_to_telemetry=not args.no_align,
         tick_trigger=args.tick_trigger,
-        realtime_priority=max(0, min(99, args.rt_priority)),
+        realtime_priority=max(0, min(99, args.rt_priority)), loop_cpu=args.loop_cpu,
     )
     printer = _Printer(args.events)
     recorder = None

@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self
+
 GRACE_S = 3.0
 """SIGTERM to SIGKILL grace period for a child process group (s)."""
 
@@ -50,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="passed to cduuf gcs: touchdown landing error under (default: cduuf gcs's)")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S", help="ground station must be ready within this (default 60 s)")
     ap.add_argument("--quiet", action="store_true", help="no live progress line")
+    ap.add_argument("--no-pin", action="store_true",
+                    help="do not give the ground station's control loop a CPU of its own (default on >= 2 CPUs: "
+                         "the loop thread on the last CPU, the emulators on the others; docs/gcs.md)")
     return ap
 
 
@@ -78,12 +83,19 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
 class Child:
     """A child process in its own process group (SIGTERMed by the kernel if ``cduuf up`` dies)."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, stdout_pipe: bool = False) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, stdout_pipe: bool = False,
+                 cpus: set[int] | None = None) -> None:
+        """``cpus``: the CPUs the child may run on (None: all)."""
         self.name = name
         self.log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
+
+        def before_exec() -> None:  # pragma: no cover - runs in the child between fork and exec
+            _die_with_parent()
+            restrict_self(cpus)
+
         self.proc = subprocess.Popen(
             argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if stdout_pipe else self.log,
-            stderr=self.log, start_new_session=True, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+            stderr=self.log, start_new_session=True, preexec_fn=before_exec if sys.platform == "linux" else None,
         )
 
     @property
@@ -175,6 +187,10 @@ def main(argv: list[str]) -> int:
     if args.no_align:
         gcs_argv.append("--no-align")
     gcs_argv += ["--tick-trigger", args.tick_trigger]
+    loop_cpu = None if args.no_pin else default_loop_cpu()
+    emulator_cpus = cpus_except(loop_cpu)
+    if loop_cpu is not None and emulator_cpus is not None:
+        gcs_argv += ["--loop-cpu", str(loop_cpu)]
     if args.no_figures:
         gcs_argv.append("--no-figures")
     if args.rt_priority:
@@ -191,7 +207,7 @@ def main(argv: list[str]) -> int:
     status = 1
     summary_text: str | None = None
     try:
-        sitl = Child("sitl", sitl_argv, logs / "sitl.log")
+        sitl = Child("sitl", sitl_argv, logs / "sitl.log", cpus=emulator_cpus)
         children.append(sitl)
         gcs = Child("gcs", gcs_argv, logs / "gcs.log", stdout_pipe=True)
         children.append(gcs)
@@ -239,7 +255,7 @@ def main(argv: list[str]) -> int:
                 if kind == "ready" and usv is None and not gcs_stopped:
                     usv_argv = py + ["usv", *sc_arg, "--fleet", args.fleet, "--epoch", repr(time.time()),
                                      "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"]
-                    usv = Child("usv", usv_argv, logs / "usv.log")
+                    usv = Child("usv", usv_argv, logs / "usv.log", cpus=emulator_cpus)
                     children.append(usv)
                     print(f"cduuf up: ground station ready (backend {ev.get('backend')}); USV emulators started (pid {usv.pid})",
                           file=sys.stderr)

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from cduuf_mav.cpu_layout import pin_current_thread, unpin_current_thread
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, lost_margins_m, mission_epoch_unix_s
@@ -102,6 +103,9 @@ class GcsSettings:
     prewarm_gap_s: float = 0.0003
     """The prewarm starts this long plus its own recent duration (the longest of the last
     ``PREWARM_HISTORY`` prewarms) before the tick, so that it ends just before the tick."""
+    loop_cpu: int | None = None
+    """Pin the control loop's thread to this CPU while the mission runs (``cduuf_mav.cpu_layout``;
+    ``cduuf up`` picks the last CPU and keeps the emulators off it). None: not pinned."""
     realtime_priority: int = 0
     """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
     CAP_SYS_NICE; silently not used otherwise). Off by default."""
@@ -432,10 +436,12 @@ class GroundStation:
         previous = sys.getswitchinterval()
         sys.setswitchinterval(self.settings.switch_interval_s)
         sched = _enter_realtime(self.settings.realtime_priority)
+        pinned = pin_current_thread(self.settings.loop_cpu)
         try:
             return self._run()
         finally:
             sys.setswitchinterval(previous)
+            unpin_current_thread(pinned)
             _leave_realtime(sched)
             if self.hub is not None:
                 self.hub.give_back()
