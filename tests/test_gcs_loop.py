@@ -1,7 +1,7 @@
 """The ground station's loop timing, in-process against real emulators over loopback: ticks
 triggered by the telemetry burst start right after the newest UAV sample arrives (kernel receive
-stamps) while keeping the nominal rate; clock-scheduled ticks start on their schedule.
-Ports 22700-22799."""
+stamps) while keeping the nominal rate, sleeping in the slot or, with the loop pinned to a CPU
+of its own, polling; clock-scheduled ticks start on their schedule. Ports 22700-22849."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cduuf_mav.config import load_config
+from cduuf_mav.cpu_layout import default_loop_cpu
 from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.zenoh_config import ZenohOptions
@@ -19,13 +20,13 @@ from gcs_procs import Proc
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 
-def _fly(tmp_path, port: int, trigger: str, mission_s: float = 5.0):
+def _fly(tmp_path, port: int, trigger: str, mission_s: float = 5.0, loop_cpu: int | None = None):
     sc = load_scenario("paper-sinusoid")
     cfg = load_config(overrides=sc.controller)
     zen = f"tcp/127.0.0.1:{port + 40}"
     fleet = f"tloop{port}"
     settings = GcsSettings(rate_hz=25.0, api_port_base=port, fleet=fleet, zenoh=ZenohOptions(connect=(zen,), listen=(zen,)),
-                           time_limit_s=mission_s, linger_s=1e9, tick_trigger=trigger)
+                           time_limit_s=mission_s, linger_s=1e9, tick_trigger=trigger, loop_cpu=loop_cpu)
     sitl = Proc(["sitl", "--scenario", "paper-sinusoid", "--api-remote-base", str(port), "--api-local-base", str(port + 20),
                  "--gcs-port", "0", "--log-level", "WARNING"], tmp_path / "sitl.log")
     usv = None
@@ -44,11 +45,17 @@ def _fly(tmp_path, port: int, trigger: str, mission_s: float = 5.0):
     start = np.array([t.start for t in tm])
     sched = np.array([t.scheduled for t in tm])
     wait = start - np.array([t.newest_arrival for t in tm])
-    return settings, start, sched, wait, outcome
+    return settings, start, sched, wait, outcome, station.slot_spin
 
 
-def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path):
-    settings, start, sched, wait, outcome = _fly(tmp_path, 22700, "telemetry")
+@pytest.mark.parametrize("pinned", [False, True], ids=["sleeping", "pinned-polling"])
+def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path, pinned):
+    loop_cpu = default_loop_cpu() if pinned else None
+    if pinned and loop_cpu is None:
+        pytest.skip("needs >= 2 CPUs")
+    settings, start, sched, wait, outcome, spun = _fly(tmp_path, 22800 if pinned else 22700, "telemetry",
+                                                       loop_cpu=loop_cpu)
+    assert spun is pinned  # auto: poll in the slot only on a CPU of its own
     assert outcome.fallback_counts == {}
     n = len(start)
     assert n >= 0.9 * 5.0 * 25.0
@@ -65,7 +72,7 @@ def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path):
 
 
 def test_clock_ticks_start_on_schedule(tmp_path):
-    settings, start, sched, wait, outcome = _fly(tmp_path, 22750, "clock")
+    settings, start, sched, wait, outcome, _ = _fly(tmp_path, 22750, "clock")
     assert outcome.fallback_counts == {}
     late = start - sched
     assert np.median(np.abs(late)) < 5e-4 and np.all(late > -1e-4), np.percentile(late, [5, 50, 95])

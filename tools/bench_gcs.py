@@ -86,7 +86,7 @@ def _stop(p: subprocess.Popen) -> None:
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
         prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0,
-        pin: bool = True) -> dict:
+        pin: bool = True, spin: bool | None = None) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -112,7 +112,8 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
                            switch_interval_s=switch_interval_s,
                            prewarm=prewarm, tick_trigger=tick_trigger,
                            prewarm_gap_s=GcsSettings.prewarm_gap_s if prewarm_gap_s is None else prewarm_gap_s,
-                           realtime_priority=rt_priority, loop_cpu=loop_cpu)  # fly the whole time limit
+                           realtime_priority=rt_priority, loop_cpu=loop_cpu,
+                           trigger_spin=spin)  # fly the whole time limit
     recorder = None
     if record:
         from cduuf_mav.recording import Recorder
@@ -172,7 +173,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "scenario": scenario_name, "recording": record, "prewarm": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "prewarm": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "spin": station.slot_spin, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -223,11 +224,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the loop thread under SCHED_FIFO priority N (needs root / CAP_SYS_NICE; default 0: off)")
     ap.add_argument("--no-pin", action="store_true",
                     help="no CPU layout (default, as cduuf up: the loop thread on the last CPU, the emulators on the others)")
+    ap.add_argument("--trigger-spin", choices=("auto", "on", "off"), default="auto",
+                    help="poll without sleeping in the trigger's slot (auto, as the ground station: when the loop is pinned)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
     res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval,
               args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger, args.replay_gap, args.rt_priority,
-              pin=not args.no_pin)
+              pin=not args.no_pin, spin={"auto": None, "on": True, "off": False}[args.trigger_spin])
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -235,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
-          f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}")
+          f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}, "
+          f"slot {'spinning' if res['spin'] else 'sleeping'}")
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),

@@ -120,12 +120,12 @@ class GcsSettings:
     always run on the clock (no kernel receive stamps there)."""
     trigger_early_s: float = 0.003
     trigger_late_s: float = 0.003
-    trigger_spin: bool = False
+    trigger_spin: bool | None = None
     """Telemetry-triggered ticks: poll the sockets without sleeping while waiting for the burst
-    (the slot is at most trigger_early_s + trigger_late_s) instead of sleeping in select. Off by
-    default: on a 2-core machine shared with the emulators the spinning core delays their bursts
-    (measured: in 2 of 8 runs a quarter of the bursts left 4-5 ms late, so the slot missed them;
-    sleeping: 0 of 4 runs, the wake-up costs ~0.1-0.2 ms)."""
+    (the slot is at most trigger_early_s + trigger_late_s) instead of sleeping in select. None
+    (default): spin only when the loop has a CPU of its own (``loop_cpu`` set and the pin
+    granted, as ``cduuf up`` does): on a CPU shared with the emulators the spinning delayed their bursts (measured: in 2
+    of 8 runs a quarter of the bursts left 4-5 ms late, so the slot missed them)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
@@ -272,6 +272,8 @@ class GroundStation:
         self.settings = settings
         self.on_event = on_event or (lambda e: None)
         self.recorder = recorder  # cduuf_mav.recording Recorder (frames, USV samples, ticks) or None
+        self.loop_pinned = False  # the loop thread has a CPU of its own (set while run() runs)
+        self.slot_spin = False  # the last run polled without sleeping in the trigger's slots
         self.n_uav, self.n_usv = len(scenario.uavs), len(scenario.usvs)
         self.uav_ids = tuple(range(1, self.n_uav + 1))
         self.usv_ids = tuple(range(1, self.n_usv + 1))
@@ -437,11 +439,13 @@ class GroundStation:
         sys.setswitchinterval(self.settings.switch_interval_s)
         sched = _enter_realtime(self.settings.realtime_priority)
         pinned = pin_current_thread(self.settings.loop_cpu)
+        self.loop_pinned = pinned is not None
         try:
             return self._run()
         finally:
             sys.setswitchinterval(previous)
             unpin_current_thread(pinned)
+            self.loop_pinned = False
             _leave_realtime(sched)
             if self.hub is not None:
                 self.hub.give_back()
@@ -494,6 +498,7 @@ class GroundStation:
         gc_was_enabled = gc.isenabled()
         warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
         opens = deadline = 0.0
+        spin = self.slot_spin = s.trigger_spin if s.trigger_spin is not None else self.loop_pinned
 
         def burst_in() -> bool:
             """Every live UAV whose next sample is due within the slot (last arrival + its
@@ -536,7 +541,7 @@ class GroundStation:
                 deadline = scheduled + s.trigger_late_s
                 while time.perf_counter() < opens:
                     pass
-                if not burst_in() and hub.pump_until(deadline, self.stop_event, ready=burst_in, spin=s.trigger_spin):
+                if not burst_in() and hub.pump_until(deadline, self.stop_event, ready=burst_in, spin=spin):
                     reason = "stopped"
                     break
             else:
