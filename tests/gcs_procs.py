@@ -20,13 +20,16 @@ PY = [sys.executable, "-m", "cduuf_mav.cli"]
 class Proc:
     """A ``cduuf`` child in its own process group, output to ``log``."""
 
-    def __init__(self, args: list[str], log: Path, stdout_pipe: bool = False) -> None:
+    def __init__(self, args: list[str], log: Path, stdout_pipe: bool = False, cpus: set[int] | None = None) -> None:
+        """``cpus``: the CPUs the child may run on (None: all), as ``cduuf up`` lays out the stack."""
+        from cduuf_mav.cpu_layout import restrict_self
+
         self.args = args
         self.log_path = log
         self._log = open(log, "wb")  # noqa: SIM115
         self.p = subprocess.Popen(PY + args, stdin=subprocess.DEVNULL,
                                   stdout=subprocess.PIPE if stdout_pipe else self._log, stderr=self._log,
-                                  start_new_session=True)
+                                  start_new_session=True, preexec_fn=(lambda: restrict_self(cpus)) if cpus else None)
 
     @property
     def pid(self) -> int:

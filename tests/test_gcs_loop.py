@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cduuf_mav.config import load_config
-from cduuf_mav.cpu_layout import default_loop_cpu
+from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu
 from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.zenoh_config import ZenohOptions
@@ -27,14 +27,15 @@ def _fly(tmp_path, port: int, trigger: str, mission_s: float = 5.0, loop_cpu: in
     fleet = f"tloop{port}"
     settings = GcsSettings(rate_hz=25.0, api_port_base=port, fleet=fleet, zenoh=ZenohOptions(connect=(zen,), listen=(zen,)),
                            time_limit_s=mission_s, linger_s=1e9, tick_trigger=trigger, loop_cpu=loop_cpu)
+    others = cpus_except(loop_cpu)  # pinned: the emulators on the other CPUs, as cduuf up runs them
     sitl = Proc(["sitl", "--scenario", "paper-sinusoid", "--api-remote-base", str(port), "--api-local-base", str(port + 20),
-                 "--gcs-port", "0", "--log-level", "WARNING"], tmp_path / "sitl.log")
+                 "--gcs-port", "0", "--log-level", "WARNING"], tmp_path / "sitl.log", cpus=others)
     usv = None
     station = GroundStation(sc, cfg, settings)
     try:
         station.setup()
         usv = Proc(["usv", "--scenario", "paper-sinusoid", "--fleet", fleet, "--epoch", repr(time.time()),
-                    "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log")
+                    "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log", cpus=others)
         outcome = station.run()
     finally:
         station.close()
@@ -58,7 +59,9 @@ def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path, pinned):
     assert spun is pinned  # auto: poll in the slot only on a CPU of its own
     assert outcome.fallback_counts == {}
     n = len(start)
-    assert n >= 0.9 * 5.0 * 25.0
+    # no slot skipped over the loop's span (the mission clock starts with the USVs' emulator,
+    # which under load comes up a second or so before the loop's first tick)
+    assert n >= 50 and n >= 0.95 * (start[-1] - start[0]) * 25.0, (n, start[-1] - start[0])
     # the nominal rate holds on average (the phase follows the bursts, the period does not drift)
     mean_period = (start[-1] - start[10]) / (n - 11)
     assert mean_period == pytest.approx(0.04, rel=0.02)
