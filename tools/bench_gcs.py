@@ -238,8 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
-          f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}, "
-          f"slot {'spinning' if res['spin'] else 'sleeping'}")
+          f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}"
+          + (f", slot {'spinning' if res['spin'] else 'sleeping'}" if res["tick_trigger"] == "telemetry" else ""))
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),
