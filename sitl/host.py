@@ -3,12 +3,13 @@
 ``Host`` owns the nodes (``sitl.mavlink_node.MavlinkNode``), waits on all their sockets at once,
 steps every vehicle at ``physics_hz`` (default 100 Hz, fixed steps ``dt = 1 / physics_hz``) and
 sends telemetry when due: after the step nearest each stream's due time, stamped with that step's
-time, on stream grids anchored at the host's start (every vehicle's 50 Hz position stream leaves
-on the same step, every second step: one burst, exactly 20 ms apart whatever the loop's wake-up
-jitter; status streams one step later, so they do not ride in that burst). Vehicle time is ``sim_t`` = wall time since ``t0``: a late loop catches
-up (``MAX_CATCHUP`` fixed steps, then coarser exact steps), and only a stall longer than
-``MAX_BACKLOG_S`` jumps the clock (counted in ``overruns``), so timeouts such as COM_OF_LOSS_T
-always run on the same clock as the setpoint stamps. Run it in the foreground (``run()``) or in a thread (``start()`` / ``stop()``, or as a
+time, on stream grids anchored at the host's start (every vehicle's 50 Hz position stream leaves on
+the same step, every second step: one burst, exactly 20 ms apart whatever the loop's wake-up
+jitter; status streams one step later, so they do not ride in that burst). Vehicle time is
+``sim_t`` = wall time since ``t0``: a late loop catches up (``MAX_CATCHUP`` fixed steps, then
+coarser exact steps), and only a stall longer than ``MAX_BACKLOG_S`` jumps the clock (counted in
+``overruns``), so timeouts such as COM_OF_LOSS_T always run on the same clock as the setpoint
+stamps. Run it in the foreground (``run()``) or in a thread (``start()`` / ``stop()``, or as a
 context manager) from a test.
 
 Convenience constructors: ``uav_config`` (PX4 port convention for instance i), ``start_uavs``,

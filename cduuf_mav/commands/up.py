@@ -188,8 +188,8 @@ def main(argv: list[str]) -> int:
         gcs_argv.append("--no-align")
     gcs_argv += ["--tick-trigger", args.tick_trigger]
     loop_cpu = None if args.no_pin else default_loop_cpu()
-    emulator_cpus = cpus_except(loop_cpu)
-    if loop_cpu is not None and emulator_cpus is not None:
+    emulator_cpus = cpus_except(loop_cpu)  # None: no layout (one CPU, or --no-pin)
+    if emulator_cpus is not None:
         gcs_argv += ["--loop-cpu", str(loop_cpu)]
     if args.no_figures:
         gcs_argv.append("--no-figures")

@@ -124,8 +124,9 @@ class GcsSettings:
     """Telemetry-triggered ticks: poll the sockets without sleeping while waiting for the burst
     (the slot is at most trigger_early_s + trigger_late_s) instead of sleeping in select. None
     (default): spin only when the loop has a CPU of its own (``loop_cpu`` set and the pin
-    granted, as ``cduuf up`` does): on a CPU shared with the emulators the spinning delayed their bursts (measured: in 2
-    of 8 runs a quarter of the bursts left 4-5 ms late, so the slot missed them)."""
+    granted, as ``cduuf up`` does): on a CPU shared with the emulators the spinning delayed
+    their bursts (measured: in 2 of 8 runs a quarter of the bursts left 4-5 ms late, so the slot
+    missed them)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
@@ -272,7 +273,6 @@ class GroundStation:
         self.settings = settings
         self.on_event = on_event or (lambda e: None)
         self.recorder = recorder  # cduuf_mav.recording Recorder (frames, USV samples, ticks) or None
-        self.loop_pinned = False  # the loop thread has a CPU of its own (set while run() runs)
         self.slot_spin = False  # the last run polled without sleeping in the trigger's slots
         self.n_uav, self.n_usv = len(scenario.uavs), len(scenario.usvs)
         self.uav_ids = tuple(range(1, self.n_uav + 1))
@@ -439,13 +439,13 @@ class GroundStation:
         sys.setswitchinterval(self.settings.switch_interval_s)
         sched = _enter_realtime(self.settings.realtime_priority)
         pinned = pin_current_thread(self.settings.loop_cpu)
-        self.loop_pinned = pinned is not None
+        spin = self.settings.trigger_spin
+        self.slot_spin = spin if spin is not None else pinned is not None  # auto: on a CPU of its own
         try:
             return self._run()
         finally:
             sys.setswitchinterval(previous)
             unpin_current_thread(pinned)
-            self.loop_pinned = False
             _leave_realtime(sched)
             if self.hub is not None:
                 self.hub.give_back()
@@ -498,7 +498,7 @@ class GroundStation:
         gc_was_enabled = gc.isenabled()
         warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
         opens = deadline = 0.0
-        spin = self.slot_spin = s.trigger_spin if s.trigger_spin is not None else self.loop_pinned
+        spin = self.slot_spin
 
         def burst_in() -> bool:
             """Every live UAV whose next sample is due within the slot (last arrival + its
