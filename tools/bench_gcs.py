@@ -56,6 +56,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cduuf_mav.commands.gcs import DEFAULT_RATE_HZ  # noqa: E402
+from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self  # noqa: E402
 
 
 def stats_ms(x: np.ndarray) -> dict[str, float]:
@@ -64,8 +65,6 @@ def stats_ms(x: np.ndarray) -> dict[str, float]:
 
 
 def _child(argv: list[str], log: Path, cpus: set[int] | None = None) -> subprocess.Popen:
-    from cduuf_mav.cpu_layout import restrict_self
-
     fh = open(log, "wb")  # noqa: SIM115 - lives as long as the child
     return subprocess.Popen([sys.executable, "-m", "cduuf_mav.cli", *argv], stdout=fh, stderr=fh,
                             stdin=subprocess.DEVNULL, start_new_session=True,
@@ -97,8 +96,6 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     fleet = f"bench{port}"
     zen = f"tcp/127.0.0.1:{port + 40}"
     logs = Path(tempfile.mkdtemp(prefix="bench_gcs_"))
-    from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu
-
     loop_cpu = default_loop_cpu() if pin else None  # as cduuf up lays the stack out
     emulator_cpus = cpus_except(loop_cpu)
     if emulator_cpus is None:
