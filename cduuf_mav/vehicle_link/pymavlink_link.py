@@ -314,28 +314,21 @@ class PymavlinkLink(VehicleLink):
         sock = self._sock
         if sock is None or self._closed:
             return
-        if not self._kernel_stamps:
-            for _ in range(_RX_BATCH):
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    return
-                except OSError:
-                    return
-                self._process(data, addr, time.perf_counter(), time.time())
-            return
-        # arrival = the kernel's receive time, not when this drain ran (a datagram can wait in
-        # the socket buffer while a tick or a prewarm runs); mapped to perf_counter through one
-        # (time.time, perf_counter) pair per drain
+        # arrival = the kernel's receive time where it gives one, not when this drain ran (a
+        # datagram can wait in the socket buffer while a tick or a prewarm runs); mapped to
+        # perf_counter through one (time.time, perf_counter) pair per drain
+        stamps = self._kernel_stamps
         mono_minus_unix = time.perf_counter() - time.time()
         for _ in range(_RX_BATCH):
             try:
-                data, anc, _flags, addr = sock.recvmsg(65535, _CMSG_SPACE)
-            except (BlockingIOError, InterruptedError):
+                if stamps:
+                    data, anc, _flags, addr = sock.recvmsg(65535, _CMSG_SPACE)
+                else:
+                    data, addr = sock.recvfrom(65535)
+                    anc = ()
+            except OSError:  # nothing pending (BlockingIOError), or an ICMP error reported on the socket
                 return
-            except OSError:
-                return
-            t_unix = _kernel_stamp(anc)
+            t_unix = _kernel_stamp(anc) if anc else None
             if t_unix is None:
                 t_mono = time.perf_counter()
                 t_unix = t_mono - mono_minus_unix
