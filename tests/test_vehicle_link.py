@@ -273,15 +273,21 @@ def test_sample_arrival_is_the_kernels_receive_time(tmp_path):
         hub.take()
         hub.pump_until(time.perf_counter() + 0.05)  # drain what is there
         n0 = link.samples_received
+        arrivals: list[float] = []
+        offer = link._offer_sample
+        link._offer_sample = lambda smp: (arrivals.append(smp.t_recv_mono_s), offer(smp))
         t_quiet = time.perf_counter()
         time.sleep(0.12)  # 50 Hz telemetry: ~6 samples wait in the kernel's buffer
         t_read = time.perf_counter()
         hub.poll()
         assert link.samples_received - n0 >= 3
-        smp = link.latest_sample()
-        # the newest arrived before the read began, after the quiet period started
-        assert t_quiet < smp.t_recv_mono_s < t_read, (t_quiet, smp.t_recv_mono_s, t_read)
-        assert t_read - smp.t_recv_mono_s < 0.05  # it is the newest, ~20 ms apart
+        # every sample read by that one poll keeps its arrival time: after the quiet period began,
+        # in order, ~20 ms apart, the first ~0.1 s before the read (a read-time stamp would put all
+        # of them at or after t_read; the newest may have come during the poll itself)
+        assert len(arrivals) >= 3
+        assert t_quiet < arrivals[0] < t_read - 0.06, (t_quiet, arrivals, t_read)
+        assert all(0.005 < b - a < 0.05 for a, b in zip(arrivals, arrivals[1:])), np.diff(arrivals)
+        assert link.latest_sample().t_recv_mono_s == arrivals[-1]
     finally:
         hub.give_back()
         link.close()
