@@ -29,11 +29,11 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
-from cduuf_mav.frames import Datum, geodetic_to_enu, ned_to_enu_scalar  # noqa: E402
-from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode, usv_state_key  # noqa: E402
+from cduuf_mav.frames import Datum, geodetic_to_enu, ned_to_enu_scalar
+from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode, usv_state_key
 
 log = logging.getLogger(__name__)
 

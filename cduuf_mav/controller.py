@@ -231,7 +231,7 @@ class Controller:
                 warm(prob)
             zero_u = np.zeros((prob.n_a, 3))
             prob.max_violation(zero_u, np.zeros((prob.n_a, prob.n_s)), np.zeros((prob.n_s, prob.n_a)))
-        except Exception:  # noqa: BLE001 - warming is optional
+        except Exception:  # warming is optional
             log.debug("prewarm skipped", exc_info=True)
 
     # ---- the tick --------------------------------------------------------------------------------
@@ -326,7 +326,7 @@ class Controller:
                     message=message, counters=dict(self.counters),
                 ),
             )
-        except Exception as exc:  # noqa: BLE001 - the control loop must never see an exception
+        except Exception as exc:  # the control loop must never see an exception
             log.exception("control tick failed")
             return self._fallback(snap, "error", f"{type(exc).__name__}: {exc}", t0, solver_time)
 
@@ -357,7 +357,7 @@ class Controller:
                 # brake if the QP solver fails or raises
                 try:
                     safe = safety_command(prob, u)
-                except Exception:  # noqa: BLE001 - keep the brake computed above
+                except Exception:  # keep the brake computed above
                     log.exception("safety QP failed")
                     safe = None
                 if safe is not None:

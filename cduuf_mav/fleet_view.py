@@ -294,7 +294,7 @@ class FleetView:
             except Exception as exc:  # noqa: BLE001 - session may already be closed
                 log.debug("undeclare failed: %s", exc)
 
-    def __enter__(self) -> "FleetView":
+    def __enter__(self) -> FleetView:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -14,10 +14,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from cduuf_mav.results import Trajectory  # noqa: E402
+from cduuf_mav.results import Trajectory
 
 _UAV_COLORS = plt.get_cmap("tab10")
 

@@ -50,7 +50,7 @@ class ZenohOptions:
     overrides: tuple[tuple[str, str], ...] = field(default_factory=tuple)
 
     @classmethod
-    def loopback(cls, port: int, *, listen: bool = True, extra_connect: Sequence[int] = ()) -> "ZenohOptions":
+    def loopback(cls, port: int, *, listen: bool = True, extra_connect: Sequence[int] = ()) -> ZenohOptions:
         """Explicit loopback options on ``port`` (tests, tools): listen on it (when ``listen``),
         or only connect to it, plus connect to ``extra_connect`` ports."""
         ep = f"tcp/127.0.0.1:{int(port)}"
@@ -58,7 +58,7 @@ class ZenohOptions:
         return cls(connect=conn, listen=(ep, EPHEMERAL_LOOPBACK) if listen else (EPHEMERAL_LOOPBACK,))
 
     @classmethod
-    def rendezvous(cls, port: int) -> "ZenohOptions":
+    def rendezvous(cls, port: int) -> ZenohOptions:
         """The one-machine default convention on another port: listen on ``port`` if free (else
         only on an ephemeral port) and connect to it."""
         ep = f"tcp/127.0.0.1:{int(port)}"

@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 from cduuf_mav.paths import UsvPath
 from sitl.boat import Boat
 from sitl.mavlink_node import LinkSpec, MavlinkNode
-from sitl.telemetry import API_RATES_HZ, BOAT_RATES_HZ, GCS_RATES_HZ, rates_with
 from sitl.params import ParamStore
+from sitl.telemetry import API_RATES_HZ, BOAT_RATES_HZ, GCS_RATES_HZ, rates_with
 from sitl.vehicle import Disturbance, Vehicle
 
 log = logging.getLogger("sitl")
@@ -217,7 +217,7 @@ class Host:
     def _run_logged(self) -> None:
         try:
             self.run()
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.exception("sitl host loop crashed")
             raise
 

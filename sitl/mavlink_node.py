@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as ml  # noqa: E402
+from pymavlink.dialects.v20 import common as ml
 
-from cduuf_mav.frames import LocalTangentPlane  # noqa: E402
-from sitl.params import INT32, ParamError, ParamStore  # noqa: E402
-from sitl.px4_modes import FlightMode, mode_from_do_set_mode  # noqa: E402
-from sitl.telemetry import (  # noqa: E402,F401  (rates and UID_PREFIX re-exported)
+from cduuf_mav.frames import LocalTangentPlane
+from sitl.params import INT32, ParamError, ParamStore
+from sitl.px4_modes import FlightMode, mode_from_do_set_mode
+from sitl.telemetry import (  # the rates and UID_PREFIX are re-exported (__all__)
     API_RATES_HZ,
     BOAT_RATES_HZ,
     GCS_RATES_HZ,
@@ -42,7 +42,7 @@ from sitl.telemetry import (  # noqa: E402,F401  (rates and UID_PREFIX re-export
     autopilot_version,
     rates_with,
 )
-from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, SetpointError, setpoint_from_ned  # noqa: E402
+from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, SetpointError, setpoint_from_ned
 
 __all__ = ["API_RATES_HZ", "BOAT_RATES_HZ", "GCS_RATES_HZ", "UID_PREFIX", "REJECT_KINDS", "Link", "LinkSpec",
            "MavlinkNode", "rates_with"]
@@ -274,7 +274,7 @@ class MavlinkNode:
             self.counters["rx_frames"] += 1
             try:
                 self._handle(link, msg, addr, now)
-            except Exception:  # noqa: BLE001 - a handler bug must not stop the vehicle
+            except Exception:  # a handler bug must not stop the vehicle
                 log.exception("sysid %d: error handling %s", self.sysid, msg.get_type())
                 self._reject("bad_command", now)
 

@@ -11,9 +11,9 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as ml  # noqa: E402
+from pymavlink.dialects.v20 import common as ml
 
-from sitl.vehicle import GRAVITY, LANDED_ON_GROUND  # noqa: E402
+from sitl.vehicle import GRAVITY, LANDED_ON_GROUND
 
 if TYPE_CHECKING:
     from sitl.mavlink_node import Link, MavlinkNode

@@ -199,7 +199,7 @@ class UsvEmulator:
                 pass
         self._pubs.clear()
 
-    def __enter__(self) -> "UsvEmulator":
+    def __enter__(self) -> UsvEmulator:
         return self
 
     def __exit__(self, *exc: object) -> None:

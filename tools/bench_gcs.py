@@ -55,8 +55,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cduuf_mav.commands.gcs import DEFAULT_RATE_HZ  # noqa: E402
-from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self  # noqa: E402
+from cduuf_mav.commands.gcs import DEFAULT_RATE_HZ
+from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self
 
 
 def stats_ms(x: np.ndarray) -> dict[str, float]:

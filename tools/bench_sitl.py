@@ -30,7 +30,7 @@ import sys
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as ml  # noqa: E402
+from pymavlink.dialects.v20 import common as ml
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 

@@ -155,7 +155,14 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.gcs.snapshot import StaleRules
-    from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, explicit_fleet, summary_extras, write_vehicles_csv
+    from cduuf_mav.gcs.station import (
+        GcsError,
+        GcsSettings,
+        GroundStation,
+        explicit_fleet,
+        summary_extras,
+        write_vehicles_csv,
+    )
     from cduuf_mav.gcs.touchdown import TouchdownRules
     from cduuf_mav.results import format_summary, summarize, write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario

@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from cduuf_mav.cpu_layout import pin_current_thread, unpin_current_thread
 from cduuf_mav.config import ControllerConfig
+from cduuf_mav.cpu_layout import pin_current_thread, unpin_current_thread
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, lost_margins_m, mission_epoch_unix_s
 from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules

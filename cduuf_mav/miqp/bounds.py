@@ -134,7 +134,7 @@ def refined_lower_bounds(prob: TickProblem, iters: int = 4) -> np.ndarray:
     lb, ub = prob.u_bounds()
     b, rhs = prob.clf_b, prob.clf_rhs  # (n_a, n_s, 3), (n_a, n_s)
     mt = np.asarray(prob.m, dtype=float).T  # (n_a, m)
-    l, dmax = prob.l_slack, prob.delta_max
+    l, dmax = prob.l_slack, prob.delta_max  # noqa: E741 - the paper's slack weight l, as in the docstring
     t_max = min(dmax / prob.kappa if n_s > 1 else dmax, prob.matched_slack_cap, dmax)
     eye = np.eye(n_s, dtype=bool)
     priced = (mt[:, None, :] > 0) & ~eye[None, :, :]  # (i, j, m): other compatible USVs

@@ -15,11 +15,12 @@ import os
 import platform
 import subprocess
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from importlib import metadata as _md
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from cduuf_mav.fleet import FeatureRule
 
@@ -97,7 +98,7 @@ def versions() -> dict[str, str]:
 
 
 def utc_iso(t_unix_s: float) -> str:
-    return datetime.fromtimestamp(t_unix_s, tz=timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return datetime.fromtimestamp(t_unix_s, tz=UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 @dataclass

@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Mapping, Sequence
+from typing import Any, BinaryIO
 
 import msgspec
 import numpy as np
@@ -289,7 +290,7 @@ class McapLogWriter:
 
     def __init__(self, path: str | Path, chunk_size: int = 1 << 18, compression: str = "zstd") -> None:
         self.path = Path(path)
-        self._f: BinaryIO = open(self.path, "wb")
+        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - the writer owns it; closed in close()
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._w = Writer(self._f, chunk_size=chunk_size, compression=comp)
         self._w.start(profile="", library="cduuf-mav recording")

@@ -19,16 +19,25 @@ import logging
 import threading
 import time
 from collections import Counter, deque
-from datetime import datetime, timezone
+from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import msgspec
 
 from cduuf_mav.fleet import PAPER_FEATURES, FeatureRule, FleetSnapshot, TickResult
 from cduuf_mav.recording import mcap_log
 from cduuf_mav.recording.manifest import (
-    MANIFEST, MCAP, TLOG, Manifest, RecordingError, config_dict, jsonable, versions, write_manifest,
+    MANIFEST,
+    MCAP,
+    TLOG,
+    Manifest,
+    RecordingError,
+    config_dict,
+    jsonable,
+    versions,
+    write_manifest,
 )
 from cduuf_mav.recording.tlog import TlogWriter
 
@@ -40,7 +49,7 @@ _MAV, _MSG = 0, 1
 
 def default_folder(root: str | Path, scenario_name: str, t_unix_s: float | None = None) -> Path:
     """``root/<scenario>-YYYYmmddTHHMMSSZ`` (a suffix ``-2``, ``-3`` ... if it exists)."""
-    stamp = datetime.fromtimestamp(time.time() if t_unix_s is None else t_unix_s, tz=timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = datetime.fromtimestamp(time.time() if t_unix_s is None else t_unix_s, tz=UTC).strftime("%Y%m%dT%H%M%SZ")
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in (Path(scenario_name).stem or "run"))
     base = Path(root) / f"{safe}-{stamp}"
     cand, k = base, 2
@@ -323,7 +332,7 @@ class Recorder:
             self._fail("manifest", exc)
         return self.stats
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc: object) -> None:

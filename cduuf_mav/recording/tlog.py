@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import struct
 from collections import Counter, deque
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Iterable, Iterator, Literal
+from typing import BinaryIO, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 from pymavlink.generator.mavcrc import x25crc
@@ -37,7 +38,7 @@ IssueKind = Literal[
 class TlogError(ValueError):
     """A ``.tlog`` that cannot be read as asked. ``result`` holds what could be read."""
 
-    def __init__(self, message: str, result: "TlogReadResult | None" = None) -> None:
+    def __init__(self, message: str, result: TlogReadResult | None = None) -> None:
         super().__init__(message)
         self.result = result
 
@@ -128,7 +129,7 @@ class TlogWriter:
 
     def __init__(self, path: str | Path, buffer_bytes: int = 1 << 16) -> None:
         self.path = Path(path)
-        self._f: BinaryIO = open(self.path, "ab", buffering=buffer_bytes)
+        self._f: BinaryIO = open(self.path, "ab", buffering=buffer_bytes)  # noqa: SIM115 - the writer owns it; closed in close()
         self.frames_written = 0
         self.junk_bytes = 0
 
@@ -152,7 +153,7 @@ class TlogWriter:
         if not self._f.closed:
             self._f.close()
 
-    def __enter__(self) -> "TlogWriter":
+    def __enter__(self) -> TlogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

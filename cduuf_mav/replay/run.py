@@ -6,15 +6,21 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from cduuf_mav.fleet import FeatureRule
 from cduuf_mav.replay.engine import (
-    DEFAULT_SETPOINT_TOL_MPS2, DEFAULT_WARMUP_TICKS, ReplayReport, load_recording, recorded_config, replay_inputs,
+    DEFAULT_SETPOINT_TOL_MPS2,
+    DEFAULT_WARMUP_TICKS,
+    ReplayReport,
+    load_recording,
+    recorded_config,
+    replay_inputs,
     replay_parallel,
 )
 

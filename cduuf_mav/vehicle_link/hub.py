@@ -178,7 +178,7 @@ class LinkHub:
                 continue
             try:
                 client._drain()
-            except Exception:  # noqa: BLE001 - one bad client never stops the others
+            except Exception:  # one bad client never stops the others
                 log.exception("hub: drain of %r failed", client)
 
     def _run_service(self, now: float) -> None:
@@ -186,7 +186,7 @@ class LinkHub:
         for client in self._clients:
             try:
                 client._service(now)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 log.exception("hub: service of %r failed", client)
 
     def _thread_loop(self) -> None:

@@ -42,7 +42,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
-from cduuf_mav.vehicle_link.hub import LinkHub
 from cduuf_mav.vehicle_link.base import (
     DEFAULT_STREAM_PERIOD_S,
     CommandDenied,
@@ -54,6 +53,7 @@ from cduuf_mav.vehicle_link.base import (
     VehicleStatus,
     hold_accel_enu,
 )
+from cduuf_mav.vehicle_link.hub import LinkHub
 
 ACCEL_TYPE_MASK = 3135
 """SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, velocity, yaw, yaw rate (MAVSDK's)."""
