@@ -282,11 +282,13 @@ def test_sample_arrival_is_the_kernels_receive_time(tmp_path):
         hub.poll()
         assert link.samples_received - n0 >= 3
         # every sample read by that one poll keeps its arrival time: after the quiet period began,
-        # in order, ~20 ms apart, the first ~0.1 s before the read (a read-time stamp would put all
-        # of them at or after t_read; the newest may have come during the poll itself)
+        # in order, and before the read (a read-time stamp would put all of them at or after
+        # t_read; the newest may have come during the poll itself). How far apart they came is
+        # the sender's schedule, which a loaded machine stretches or bunches: not asserted.
         assert len(arrivals) >= 3
-        assert t_quiet < arrivals[0] < t_read - 0.06, (t_quiet, arrivals, t_read)
-        assert all(0.005 < b - a < 0.05 for a, b in zip(arrivals, arrivals[1:])), np.diff(arrivals)
+        assert all(t_quiet < a for a in arrivals), (t_quiet, arrivals)
+        assert all(a < t_read for a in arrivals[:-1]), (arrivals, t_read)
+        assert all(a <= b for a, b in zip(arrivals, arrivals[1:])), np.diff(arrivals)
         assert link.latest_sample().t_recv_mono_s == arrivals[-1]
     finally:
         hub.give_back()

@@ -190,6 +190,12 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         "prewarm": stats_ms(np.array([t.prewarm_s for t in tm if t.prewarm_s > 0])) if any(t.prewarm_s > 0 for t in tm) else None,
         "tick_waited": stats_ms((sent - start) - cpu),
         "overruns": int(np.sum(start - sched > period)),
+        "mean_period_ms": float((start[-1] - start[0]) / (len(tm) - 1) * 1e3) if len(tm) > 1 else None,
+        # telemetry trigger: ticks that started inside the slot, before the deadline, on a sample
+        # that arrived since the slot opened (the burst caught), and ticks before the slot opened
+        "in_slot_fraction": float(np.mean((start < sched + settings.trigger_late_s)
+                                          & (arrival >= sched - settings.trigger_early_s))) if len(tm) else None,
+        "before_slot": int(np.sum(start < sched - (settings.trigger_early_s if tick_trigger == "telemetry" and link == "pymavlink" else 0.0) - 1e-6)),
         "landed": len(outcome.touchdowns),
         "load": os.getloadavg()[0],
         "cpus": os.cpu_count(),
@@ -237,6 +243,11 @@ def main(argv: list[str] | None = None) -> int:
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
           f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}"
           + (f", slot {'spinning' if res['spin'] else 'sleeping'}" if res["tick_trigger"] == "telemetry" else ""))
+    if res["mean_period_ms"] is not None:
+        print(f"mean period {res['mean_period_ms']:.3f} ms (nominal {1e3 / res['rate_hz']:g}), "
+              f"ticks before their slot opened {res['before_slot']}"
+              + (f", ticks on the burst (in the slot, before its deadline) {100 * res['in_slot_fraction']:.1f} %"
+                 if res["tick_trigger"] == "telemetry" else ""))
     print(f"{'ms':<34}{'median':>9}{'p95':>9}{'max':>9}")
     rows = [("tick start jitter", "jitter"), ("|period - nominal|", "period_error"),
             ("latency arrival -> send", "latency"), ("  wait (arrival -> tick start)", "wait"),

@@ -212,6 +212,22 @@ def telemetry_phase_s(age_s: float, intervals_s: Sequence[float], period_s: floa
     return (age_s + 0.5 * step) % step - 0.5 * step
 
 
+def burst_complete(links: Sequence[VehicleLink], opens: float, deadline: float) -> bool:
+    """Telemetry-triggered ticks: True when every live UAV whose next sample is due within the
+    slot (its last arrival plus its smoothed arrival interval <= ``deadline``; perf_counter s)
+    has a sample that arrived at or after ``opens``. UAVs with no sample yet, a dead link, or
+    whose telemetry phase falls outside the slot are not waited for; a live UAV whose arrival
+    interval is still unknown (NaN) is."""
+    for ln in links:
+        smp = ln.latest_sample()
+        if smp is None or smp.t_recv_mono_s >= opens or not ln.link_alive():
+            continue
+        step = ln.arrival_interval_s
+        if not step == step or smp.t_recv_mono_s + step <= deadline:  # unknown interval: wait
+            return False
+    return True
+
+
 def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
               frame_hook: Any = None, hub: Any = None) -> VehicleLink:
     """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
@@ -501,17 +517,7 @@ class GroundStation:
         spin = self.slot_spin
 
         def burst_in() -> bool:
-            """Every live UAV whose next sample is due within the slot (last arrival + its
-            smoothed interval <= the deadline) has one that arrived since the slot opened; UAVs
-            whose telemetry phase falls outside the slot are not waited for."""
-            for ln in links:
-                smp = ln.latest_sample()
-                if smp is None or smp.t_recv_mono_s >= opens or not ln.link_alive():
-                    continue
-                step = ln.arrival_interval_s
-                if not step == step or smp.t_recv_mono_s + step <= deadline:  # unknown interval: wait
-                    return False
-            return True
+            return burst_complete(links, opens, deadline)
 
         while True:
             scheduled = t_start + k * period
