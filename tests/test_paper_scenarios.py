@@ -3,7 +3,9 @@ invariants from trajectory.csv-level data (the CSV each run writes, read back), 
 summary.
 
 Each (scenario, seed) is flown once by a real ``cduuf sim`` process (two at a time) in a
-module-scoped fixture; every assertion below reuses those runs.
+module-scoped fixture; every assertion below reuses those runs. The CBF runs cover the seeds the
+README states figures for (paper-circles 0..9, paper-sinusoid 0..23; ``tools/reproduce.py``
+regenerates those figures): 35 runs, about 2 s each here.
 """
 
 from __future__ import annotations
@@ -28,13 +30,18 @@ pytestmark = pytest.mark.timeout(600)
 
 SEEDS = (0, 1, 2, 3, 4)
 LANDED = ("paper-circles", "paper-sinusoid")
+# the README's sweeps: paper-circles seeds 0..9, paper-sinusoid 0..23 (SEEDS and these)
+MORE_SEEDS = {"paper-circles": tuple(range(5, 10)), "paper-sinusoid": tuple(range(5, 24))}
+PAPER_SEED = 19  # paper-sinusoid seed 19 flies the paper's assignments (README)
+PAPER_SINUSOID = [((4, 2, 3, 6, 5), 0.0, 2.98), ((3, 1, 2, 4, 5), 3.0, 30.0)]  # (assignment, t from, t to) s
+PAPER_CIRCLES_SEED = 5  # starts on the paper's {3,1,2,5,4}, settles on {1,2,3,5,4} (README)
 NOCBF = "paper-sinusoid-nocbf"
 NOCBF_SEED = 20  # a seed whose no-CBF run loses separation after the reassignment (like Fig. 7)
 FINAL_WINDOW_S = 2.0  # the landing error is the max over the final 2 s (NOTES: not the last tick)
 LANDING_TOL_M = 0.1
 FAILURE_T_S = 3.0  # USV-6's charging failure in paper-sinusoid
 D_MIN_M = 1.0
-RUN_TIMEOUT_S = 400.0  # one run; about 10-30 s on a loaded 2-core machine
+RUN_TIMEOUT_S = 400.0  # one run; about 2 s here (10-30 s at older commits), bound for a loaded machine
 
 
 def _cmd(name: str, seed: int, out: Path) -> list[str]:
@@ -56,8 +63,7 @@ def runs(tmp_path_factory):
     Each run is a real ``cduuf sim`` process (two at a time), so the assertions read exactly
     what the command writes."""
     folder = tmp_path_factory.mktemp("paper_runs")
-    jobs = [(n, s) for n in LANDED for s in SEEDS]
-    jobs += [(NOCBF, NOCBF_SEED), ("paper-sinusoid", NOCBF_SEED)]
+    jobs = list(dict.fromkeys(CASES + [(NOCBF, NOCBF_SEED)]))
     workers = max(1, min(2, os.cpu_count() or 1))
     pending = list(jobs)
     running: list[tuple[tuple[str, int], subprocess.Popen, float]] = []
@@ -85,7 +91,9 @@ def runs(tmp_path_factory):
     return out
 
 
-CASES = [(n, s) for n in LANDED for s in SEEDS] + [("paper-sinusoid", NOCBF_SEED)]  # every CBF run
+CASES = sorted({(n, s) for n in LANDED for s in (*SEEDS, *MORE_SEEDS[n])} | {("paper-sinusoid", NOCBF_SEED)})
+"""Every CBF run (default profile): paper-circles 0..9, paper-sinusoid 0..23."""
+SINUSOID_SEEDS = tuple(s for n, s in CASES if n == "paper-sinusoid")
 
 
 def _final_window_errors(tr) -> np.ndarray:
@@ -128,7 +136,7 @@ def test_at_most_one_uav_per_usv_at_every_tick(runs, name, seed):
         assert len(used) == len(set(used.tolist())), f"t = {tr.t_s[k]}: assignment {row.tolist()}"
 
 
-@pytest.mark.parametrize("seed", (*SEEDS, NOCBF_SEED))
+@pytest.mark.parametrize("seed", SINUSOID_SEEDS)
 def test_no_uav_on_usv6_after_its_failure(runs, seed):
     tr, _ = runs[("paper-sinusoid", seed)]
     after = tr.t_s >= FAILURE_T_S
@@ -175,3 +183,52 @@ def test_without_the_cbf_a_pair_loses_separation_that_the_cbf_keeps(runs):
     assert first is not None, f"no pair below D_min without the CBF (min {d_off})"
     assert first[0] > FAILURE_T_S, first
     assert d_on[0] >= D_MIN_M, d_on
+
+
+def _ticks(tr):
+    assert tr.ticks is not None and len(tr.ticks) == tr.n_ticks, "ticks.csv missing or short"
+    return tr.ticks
+
+
+@pytest.mark.parametrize("name, seed", CASES + [(NOCBF, NOCBF_SEED)])
+def test_no_fallback_tick(runs, name, seed):
+    """README / docs/simulator.md: no fallback tick on the paper scenarios (default profile)."""
+    tr, _ = runs[(name, seed)]
+    fell = [(float(t), d.status, d.message) for t, d in zip(tr.t_s, _ticks(tr)) if d.fallback]
+    assert len(fell) == 0, f"{len(fell)} fallback ticks, first {fell[:3]}"
+
+
+@pytest.mark.parametrize("name, seed", CASES + [(NOCBF, NOCBF_SEED)])
+def test_no_infeasible_tick(runs, name, seed):
+    """Every tick of the default profile solved to optimality: no infeasible (or other) status."""
+    tr, _ = runs[(name, seed)]
+    statuses = [d.status for d in _ticks(tr)]
+    assert statuses.count("infeasible") == 0
+    assert statuses.count("optimal") == tr.n_ticks, {s: statuses.count(s) for s in set(statuses)}
+
+
+def _segments(tr) -> list[tuple[tuple[int, ...], float, float]]:
+    """The fleet assignment over time: (assignment, first t, last t) per constant stretch."""
+    out = []
+    start = 0
+    for k in range(1, tr.n_ticks + 1):
+        if k == tr.n_ticks or not np.array_equal(tr.assignment[k], tr.assignment[start]):
+            out.append((tuple(int(v) for v in tr.assignment[start]), round(float(tr.t_s[start]), 2),
+                        round(float(tr.t_s[k - 1]), 2)))
+            start = k
+    return out
+
+
+def test_seed_19_flies_the_papers_assignments(runs):
+    """README: paper-sinusoid seed 19 reproduces the paper's scenario 2 exactly: {4,2,3,6,5},
+    then {3,1,2,4,5} from t = 3.00 s (one switch)."""
+    tr, _ = runs[("paper-sinusoid", PAPER_SEED)]
+    assert _segments(tr) == PAPER_SINUSOID
+
+
+def test_circles_seed_5_starts_on_the_papers_assignment(runs):
+    """README: paper-circles seed 5 starts on the paper's {3,1,2,5,4} and settles on {1,2,3,5,4}
+    (UAVs 1 and 2, 3 and 4, have identical features: a swap of identical UAVs)."""
+    segs = _segments(runs[("paper-circles", PAPER_CIRCLES_SEED)][0])
+    assert segs[0][0] == (3, 1, 2, 5, 4) and segs[0][1] == 0.0
+    assert segs[-1][0] == (1, 2, 3, 5, 4) and segs[-1][2] == 30.0
