@@ -5,7 +5,7 @@ Two profiles:
 
 - ``literal``: the paper exactly as written (C = 1e5, l = 1e-5, eps = 0.5, kappa = 1e5,
   delta_max = 1e4, D_min = 1 m), with the open choices of the literal reproduction in
-  ``paper/NOTES.md`` (P = [[0.5 I, I], [I, 3 I]], W3 = 0.5 V, 0.02 s period), no matched-slack
+  ``docs/paper.md`` (P = [[0.5 I, I], [I, 3 I]], W3 = 0.5 V, 0.02 s period), no matched-slack
   cap and no hysteresis.
 - ``default`` (the project default): the same paper parameters and rows plus the documented
   refinements that make the fleet land (see ``docs/controller.md``): a priced matched slack

@@ -38,7 +38,7 @@ class FleetSnapshot:
     the controller's feature rules. ``usv_available[j]`` False removes USV j from the candidate
     set for this tick (stale, silent); ``uav_controlled[i]`` False keeps UAV i as an obstacle the
     others avoid but gives it no command (link lost). ``usv_accel_enu_mps2`` is zero where a USV
-    does not publish its acceleration (tau_j = 0, see paper/NOTES.md). ``uav_margin_m[i]`` (m,
+    does not publish its acceleration (tau_j = 0, see docs/paper.md). ``uav_margin_m[i]`` (m,
     >= 0, default 0) widens every separation involving UAV i: the CBF (15) of pair (i, k) uses
     D_min + margin_i + margin_k (the ground station grows it for a UAV whose link is lost).
     """

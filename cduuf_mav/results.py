@@ -39,7 +39,7 @@ DEFAULT_D_MIN_M = 1.0
 DEFAULT_LANDING_THRESHOLD_M = 0.1
 """A UAV has landed at the first tick from which its landing error stays below this (m)."""
 DEFAULT_FINAL_WINDOW_S = 2.0
-"""The final landing error is the maximum over the last this-many seconds (paper/NOTES.md: the
+"""The final landing error is the maximum over the last this-many seconds (docs/paper.md: the
 error oscillates with the USV's sinusoid, so the last tick alone understates it)."""
 
 _TICK_FIELDS = ("status", "backend", "wall_time_s", "solver_time_s", "objective", "fallback", "switched", "message")

@@ -176,7 +176,7 @@ def test_uncontrolled_uav_stays_an_obstacle():
 
 class LyingBackend:
     """A real gurobi backend whose answers on 'lie' ticks are a worse assignment reported as
-    optimal (what NOTES.md saw gurobi do at large kappa)."""
+    optimal (what gurobi can do at large kappa, docs/paper.md)."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -269,7 +269,7 @@ def test_default_profile_lands(name):
 
 
 def test_literal_profile_shows_the_papers_plateau(sin):
-    """NOTES.md: the literal model leaves UAV-5 (one compatible USV after t = 3 s) trailing by up
+    """docs/paper.md: the literal model leaves UAV-5 (one compatible USV after t = 3 s) trailing by up
     to 0.87 m (an envelope: the error swings with the USV's sinusoid; at 23-25 s it is near it)."""
     final, mind, statuses, _ = _fly(sin, literal_config(), seed=0, duration=25.0)
     assert statuses == {"optimal"} and mind > 1.0

@@ -1,4 +1,4 @@
-"""The paper's scenarios in the in-process closed loop, checked against paper/NOTES.md's
+"""The paper's scenarios in the in-process closed loop, checked against docs/paper.md's
 invariants from trajectory.csv-level data (the CSV each run writes, read back), not from the
 summary.
 

@@ -124,9 +124,9 @@ class GcsSettings:
     """Telemetry-triggered ticks: poll the sockets without sleeping while waiting for the burst
     (the slot is at most trigger_early_s + trigger_late_s) instead of sleeping in select. None
     (default): spin only when the loop has a CPU of its own (``loop_cpu`` set and the pin
-    granted, as ``cduuf up`` does): on a CPU shared with the emulators the spinning delayed
-    their bursts (measured: in 2 of 8 runs a quarter of the bursts left 4-5 ms late, so the slot
-    missed them)."""
+    granted, as ``cduuf up`` does): on a CPU shared with the emulators, spinning delays their
+    bursts past the slot (docs/gcs.md, *Measured*: ``python tools/bench_gcs.py --no-pin
+    --trigger-spin on``)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
 
@@ -662,7 +662,7 @@ class GroundStation:
         pure parts (``Controller.prewarm``: input check, rows, bounds, the QP model re-loaded
         with the numbers it holds, solution check) and one setpoint encoding. On this shared VM
         the code and data of a tick are evicted from the CPU caches during the 30+ ms between
-        ticks, which made the same work 2-5x slower than back to back; this brings them back.
+        ticks, which makes the same work 2-5x slower than back to back; this brings them back.
         The tick itself then does all of its work again, on the newest data."""
         try:
             now_unix = time.time()

@@ -4,7 +4,7 @@ Per tick only coefficients, right-hand sides, bounds and objective coefficients 
 (``chgCoeff``, ``RHS``, ``LB``/``UB``, ``Obj``); the quadratic objective is re-set only when the
 compatibility M changes (a feature event). A model is rebuilt only when the fleet's shape
 changes. Presolve, cuts and heuristics are off and one thread is used: on a model this small
-they cost more than they save (paper/NOTES.md). Tolerances come from the configuration.
+they cost more than they save (docs/controller.md). Tolerances come from the configuration.
 
 Two kinds of model of the same rows are kept:
 

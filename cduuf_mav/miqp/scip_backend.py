@@ -23,8 +23,8 @@ solved with presolve on and heuristics and separators off (with the incumbent th
 time). Without a previous assignment the MIQP is solved with presolve off, heuristics and
 separators on.
 Feasibility and integrality tolerances are the configuration's (tight by default, so SCIP and
-gurobi agree; at SCIP's defaults the big-M rows (17d) were seen broken by up to 1e-2,
-paper/NOTES.md)."""
+gurobi agree; at SCIP's defaults its answers can break the big-M rows (17d) by up to 1e-2,
+docs/controller.md)."""
 
 from __future__ import annotations
 

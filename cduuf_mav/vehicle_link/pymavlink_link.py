@@ -3,7 +3,7 @@
 The ground station listens on ``127.0.0.1:<listen_port>`` (14540 + instance, as MAVSDK does);
 the autopilot speaks first (PX4 style) and we answer to the address it spoke from. The socket is
 bound without SO_REUSEADDR, so a port already taken is an error rather than silently shared
-(pymavlink's own ``udpin`` sets SO_REUSEADDR, see ../shared/notes/mavsdk-px4-interop.md).
+(pymavlink's own ``udpin`` sets SO_REUSEADDR: a second process then binds the port silently).
 
 Threads: none of its own. The link's socket is served by a :class:`~cduuf_mav.vehicle_link.hub.LinkHub`
 (one selector and one thread shared by every link given the same hub; a link given none makes
