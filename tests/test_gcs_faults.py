@@ -109,7 +109,9 @@ def test_killed_uav_emulator_others_still_land(tmp_path):
         end = _next(q, lambda e: e["event"] == "end", 40, "mission end")
         assert end["reason"] == "all down"
         gcs.p.wait(timeout=30)
-        assert gcs.p.returncode == 0, gcs.text()[-2000:]
+        # the others landed, but a UAV was lost: the mission failed, and the exit says why
+        assert gcs.p.returncode == 1, gcs.text()[-2000:]
+        assert f"mission FAILED: UAV {victim} lost" in gcs.text(), gcs.text()[-2000:]
     finally:
         if session is not None:
             session.close()

@@ -450,7 +450,9 @@ def test_records_a_cduuf_up_run_and_replays_it_identically(tmp_path: Path) -> No
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(timeout=5)
-    assert p.returncode == 0, text[-3000:]
+    # a 4 s mission is too short to land: a failed mission (exit 1, the reason said), recorded all the same
+    assert p.returncode == 1, text[-3000:]
+    assert "cduuf up: FAILED: mission FAILED: UAV" in text and "not down within the time limit" in text, text[-3000:]
     rec = out / "recording"
     run = run_replay(rec)
     rep = run.report

@@ -6,6 +6,8 @@ Ports 22300-22499."""
 from __future__ import annotations
 
 import json
+import os
+import re
 import signal
 import subprocess
 import sys
@@ -128,7 +130,43 @@ def test_up_stops_cleanly_on_sigterm(tmp_path):
             p.wait(5)
     left = wait_gone(fleet, 10.0)
     assert not left, f"orphans after SIGTERM: {left}"
-    assert p.returncode in (0, 130), stderr[-2000:]
+    assert p.returncode == 130, stderr[-2000:]  # stopped on request
     # the ground station landed the fleet and still wrote its run folder
     s = json.loads((out / "summary.json").read_text())
     assert s["gcs"]["end_reason"] == "stopped" and s["n_ticks"] > 10
+
+
+def test_up_fails_when_the_usv_emulators_die_mid_mission(tmp_path):
+    """USV emulators killed while the UAVs fly: no boat to land on, so ``cduuf up`` stops the
+    mission and exits 1, saying which process died and what the mission missed."""
+
+    fleet = "t5upusvdie"
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--out", str(out), "--api-port-base", "24000",
+            "--api-local-base", "24020", "--zenoh-port", "24040", "--fleet", fleet, "--no-figures", "--no-record",
+            "--quiet"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        seen = ""
+        while time.monotonic() < deadline and "USV emulators started" not in seen:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen += line
+        m = re.search(r"USV emulators started \(pid (\d+)\)", seen)
+        assert m, seen
+        time.sleep(2.0)  # flying
+        os.kill(int(m.group(1)), signal.SIGKILL)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+    left = wait_gone(fleet, 10.0)
+    assert not left, f"orphans: {left}"
+    assert p.returncode == 1, stderr[-2000:]
+    last = [ln for ln in stderr.splitlines() if ln.startswith("cduuf up: FAILED:")]
+    assert last and "usv exited early (code -9)" in last[-1] and "mission FAILED: UAV" in last[-1], stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["verdict"]["ok"] is False and s["gcs"]["end_reason"] == "stopped"

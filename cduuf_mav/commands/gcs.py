@@ -151,7 +151,8 @@ class _Printer:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cduuf gcs``; returns the exit status (2 on bad input, 1 on a failure)."""
+    """Entry point of ``cduuf gcs``; returns the exit status (2 on bad input, 1 on a failure
+    or a failed mission (:mod:`cduuf_mav.gcs.verdict`), 130 when stopped)."""
     args = build_parser().parse_args(argv)
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.gcs.snapshot import StaleRules
@@ -164,6 +165,7 @@ def main(argv: list[str]) -> int:
         write_vehicles_csv,
     )
     from cduuf_mav.gcs.touchdown import TouchdownRules
+    from cduuf_mav.gcs.verdict import mission_verdict
     from cduuf_mav.results import format_summary, summarize, write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
     from cduuf_mav.usv_schema import check_fleet
@@ -248,19 +250,27 @@ def main(argv: list[str]) -> int:
         print(f"cduuf gcs: stopped before the mission started ({outcome.reason}); UAVs commanded to land", file=sys.stderr)
         return 130
     traj = outcome.recorder.trajectory()
+    verdict = mission_verdict(traj, {u: (td.usv_id, td.t_s) for u, td in outcome.touchdowns.items()}, outcome.reason,
+                              config.d_min_m, outcome.lost_uavs)
     summary = {"scenario": scenario.name, "profile": config.profile, "cbf_enabled": config.cbf_enabled,
-               **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids)}
+               **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids),
+               "verdict": {"ok": verdict.ok, "reasons": list(verdict.reasons)}}
     paths = write_run(out, traj, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
                       title=f"{scenario.name} over {args.link}")
     write_vehicles_csv(Path(out) / "vehicles.csv", station.uav_ids, outcome.vehicle_rows)
-    text = format_summary(summary)
+    text = format_summary(summary) + "\n" + verdict.line
     tds = outcome.touchdowns
     td_line = "touchdowns: " + ("  ".join(f"UAV{u}->USV{tds[u].usv_id} at {tds[u].t_s:.2f} s" for u in sorted(tds)) or "none")
     if args.events == "json":
-        printer({"event": "summary", "out": str(out), "summary_json": str(paths["summary"]), "text": text + "\n" + td_line})
+        printer({"event": "summary", "out": str(out), "summary_json": str(paths["summary"]), "text": text + "\n" + td_line,
+                 "ok": verdict.ok, "verdict": verdict.line})
     else:
         print(f"scenario {scenario.name}  link {args.link}  rate {args.rate_hz:g} Hz  end: {outcome.reason}")
         print(text)
         print(td_line)
         print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
+    if not verdict.ok:
+        print(f"cduuf gcs: {verdict.line}", file=sys.stderr)
+        if status == 0:
+            status = 130 if outcome.reason == "stopped" else 1
     return status

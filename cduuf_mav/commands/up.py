@@ -206,6 +206,9 @@ def main(argv: list[str]) -> int:
     tty = sys.stderr.isatty() and not args.quiet
     status = 1
     summary_text: str | None = None
+    verdict_line: str | None = None
+    died: list[str] = []
+    code: int | None = None
     try:
         sitl = Child("sitl", sitl_argv, logs / "sitl.log", cpus=emulator_cpus)
         children.append(sitl)
@@ -231,7 +234,8 @@ def main(argv: list[str]) -> int:
                 raise _Stop
             for dead in (c for c in children if c is not gcs and not c.alive()):
                 if not gcs_stopped:
-                    print(f"\ncduuf up: {dead.name} exited early (code {dead.proc.poll()}); see {logs / (dead.name + '.log')}", file=sys.stderr)
+                    died.append(f"{dead.name} exited early (code {dead.proc.poll()})")
+                    print(f"\ncduuf up: {died[-1]}; see {logs / (dead.name + '.log')}", file=sys.stderr)
                     gcs.send_signal(signal.SIGTERM)
                     gcs_stopped = True
                     ready_deadline = time.monotonic() + 15.0
@@ -279,6 +283,7 @@ def main(argv: list[str]) -> int:
                     print(f"cduuf up: mission ended ({ev.get('reason')}); landing and stopping", file=sys.stderr)
                 elif kind == "summary":
                     summary_text = ev.get("text")
+                    verdict_line = ev.get("verdict")
             if not gcs.alive() and not events:
                 break
         try:
@@ -286,7 +291,7 @@ def main(argv: list[str]) -> int:
         except subprocess.TimeoutExpired:
             pass
         code = gcs.proc.poll()
-        status = 130 if stop_requested else (0 if code == 0 and summary_text is not None else 1)
+        status = 130 if stop_requested else (0 if code == 0 and summary_text is not None and not died else 1)
     except _Stop:
         status = 130
     except OSError as exc:
@@ -306,6 +311,9 @@ def main(argv: list[str]) -> int:
         print(f"scenario {scenario.name}  link {args.link}  rate {args.rate_hz:g} Hz  (cduuf up: separate processes over loopback)")
         print(summary_text)
         print(f"run folder: {out}")
+        if status not in (0, 130):
+            reasons = [*died, *([verdict_line] if verdict_line and not verdict_line.startswith("mission succeeded") else [])]
+            print(f"cduuf up: FAILED: {'; '.join(reasons) or f'the ground station exited with code {code}'}", file=sys.stderr)
     elif status != 130:
         try:
             tail = [ln for ln in (logs / "gcs.log").read_text(errors="replace").splitlines() if ln.strip()][-5:]

@@ -1,0 +1,75 @@
+"""Did a mission succeed? One rule for ``cduuf gcs``, ``cduuf up`` and the tests.
+
+A mission succeeded when every UAV is down (the touchdown rule) on a USV that was compatible
+with it when it touched down, at most one UAV per USV, within the time limit, and no two UAVs
+came closer than D_min at any tick. Anything else is a failure with a one-line reason. Pure:
+no I/O; reads the trajectory and the touchdowns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from cduuf_mav.features import compatibility
+from cduuf_mav.results import Trajectory
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """``ok``: the mission succeeded; ``reasons``: why not (empty when ok), one phrase each."""
+
+    ok: bool
+    reasons: tuple[str, ...]
+
+    @property
+    def line(self) -> str:
+        """One line for a person: ``mission succeeded`` or ``mission FAILED: reason; reason``."""
+        return "mission succeeded" if self.ok else "mission FAILED: " + "; ".join(self.reasons)
+
+
+def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]], end_reason: str,
+                    d_min_m: float, lost_uavs: Sequence[int] = (), min_distance_m: float | None = None) -> Verdict:
+    """The verdict of a run. ``touchdowns``: UAV id -> (USV id, mission time s); ``end_reason``:
+    the loop's (``all down``, ``time limit``, ``stopped``); ``min_distance_m``: the smallest
+    inter-UAV distance (m) if measured elsewhere (e.g. on the emulators' truth), else the
+    trajectory's."""
+    reasons: list[str] = []
+    lost = sorted(set(lost_uavs))
+    missing = [u for u in traj.uav_ids if u not in touchdowns and u not in lost]
+    if missing:
+        why = {"time limit": "not down within the time limit", "stopped": "not down when the run was stopped"}
+        reasons.append(f"UAV {', '.join(map(str, missing))} {why.get(end_reason, 'not down (' + end_reason + ')')}")
+    if lost:
+        reasons.append(f"UAV {', '.join(map(str, lost))} lost (no telemetry or out of offboard) during the mission")
+    usvs = [v for v, _ in touchdowns.values()]
+    shared = sorted({v for v in usvs if usvs.count(v) > 1})
+    if shared:
+        reasons.append(f"two UAVs down on USV {', '.join(map(str, shared))}")
+    if traj.uav_features is not None and traj.feature_rules is not None and traj.n_ticks:
+        col = {u: k for k, u in enumerate(traj.usv_ids)}
+        for u, (v, t) in sorted(touchdowns.items()):
+            if v not in col or u not in traj.uav_ids:
+                reasons.append(f"UAV {u} down on unknown USV {v}")
+                continue
+            k = min(int(np.searchsorted(traj.t_s, t, side="right")) - 1, traj.n_ticks - 1)
+            m = compatibility(traj.uav_features, traj.usv_features[max(k, 0)], traj.feature_rules)
+            if not m[col[v], traj.uav_ids.index(u)]:
+                reasons.append(f"UAV {u} down on incompatible USV {v} at t = {t:.2f} s")
+    d = min_distance_m if min_distance_m is not None else _min_distance(traj)
+    if d < d_min_m:
+        reasons.append(f"two UAVs {d:.3f} m apart (D_min = {d_min_m:g} m)")
+    return Verdict(not reasons, tuple(reasons))
+
+
+def _min_distance(traj: Trajectory) -> float:
+    q = np.asarray(traj.uav_position_enu_m, dtype=float)
+    if q.ndim != 3 or q.shape[1] < 2 or not len(q):
+        return float("inf")
+    diff = q[:, :, None, :] - q[:, None, :, :]
+    dist = np.sqrt((diff * diff).sum(-1))
+    n = q.shape[1]
+    dist[:, np.arange(n), np.arange(n)] = np.inf
+    return float(np.nanmin(dist))
