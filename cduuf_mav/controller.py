@@ -41,7 +41,7 @@ from cduuf_mav.config import ControllerConfig
 from cduuf_mav.constraints import cbf_rows, clf_rows
 from cduuf_mav.features import compatibility
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
-from cduuf_mav.miqp import BackendUnavailable, make_backend
+from cduuf_mav.miqp import BackendUnavailable, MiqpBackend, make_backend
 from cduuf_mav.miqp.problem import Solution, TickProblem
 from cduuf_mav.miqp.safety_qp import safety_command
 
@@ -60,9 +60,9 @@ def surface_lower_bound(q: np.ndarray, p: np.ndarray, xi: np.ndarray, z_floor: f
     return np.clip(lb, -xi, xi)
 
 
-def _finite(x: np.ndarray, **kw: float) -> np.ndarray:
-    """``np.nan_to_num(x, **kw)``, without its cost when ``x`` is already finite."""
-    return x if np.isfinite(x).all() else np.nan_to_num(x, **kw)
+def _finite(x: np.ndarray, *, nan: float = 0.0, posinf: float | None = None, neginf: float | None = None) -> np.ndarray:
+    """``np.nan_to_num(x, nan=, posinf=, neginf=)``, without its cost when ``x`` is already finite."""
+    return x if np.isfinite(x).all() else np.nan_to_num(x, nan=nan, posinf=posinf, neginf=neginf)
 
 
 class InvalidInput(ValueError):
@@ -81,7 +81,7 @@ class Controller:
         self._prev: np.ndarray | None = None  # (n_a,) 0-based USV per UAV, -1 none
         self._m_key: bytes | None = None  # features of the cached M
         self._m_cache: np.ndarray | None = None
-        self._backend = None
+        self._backend: MiqpBackend | None = None
         self._backend_error = ""
         self._open_backend(config.backend)
         cfg = self.config
@@ -245,12 +245,23 @@ class Controller:
                 self._check(snap)
             except InvalidInput as exc:
                 return self._fallback(snap, "invalid_input", str(exc), t0, 0.0)
+            if not np.any(snap.uav_controlled):
+                # nothing to decide: no UAV follows our setpoints (all lost or out of offboard);
+                # the empty problem is trivially optimal, the assignment is kept for when they return
+                self.counters["no_uav_controlled"] += 1
+                self.counters["optimal"] += 1
+                return TickResult(
+                    accel_enu_mps2=np.zeros((len(snap.uav_ids), 3)), assignment=(None,) * len(snap.uav_ids),
+                    diagnostics=TickDiagnostics(
+                        status="optimal", backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
+                        solver_time_s=0.0, objective=0.0, fallback=False, switched=False,
+                        message="no UAV under control", counters=dict(self.counters)))
             prob = self.problem(snap)
             sol = self._solve(prob)
             solver_time += sol.solver_time_s
             compat_relaxed = False
             if prob.forbid is not None and np.any(prob.forbid) and (
-                    sol.status == "infeasible" or (sol.ok and np.any(sol.alpha[prob.forbid] > 0.5))):
+                    sol.status == "infeasible" or (sol.ok and sol.alpha is not None and np.any(sol.alpha[prob.forbid] > 0.5))):
                 # no compatible assignment is feasible (or the backend ignored forbid): solve the
                 # priced form; its command meets every row, but its incompatible assignment is not
                 # reported nor kept (the previous one is)
@@ -261,7 +272,8 @@ class Controller:
                     solver_time += sol.solver_time_s
                 compat_relaxed = sol.ok
             if not sol.ok:
-                return self._fallback(snap, sol.status, sol.message, t0, solver_time, prob)  # type: ignore[arg-type]
+                return self._fallback(snap, sol.status, sol.message, t0, solver_time, prob)
+            assert sol.u is not None and sol.delta is not None and sol.alpha is not None  # every backend's optimum has them
             viol = prob.max_violation(sol.u, sol.delta, sol.alpha)
             if not viol <= self.config.solution_check_tol:
                 self.counters["check_failed"] += 1
@@ -296,18 +308,19 @@ class Controller:
                     alt = self._solve(prob, fixed=prev)
                     solver_time += alt.solver_time_s
                     self.counters["switch_checks"] += 1
-                    if alt.ok and alt.objective is not None and sol.objective is not None:
-                        scale = 1.0 + abs(sol.objective)
-                        if alt.objective < sol.objective - 1e-7 * scale:
+                    alt_obj, sol_obj = alt.objective, sol.objective
+                    if alt.ok and alt_obj is not None and sol_obj is not None:
+                        scale = 1.0 + abs(sol_obj)
+                        if alt_obj < sol_obj - 1e-7 * scale:
                             self.counters["switch_rejected_not_optimal"] += 1
-                            message = f"solver's switch not optimal: kept previous ({alt.objective:.6g} < {sol.objective:.6g})"
+                            message = f"solver's switch not optimal: kept previous ({alt_obj:.6g} < {sol_obj:.6g})"
                             log.info(message)
                             sol, new = alt, prev
-                        elif alt.objective <= sol.objective + self.config.hysteresis_rel * abs(sol.objective) + 1e-9 * scale:
+                        elif alt_obj <= sol_obj + self.config.hysteresis_rel * abs(sol_obj) + 1e-9 * scale:
                             self.counters["switch_held"] += 1
                             sol, new = alt, prev
                         else:
-                            message = f"switch: previous assignment costs {alt.objective:.6g} > {sol.objective:.6g}"
+                            message = f"switch: previous assignment costs {alt_obj:.6g} > {sol_obj:.6g}"
                     else:
                         message = f"switch: previous assignment's QP {alt.status}"
                 switched = not np.array_equal(new, prev)
@@ -315,6 +328,7 @@ class Controller:
                     self.counters["switches"] += 1
             self._prev = new
             self.counters["optimal"] += 1
+            assert sol.u is not None  # the optimum, or the kept assignment's QP (alt.ok)
             u = np.where(prob.controlled[:, None], sol.u, 0.0)
             u = np.clip(u, -prob.xi[:, None], prob.xi[:, None])
             return TickResult(

@@ -206,8 +206,17 @@ def test_switch_check_catches_a_non_optimal_answer(sin):
 
 
 def test_auto_backend_falls_back_to_scip_on_licence_refusal(caplog):
+    """The size-limited (pip) gurobipy licence refuses a 10 x 10 fleet's MIQP (3*10 + 2*100 + 10
+    variables, over its 200 for a quadratic model): the controller switches to scip once, logs
+    it once, and the tick is still answered, optimally. The gurobi backend's certificate is
+    turned off so that the first tick goes to branch and bound, as on a tick where the
+    certificate does not hold (with it, its QPs by the dual method answer without any gurobi
+    model and nothing is refused); the scip backend opened by the switch has its own, per the
+    configuration. Skipped only when a bare gurobipy QP of that size is accepted."""
+    from tests.test_miqp_backends import gurobi_refuses_qp_of
+
     cfg = default_config(time_limit_s=2.0)
-    n = 10  # 3*10 + 2*100 + 10 variables: over the pip licence's 200
+    n = 10
     rng = np.random.default_rng(0)
     ctl = Controller(cfg, PAPER_FEATURES, n, n)
     snap = FleetSnapshot(
@@ -219,15 +228,32 @@ def test_auto_backend_falls_back_to_scip_on_licence_refusal(caplog):
         usv_velocity_enu_mps=np.zeros((n, 3)), usv_accel_enu_mps2=np.zeros((n, 3)),
         usv_features=np.tile([1.0, 200.0], (n, 1)),
     )
+    assert ctl.backend_name == "gurobi"
+    ctl._backend.certify = False
+    prob = ctl.problem(snap)
+    assert prob.n_variables() == 240
+    if not gurobi_refuses_qp_of(prob.n_variables()):
+        pytest.skip("this gurobipy licence accepts a 240-variable QP: nothing refuses the model")
+    from cduuf_mav.miqp import make_backend
+
+    ref = make_backend(cfg, "gurobi").solve(prob)  # the certified optimum (no gurobi model needed)
+    assert ref.ok and ref.extra["path"] == "certified"
     with caplog.at_level(logging.WARNING):
         r = ctl.tick(snap)
-    if ctl.backend_name == "gurobi":
-        pytest.skip("gurobipy has a full licence here: nothing refuses the model")
     assert ctl.backend_name == "scip" and r.diagnostics.backend == "scip"
-    assert r.diagnostics.counters["backend_switches"] == 1
-    assert sum("switching to scip" in rec.getMessage() for rec in caplog.records) == 1
-    ctl.tick(snap)
+    d = r.diagnostics
+    assert d.status == "optimal" and not d.fallback, d.message
+    assert d.objective == pytest.approx(ref.objective, rel=1e-6)
+    assert r.assignment == tuple(j + 1 for j in ref.assignment())
+    assert d.counters["backend_switches"] == 1
+    switch = [rec.getMessage() for rec in caplog.records if "switching to scip" in rec.getMessage()]
+    assert len(switch) == 1 and "Model too large for size-limited license" in switch[0], switch
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        r2 = ctl.tick(snap)
     assert ctl.counters["backend_switches"] == 1  # logged and switched once
+    assert not any("switching" in rec.getMessage() for rec in caplog.records)
+    assert r2.diagnostics.status == "optimal" and r2.assignment == r.assignment
 
 
 def _fly(sc, cfg, seed, duration=None):
@@ -464,3 +490,23 @@ def test_backend_ignoring_forbid_is_caught_without_a_second_solve(sin):
     r = ctl.tick(snap)
     assert r.diagnostics.status == "optimal" and r.diagnostics.counters["compat_relaxed"] == 1
     assert r.assignment[4] is None and wrapped.calls == 1
+
+
+@pytest.mark.parametrize("backend", ["gurobi", "scip", "cvxpy"])
+def test_no_uav_under_control_is_a_clean_idle_tick(sin, backend):
+    """Every UAV lost or out of offboard (e.g. all in their own Hold failsafe after a ground
+    station stall): no solver runs, the command is 0, nothing raises; once UAVs are back the
+    ticks are optimal again."""
+    import msgspec
+
+    ctl = _ctl(sin, msgspec.structs.replace(default_config(), backend=backend))
+    q, p = sin.uav_initial_states(0)
+    assert ctl.tick(scenario_snapshot(sin, 0.0, q, p)).diagnostics.status == "optimal"
+    idle = dataclasses.replace(scenario_snapshot(sin, 0.04, q, p), uav_controlled=np.zeros(5, dtype=bool))
+    r = ctl.tick(idle)
+    assert r.diagnostics.status == "optimal" and not r.diagnostics.fallback, r.diagnostics.message
+    assert r.diagnostics.message == "no UAV under control" and r.assignment == (None,) * 5
+    assert np.array_equal(r.accel_enu_mps2, np.zeros((5, 3)))
+    assert ctl.counters["no_uav_controlled"] == 1 and ctl.counters["fallbacks"] == 0 and ctl.counters["error"] == 0
+    back = ctl.tick(scenario_snapshot(sin, 0.08, q, p))
+    assert back.diagnostics.status == "optimal" and all(a is not None for a in back.assignment)

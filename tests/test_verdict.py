@@ -25,6 +25,7 @@ def test_each_failure_is_named():
     assert v.reasons == ("UAV 2 not down when the run was stopped",)
     v = mission_verdict(traj, {1: (1, 4.0)}, "all down", d_min_m=0.4, lost_uavs=[2, 2])  # lost counts as done for the loop
     assert v.reasons == ("UAV 2 lost (no telemetry or out of offboard) during the mission",)
+    assert mission_verdict(traj, {1: (1, 4.0), 2: (2, 2.5)}, "all down", 0.4, lost_uavs=[2]).ok  # re-taken, then down
     v = mission_verdict(traj, {1: (1, 2.5), 2: (1, 2.5)}, "all down", d_min_m=0.4)
     assert v.reasons == ("two UAVs down on USV 1", "UAV 2 down on incompatible USV 1 at t = 2.50 s")  # 0.5 m < 0.8 m
     v = mission_verdict(traj, {1: (7, 2.5), 2: (2, 2.5)}, "all down", d_min_m=0.4)

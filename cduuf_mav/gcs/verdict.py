@@ -2,7 +2,8 @@
 
 A mission succeeded when every UAV is down (the touchdown rule) on a USV that was compatible
 with it when it touched down, at most one UAV per USV, within the time limit, and no two UAVs
-came closer than D_min at any tick. Anything else is a failure with a one-line reason. Pure:
+came closer than D_min at any tick. A UAV lost for a while (its link silent, or out of offboard)
+and re-taken before it touched down is not a failure; one lost and never down is. Anything else is a failure with a one-line reason. Pure:
 no I/O; reads the trajectory and the touchdowns.
 """
 
@@ -37,7 +38,7 @@ def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]
     inter-UAV distance (m) if measured elsewhere (e.g. on the emulators' truth), else the
     trajectory's."""
     reasons: list[str] = []
-    lost = sorted(set(lost_uavs))
+    lost = sorted(set(lost_uavs) - set(touchdowns))  # lost for a while and re-taken, then down: not a failure
     missing = [u for u in traj.uav_ids if u not in touchdowns and u not in lost]
     if missing:
         why = {"time limit": "not down within the time limit", "stopped": "not down when the run was stopped"}
