@@ -132,7 +132,8 @@ def commit_label() -> str:
     if not dirty:
         return f"`{head}`"
     files = sorted(dirty.splitlines())
-    return f"`{head}+dirty` (uncommitted changes to {', '.join(files)})"
+    shown = ", ".join(files[:4]) + (f" and {len(files) - 4} more" if len(files) > 4 else "")
+    return f"`{head}+dirty` (uncommitted changes to {len(files)} file(s): {shown})"
 
 
 def _a(x: Any) -> str:
