@@ -45,7 +45,7 @@ def _vec3(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"expected X,Y,Z numbers, got {text!r}") from None
     if len(parts) != 3:
         raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
-    return parts  # type: ignore[return-value]
+    return parts
 
 
 def _port(text: str) -> int:
@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--noise-vel", type=float, default=0.0, help="velocity sensor noise sigma, m/s")
     ap.add_argument("--disturbance-seed", type=int, default=0)
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--truth", default=None, metavar="FILE",
+                    help="write every UAV's true position to FILE (CSV, cduuf_mav/truth.py; flushed every second)")
+    ap.add_argument("--truth-rate-hz", type=float, default=50.0, metavar="HZ", help="truth rows per second of vehicle time (default 50)")
     ap.add_argument("--log-level", default="INFO")
     return ap
 
@@ -102,7 +105,7 @@ def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
         from cduuf_mav.scenario import load_scenario
 
         sc = load_scenario(args.scenario)
-        datum = tuple(sc.datum)  # type: ignore[assignment]
+        datum = sc.datum
         pos, vel = sc.uav_initial_states(args.seed)
         for k, u in enumerate(sc.uavs):
             features.append(dict(u.features))
@@ -169,6 +172,13 @@ def main(argv: list[str]) -> int:
         print(f"cduuf sitl: {exc}", file=sys.stderr)
         host.stop()
         return 2
+    if args.truth is not None:
+        try:
+            host.record_truth(args.truth, args.truth_rate_hz)
+        except (ValueError, OSError) as exc:
+            print(f"cduuf sitl: --truth: {exc}", file=sys.stderr)
+            host.stop()
+            return 2
     for cfg in configs:
         lk = cfg.links()
         log.info("UAV instance %d sysid %d: api %s:%d -> %s:%d%s", cfg.instance, 1 + cfg.instance,

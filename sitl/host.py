@@ -25,8 +25,10 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from cduuf_mav.paths import UsvPath
+from cduuf_mav.truth import TruthWriter
 from sitl.boat import Boat
 from sitl.mavlink_node import LinkSpec, MavlinkNode
 from sitl.params import ParamStore
@@ -98,6 +100,10 @@ class Host:
         self.steps = 0
         self.overruns = 0
         self.sim_t = 0.0  # s since t0, advanced in fixed steps
+        self.truth: TruthWriter | None = None
+        self.truth_period_s = 0.02
+        self._truth_next = 0.0
+        self._unix_at_t0 = time.time() - (clock() - self.t0)  # wall time of sim_t = 0 (truth rows)
 
     # ---- building ---------------------------------------------------------------------------
     def _register(self, node: MavlinkNode) -> MavlinkNode:
@@ -199,6 +205,27 @@ class Host:
             except Exception:  # noqa: BLE001 - one vehicle's bug must not stop the others
                 self._fault(node, "physics step")
         self.steps += 1
+        if self.truth is not None and t >= self._truth_next:
+            self._write_truth(t)
+
+    # ---- ground truth -----------------------------------------------------------------------
+    def record_truth(self, path: str, rate_hz: float = 50.0) -> None:
+        """From now on write every vehicle's true position (``cduuf_mav.truth`` format, columns
+        by system id in the order added) to ``path`` at ``rate_hz`` of vehicle time, on the
+        physics steps (the first step at or after each due time)."""
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
+            raise ValueError("truth rate must be in (0, 1000] Hz")
+        self.truth = TruthWriter(path, [n.sysid for n in self.nodes], prefix="uav")
+        self.truth_period_s = 1.0 / rate_hz
+        self._truth_next = self.sim_t
+
+    def _write_truth(self, t: float) -> None:
+        assert self.truth is not None
+        self.truth.write(self._unix_at_t0 + t, t, [n.vehicle.pos for n in self.nodes])
+        period = self.truth_period_s
+        self._truth_next = (math.floor(t / period + 1e-9) + 1) * period
+        if self.truth.failed:
+            self.truth = None
 
     def _fault(self, node: MavlinkNode, where: str) -> None:
         node.counters["faults"] = node.counters.get("faults", 0) + 1
@@ -239,6 +266,9 @@ class Host:
                     pass
             node.close()
         self.nodes.clear()
+        if self.truth is not None:
+            self.truth.close()
+            self.truth = None
 
     def __enter__(self) -> Host:
         return self
@@ -268,9 +298,9 @@ def _noise_fn(vehicle: Vehicle) -> Callable[[], tuple[list[float], list[float]]]
     return measured
 
 
-def uav_config(instance: int, **kw: object) -> UavConfig:
+def uav_config(instance: int, **kw: Any) -> UavConfig:
     """A ``UavConfig`` for ``instance`` with keyword overrides."""
-    return UavConfig(instance=instance, **kw)  # type: ignore[arg-type]
+    return UavConfig(instance=instance, **kw)
 
 
 def start_uavs(configs: Sequence[UavConfig], physics_hz: float = 100.0) -> Host:

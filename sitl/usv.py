@@ -15,9 +15,14 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING
 
 from cduuf_mav.scenario import Scenario
+from cduuf_mav.truth import TruthWriter
 from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode_unchecked, usv_state_key
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +37,7 @@ class UsvEmulator:
     def __init__(
         self,
         scenario: Scenario,
-        session: object | None,
+        session: zenoh.Session | None,
         *,
         fleet: str = DEFAULT_FLEET,
         rate_hz: float = 10.0,
@@ -65,7 +70,8 @@ class UsvEmulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.published = 0
-        self._pubs: dict[int, object] = {}
+        self.truth: TruthWriter | None = None
+        self._pubs: dict[int, zenoh.Publisher] = {}
         if session is not None:
             import zenoh
 
@@ -86,6 +92,20 @@ class UsvEmulator:
                 self._silent_override.pop(int(usv_id), None)
             else:
                 self._silent_override[int(usv_id)] = bool(silent)
+
+    def record_truth(self, path: str) -> None:
+        """From now on :meth:`run` writes every USV's true (path) position, silent ones included,
+        to ``path`` at each publishing period (``cduuf_mav.truth`` format: Unix time, mission time)."""
+        self.truth = TruthWriter(path, self.usv_ids, prefix="usv")
+
+    def write_truth(self, t_s: float) -> None:
+        """One truth row at mission time ``t_s`` (no-op without :meth:`record_truth`)."""
+        if self.truth is None:
+            return
+        rows = [self.scenario.usvs[uid - 1].path.state(t_s)[0] for uid in self.usv_ids]
+        self.truth.write(self.epoch_unix_s + t_s, t_s, rows)
+        if self.truth.failed:
+            self.truth = None
 
     def mission_time(self) -> float:
         """Mission clock now (s)."""
@@ -151,7 +171,7 @@ class UsvEmulator:
             pub = self._pubs.get(st.usv_id)
             if pub is None:
                 continue
-            pub.put(encode_unchecked(st))  # type: ignore[attr-defined]
+            pub.put(encode_unchecked(st))
             n += 1
         self.published += n
         return n
@@ -167,10 +187,12 @@ class UsvEmulator:
         while not stop.is_set() and not self._stop.is_set():
             if t_end is not None and self.mission_time() >= t_end:
                 break
+            t_now = self.mission_time()
             try:
-                self.publish_once()
+                self.publish_once(t_now)
             except Exception as exc:  # noqa: BLE001 - keep publishing
                 log.warning("USV publish failed: %s: %s", type(exc).__name__, exc)
+            self.write_truth(t_now)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -period:  # fell behind by more than a period: do not burst to catch up
@@ -194,10 +216,13 @@ class UsvEmulator:
             self._thread = None
         for pub in self._pubs.values():
             try:
-                pub.undeclare()  # type: ignore[attr-defined]
+                pub.undeclare()
             except Exception:  # noqa: BLE001
                 pass
         self._pubs.clear()
+        if self.truth is not None:
+            self.truth.close()
+            self.truth = None
 
     def __enter__(self) -> UsvEmulator:
         return self

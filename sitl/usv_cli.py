@@ -33,6 +33,8 @@ def _parser() -> argparse.ArgumentParser:
         help="Unix time of mission time 0, shared by every process of a run (default: now)",
     )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: run until stopped)")
+    p.add_argument("--truth", default=None, metavar="FILE",
+                   help="write every USV's true position at each period to FILE (CSV, cduuf_mav/truth.py; flushed every second)")
     p.add_argument("-v", "--verbose", action="store_true", help="log every second what is published")
     add_zenoh_arguments(p)
     return p
@@ -65,7 +67,9 @@ def main(argv: list[str]) -> int:
         emu = UsvEmulator(
             scenario, session, fleet=args.fleet, rate_hz=args.rate_hz, epoch_unix_s=args.epoch, usv_ids=args.usv
         )
-    except ValueError as exc:
+        if args.truth is not None:
+            emu.record_truth(args.truth)
+    except (ValueError, OSError) as exc:
         print(f"cduuf usv: {exc}", file=sys.stderr)
         session.close()
         return 2
