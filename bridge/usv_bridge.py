@@ -27,6 +27,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
@@ -34,6 +35,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from cduuf_mav.frames import Datum, geodetic_to_enu, ned_to_enu_scalar
 from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode, usv_state_key
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -73,9 +77,9 @@ class UsvBridge:
 
     def __init__(
         self,
-        conn: object,
+        conn: mavutil.mavfile,
         usv_id: int,
-        session: object | None,
+        session: zenoh.Session | None,
         *,
         datum: Datum,
         fleet: str = DEFAULT_FLEET,
@@ -142,7 +146,7 @@ class UsvBridge:
     def _request(self, now: float) -> None:
         if self.sysid is None or self.conn is None:
             return
-        mav = self.conn.mav  # type: ignore[attr-defined]
+        mav = self.conn.mav
         if self.request_streams and not self._streams_requested:
             streams = {m: self.stream_hz for m in POSITION_STREAMS}
             streams[mavlink.MAVLINK_MSG_ID_BATTERY_STATUS] = BATTERY_STREAM_HZ
@@ -164,27 +168,27 @@ class UsvBridge:
         self._request(self._clock())
 
     # ---- telemetry -----------------------------------------------------------------------
-    def handle(self, msg: object, now: float | None = None) -> UsvState | None:
+    def handle(self, msg: mavlink.MAVLink_message, now: float | None = None) -> UsvState | None:
         """Process one MAVLink message; returns the state published for it, if any. Never raises
         on a message's content (bad values are counted and skipped)."""
         now = self._clock() if now is None else now
-        mtype = msg.get_type()  # type: ignore[attr-defined]
+        mtype = msg.get_type()
         if mtype == "BAD_DATA":
             return None
-        src = msg.get_srcSystem()  # type: ignore[attr-defined]
+        src = msg.get_srcSystem()
         if mtype == "HEARTBEAT":
-            if msg.type not in ACCEPTED_TYPES:  # type: ignore[attr-defined]
+            if msg.type not in ACCEPTED_TYPES:
                 return None  # a GCS, a companion computer, ...
             if self.sysid is None:
                 self.sysid = src
-                log.info("bridging MAVLink system %d (type %d) as USV %d", src, msg.type, self.usv_id)  # type: ignore[attr-defined]
+                log.info("bridging MAVLink system %d (type %d) as USV %d", src, msg.type, self.usv_id)
             if src != self.sysid:
                 return None
-            if msg.type not in BOAT_TYPES and not self._warned_type:  # type: ignore[attr-defined]
+            if msg.type not in BOAT_TYPES and not self._warned_type:
                 log.warning("system %d is a ground rover, not MAV_TYPE_SURFACE_BOAT; bridging anyway", src)
                 self._warned_type = True
             crit = (mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY)
-            self._status = "degraded" if msg.system_status in crit else "ok"  # type: ignore[attr-defined]
+            self._status = "degraded" if msg.system_status in crit else "ok"
             self._request(now)
             return None
         if self.sysid is None or src != self.sysid:
@@ -193,40 +197,40 @@ class UsvBridge:
         self.counts["messages"] += 1
         try:
             if mtype == "PARAM_VALUE":
-                pid = msg.param_id  # type: ignore[attr-defined]
+                pid = msg.param_id
                 pid = pid.decode() if isinstance(pid, bytes) else str(pid)
                 pid = pid.rstrip("\x00")
-                if pid in self._param_names and math.isfinite(msg.param_value):  # type: ignore[attr-defined]
-                    self.features[self._param_names.pop(pid)] = float(msg.param_value)  # type: ignore[attr-defined]
+                if pid in self._param_names and math.isfinite(msg.param_value):
+                    self.features[self._param_names.pop(pid)] = float(msg.param_value)
                     if not self._param_names:
                         log.info("landing features from parameters: %s", self.features)
             elif mtype == "BATTERY_STATUS":
-                rem = msg.battery_remaining  # type: ignore[attr-defined]
+                rem = msg.battery_remaining
                 self._battery_fraction = None if rem < 0 else min(100, rem) / 100.0
             elif mtype == "GPS_GLOBAL_ORIGIN":
                 if self.local_origin_enu_m is None:
-                    o = geodetic_to_enu(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, self.datum)  # type: ignore[attr-defined]
-                    self.local_origin_enu_m = (float(o[0]), float(o[1]), float(o[2]))
+                    g = geodetic_to_enu(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, self.datum)
+                    self.local_origin_enu_m = (float(g[0]), float(g[1]), float(g[2]))
             elif mtype == "LOCAL_POSITION_NED":
-                self._local_vel = ned_to_enu_scalar(msg.vx, msg.vy, msg.vz)  # type: ignore[attr-defined]
-                self._local_pos_ned = (msg.x, msg.y, msg.z)  # type: ignore[attr-defined]
+                self._local_vel = ned_to_enu_scalar(msg.vx, msg.vy, msg.vz)
+                self._local_pos_ned = (msg.x, msg.y, msg.z)
                 self._local_t = now
                 if now - self._global_t > 1.0:  # no GNSS fix stream: use the local position
-                    e, n, u = ned_to_enu_scalar(msg.x, msg.y, msg.z)  # type: ignore[attr-defined]
+                    e, n, u = ned_to_enu_scalar(msg.x, msg.y, msg.z)
                     o = self.local_origin_enu_m or (0.0, 0.0, 0.0)
                     return self._publish((e + o[0], n + o[1], u + o[2]), self._local_vel, now)
             elif mtype == "GLOBAL_POSITION_INT":
-                lat, lon = msg.lat * 1e-7, msg.lon * 1e-7  # type: ignore[attr-defined]
+                lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
                 if (lat == 0 and lon == 0) or not (-90 <= lat <= 90 and -180 <= lon <= 180):
                     self.counts["bad_fix"] += 1
                     return None
                 self._global_t = now
-                pos = geodetic_to_enu(lat, lon, msg.alt * 1e-3, self.datum)  # type: ignore[attr-defined]
-                self._heading = compass_to_enu_yaw(msg.hdg)  # type: ignore[attr-defined]
+                pos = geodetic_to_enu(lat, lon, msg.alt * 1e-3, self.datum)
+                self._heading = compass_to_enu_yaw(msg.hdg)
                 if self._local_vel is not None and now - self._local_t < 0.5:
                     vel = self._local_vel
                 else:
-                    vel = ned_to_enu_scalar(msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0)  # type: ignore[attr-defined]
+                    vel = ned_to_enu_scalar(msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0)
                 return self._publish((float(pos[0]), float(pos[1]), float(pos[2])), vel, now)
         except Exception as exc:  # noqa: BLE001 - a bad message never stops the bridge
             self.counts["bad_fix"] += 1
@@ -279,13 +283,13 @@ class UsvBridge:
             if time.monotonic() - last_hb >= 1.0:  # lets a udpout link be answered, as a GCS does
                 last_hb = time.monotonic()
                 try:
-                    self.conn.mav.heartbeat_send(  # type: ignore[attr-defined]
+                    self.conn.mav.heartbeat_send(
                         mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
                     )
                 except Exception as exc:  # noqa: BLE001
                     log.debug("heartbeat send failed: %s", exc)
             try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.2)  # type: ignore[attr-defined]
+                msg = self.conn.recv_match(blocking=True, timeout=0.2)
             except Exception as exc:  # noqa: BLE001 - e.g. ECONNREFUSED on a udpout link
                 if time.monotonic() - last_warn > 5.0:
                     log.warning("MAVLink read failed: %s: %s (retrying)", type(exc).__name__, exc)
@@ -310,7 +314,7 @@ class UsvBridge:
             self._pub = None
 
 
-def open_mavlink(url: str, *, source_system: int = 245, source_component: int = 191) -> object:
+def open_mavlink(url: str, *, source_system: int = 245, source_component: int = 191) -> mavutil.mavfile:
     """A pymavlink connection for ``url`` (``udpin:0.0.0.0:14550``, ``udpout:HOST:PORT``,
     ``tcp:HOST:PORT``, ``/dev/ttyUSB0,57600``, ...), MAVLink 2, as a companion-computer
     component (MAV_COMP_ID_ONBOARD_COMPUTER) of its own system id."""

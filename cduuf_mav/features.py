@@ -65,5 +65,5 @@ def check_assumption1(m: np.ndarray, uav_ids: Sequence[int] | None = None) -> No
     m = np.asarray(m)
     bad = np.flatnonzero(m.sum(axis=0) < 1)
     if bad.size:
-        ids = [uav_ids[k] if uav_ids is not None else k + 1 for k in bad]
+        ids = [uav_ids[int(k)] if uav_ids is not None else int(k) + 1 for k in bad]
         raise AssumptionError(f"Assumption 1 fails: no compatible USV for UAV(s) {ids}")

@@ -54,9 +54,9 @@ class FleetSnapshot:
     usv_velocity_enu_mps: np.ndarray
     usv_accel_enu_mps2: np.ndarray
     usv_features: np.ndarray
-    usv_available: np.ndarray = field(default=None)  # type: ignore[assignment]
-    uav_controlled: np.ndarray = field(default=None)  # type: ignore[assignment]
-    uav_margin_m: np.ndarray = field(default=None)  # type: ignore[assignment]
+    usv_available: np.ndarray = None  # type: ignore[assignment]  # None: filled in __post_init__
+    uav_controlled: np.ndarray = None  # type: ignore[assignment]  # None: filled in __post_init__
+    uav_margin_m: np.ndarray = None  # type: ignore[assignment]  # None: filled in __post_init__
 
     def __post_init__(self) -> None:
         if self.uav_margin_m is None:

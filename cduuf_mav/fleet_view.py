@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -34,6 +34,9 @@ from cduuf_mav.usv_schema import (
     decode_usv_state,
     usv_state_selector,
 )
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +122,7 @@ class FleetView:
 
     def __init__(
         self,
-        session: object | None,
+        session: zenoh.Session | None,
         fleet: str = DEFAULT_FLEET,
         *,
         usv_ids: Sequence[int] | None = None,
@@ -147,7 +150,7 @@ class FleetView:
         self._counters.update({f"rejected_{r}": 0 for r in REJECT_REASONS})
         self._log = _RateLimitedLog(log_interval_s)
         self._listeners: list[SampleListener] = []
-        self._subscriber = None
+        self._subscriber: zenoh.Subscriber[None] | None = None
         if session is not None:
             # Keep the subscriber referenced: dropping it undeclares it.
             self._subscriber = session.declare_subscriber(self.selector, self._on_sample)
@@ -157,10 +160,10 @@ class FleetView:
         """Call ``listener`` for every sample received (e.g. a recorder)."""
         self._listeners.append(listener)
 
-    def _on_sample(self, sample: object) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            key = str(sample.key_expr)  # type: ignore[attr-defined]
-            payload = sample.payload.to_bytes()  # type: ignore[attr-defined]
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
         except Exception as exc:  # noqa: BLE001 - never raise into Zenoh's thread
             with self._lock:
                 self._counters["received"] += 1
@@ -247,9 +250,11 @@ class FleetView:
         n, nf = len(ids), len(self.feature_names)
         names = self.feature_names
         zero3, nan_f = (0.0, 0.0, 0.0), (math.nan,) * nf
-        pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status = [], [], [], [], [], [], [], []
+        cols: tuple[list[Any], ...] = ([], [], [], [], [], [], [], [])
+        pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status = cols
         for uid in ids:  # plain lists, one array per field after the loop
             h = held.get(uid)
+            row: tuple[Any, ...]
             if h is None:
                 row = (zero3, zero3, zero3, nan_f, False, math.inf, math.nan, "unheard")
             else:
@@ -257,7 +262,7 @@ class FleetView:
                 known = st.accel_enu_mps2 is not None
                 row = (st.position_enu_m, st.velocity_enu_mps, st.accel_enu_mps2 if known else zero3,
                        tuple(st.features[name] for name in names), known, self._age(h, now), st.t_s, st.status)
-            for out, value in zip((pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status), row):
+            for out, value in zip(cols, row):
                 out.append(value)
         pos = np.array(pos_l, dtype=float).reshape(n, 3)
         vel = np.array(vel_l, dtype=float).reshape(n, 3)

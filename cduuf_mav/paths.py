@@ -19,7 +19,7 @@ class _Path(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="
         raise NotImplementedError
 
 
-class CirclePath(_Path, tag="circle"):
+class CirclePath(_Path, tag="circle", frozen=True):
     """x = cx + r cos(omega t + phase), y = cy + r sin(omega t + phase) (the paper's scenario 1)."""
 
     radius_m: float
@@ -38,7 +38,7 @@ class CirclePath(_Path, tag="circle"):
         return pos, vel, acc
 
 
-class SinusoidPath(_Path, tag="sinusoid"):
+class SinusoidPath(_Path, tag="sinusoid", frozen=True):
     """x = x0 + speed t, y = offset + A sin(omega t + phase) (the paper's scenario 2: speed 1,
     A = 10 m, omega = 0.25 rad/s)."""
 
@@ -59,7 +59,7 @@ class SinusoidPath(_Path, tag="sinusoid"):
         return pos, vel, acc
 
 
-class WaypointPath(_Path, tag="waypoints"):
+class WaypointPath(_Path, tag="waypoints", frozen=True):
     """Piecewise-linear through timed waypoints ``[[t_s, x_m, y_m], ...]``; holds the last one.
     Acceleration is reported as 0 (it is impulsive at the corners)."""
 
@@ -87,7 +87,7 @@ class WaypointPath(_Path, tag="waypoints"):
         return np.array([p[1], p[2], self.z_m]), np.zeros(3), np.zeros(3)
 
 
-class StationaryPath(_Path, tag="stationary"):
+class StationaryPath(_Path, tag="stationary", frozen=True):
     """A USV holding position."""
 
     position_m: tuple[float, float] = (0.0, 0.0)

@@ -62,7 +62,7 @@ def plot_top_view(traj: Trajectory, path: Path, title: str = "") -> Path:
         e = traj.usv_position_enu_m[:, j]
         ax.plot(e[:, 0], e[:, 1], "--", color="0.55", lw=1)
         ax.plot(*e[0, :2], "s", color="0.7", ms=5)
-        ax.annotate(f"USV{sid}", e[-1, :2], color="0.35", fontsize=8, xytext=(3, 3), textcoords="offset points")
+        ax.annotate(f"USV{sid}", (e[-1, 0], e[-1, 1]), color="0.35", fontsize=8, xytext=(3, 3), textcoords="offset points")
     for i, uid in enumerate(traj.uav_ids):
         q = traj.uav_position_enu_m[:, i]
         ax.plot(q[:, 0], q[:, 1], color=_uav_color(i), lw=1.5, label=f"UAV{uid}")
@@ -109,7 +109,7 @@ def plot_inter_uav_distances(traj: Trajectory, path: Path, d_min_m: float = 1.0,
         ax.semilogy(traj.t_s, dist[:, m], color=cmap(m % 20), lw=1.1, label=f"{a}-{b}")
     ax.axhline(d_min_m, color="red", lw=1.5, ls="--", label=f"D_min = {d_min_m} m")
     if dist.size and np.isfinite(dist).any():
-        k, m = np.unravel_index(int(np.argmin(np.where(np.isfinite(dist), dist, np.inf))), dist.shape)
+        k, m = (int(x) for x in np.unravel_index(int(np.argmin(np.where(np.isfinite(dist), dist, np.inf))), dist.shape))
         ax.plot(traj.t_s[k], dist[k, m], "v", color="red", ms=7)
         ax.annotate(
             f"min {dist[k, m]:.2f} m, UAV {pairs[m][0]}-{pairs[m][1]}, t = {traj.t_s[k]:.2f} s",

@@ -182,7 +182,7 @@ class TrajectoryRecorder:
         def stack(xs: list[np.ndarray], shape: tuple[int, ...], dtype: Any = float) -> np.ndarray:
             return np.stack(xs) if xs else np.zeros((0, *shape), dtype=dtype)
 
-        ticks = None if T == 0 or any(d is None for d in self._diag) else list(self._diag)  # type: ignore[arg-type]
+        ticks = None if T == 0 or any(d is None for d in self._diag) else [d for d in self._diag if d is not None]
         return Trajectory(
             t_s=np.array(self._t, dtype=float),
             uav_ids=self.uav_ids,
@@ -309,8 +309,8 @@ def read_trajectory_csv(
     for j, sid in enumerate(usv_ids):
         for d, s in enumerate("xyz"):
             eta[:, j, d] = num(f"usv{sid}_{s}")
-        for m, name in enumerate(feature_names):
-            f[:, j, m] = num(f"usv{sid}_{name}")
+        for kf, name in enumerate(feature_names):
+            f[:, j, kf] = num(f"usv{sid}_{name}")
     ticks_path = path.with_name(TICKS_CSV)
     ticks = read_ticks_csv(ticks_path) if ticks_path.exists() else None
     if ticks is not None and len(ticks) != T:
@@ -413,7 +413,7 @@ def summarize(
     # inter-UAV distances
     pairs, dist = traj.pair_distances_m()
     if pairs and np.isfinite(dist).any():  # NaN (a UAV with no known position) is ignored
-        k, m = np.unravel_index(int(np.argmin(np.where(np.isfinite(dist), dist, np.inf))), dist.shape)
+        k, m = (int(x) for x in np.unravel_index(int(np.argmin(np.where(np.isfinite(dist), dist, np.inf))), dist.shape))
         out["min_distance"] = {"distance_m": float(dist[k, m]), "t_s": float(t[k]), "pair": list(pairs[m])}
         below = dist < d_min_m
         rows = np.flatnonzero(below.any(axis=1))
@@ -458,11 +458,11 @@ def summarize(
             if key not in cache:
                 cache[key] = traj.compatibility_at(k)  # type: ignore[assignment]
             M = cache[key]
-            bad = [i for i in range(n_a) if A[k, i] and not M[col[int(A[k, i])], i]]
-            if bad:
+            bad_uavs = [i for i in range(n_a) if A[k, i] and not M[col[int(A[k, i])], i]]
+            if bad_uavs:
                 bad_ticks += 1
                 if first_bad is None:
-                    first_bad = {"t_s": float(t[k]), "uav": traj.uav_ids[bad[0]], "usv": int(A[k, bad[0]])}
+                    first_bad = {"t_s": float(t[k]), "uav": traj.uav_ids[bad_uavs[0]], "usv": int(A[k, bad_uavs[0]])}
         Mf = cache[traj.usv_features[-1].tobytes()]
         out["final_usv_compatible"] = [bool(A[-1, i]) and bool(Mf[col[int(A[-1, i])], i]) for i in range(n_a)]
         out["incompatible_assignment_ticks"] = bad_ticks

@@ -9,6 +9,7 @@ fleet datum ``datum = [lat_deg, lon_deg, alt_m]``; ids are 1-based in file order
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -28,12 +29,12 @@ class _S(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     pass
 
 
-class FeatureDecl(_S):
+class FeatureDecl(_S, frozen=True):
     name: str
     rule: Literal["ge", "le"] = "ge"
 
 
-class UavDecl(_S):
+class UavDecl(_S, frozen=True):
     """One UAV: its landing feature values (by feature name), acceleration limit xi (m/s^2) and,
     optionally, a fixed start position (ENU m); without one it is drawn from ``uav_start``."""
 
@@ -43,14 +44,14 @@ class UavDecl(_S):
     velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
-class UsvDecl(_S):
+class UsvDecl(_S, frozen=True):
     """One USV: its path and its landing feature values at t = 0."""
 
     path: UsvPath
     features: dict[str, float]
 
 
-class UavStart(_S):
+class UavStart(_S, frozen=True):
     """Seeded random starts (the paper: heights 25-30 m, pairwise distance > D_min)."""
 
     x_m: tuple[float, float] = (-20.0, 20.0)
@@ -60,7 +61,7 @@ class UavStart(_S):
     default_seed: int = 0
 
 
-class Event(_S):
+class Event(_S, frozen=True):
     """A scripted event at ``t_s``: ``set_features`` (e.g. the paper's USV-6 charging failure,
     ``features = { energy_wh = 0.0 }``), ``silent`` (the USV stops publishing) or ``resume``."""
 
@@ -70,7 +71,7 @@ class Event(_S):
     features: dict[str, float] = {}
 
 
-class Scenario(_S):
+class Scenario(_S, frozen=True):
     name: str
     description: str = ""
     duration_s: float = 20.0
@@ -117,7 +118,8 @@ class Scenario(_S):
     def usv_states(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(n_s, 3) positions m, velocities m/s, accelerations m/s^2 (ENU) at ``t_s``."""
         states = [s.path.state(t_s) for s in self.usvs]
-        return tuple(np.array([st[k] for st in states]) for k in range(3))  # type: ignore[return-value]
+        pos, vel, acc = (np.array([st[k] for st in states]) for k in range(3))
+        return pos, vel, acc
 
     def uav_initial_states(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(n_a, 3) start positions (m) and velocities (m/s), ENU. UAVs without a fixed
@@ -153,7 +155,8 @@ class Scenario(_S):
             raise ScenarioError(f"{self.name}: features: duplicate feature name")
         if not self.uavs or not self.usvs:
             raise ScenarioError(f"{self.name}: needs at least one entry in `uavs` and in `usvs`")
-        for kind, decls in (("uavs", self.uavs), ("usvs", self.usvs)):
+        groups: tuple[tuple[str, Sequence[UavDecl | UsvDecl]], ...] = (("uavs", self.uavs), ("usvs", self.usvs))
+        for kind, decls in groups:
             for k, d in enumerate(decls, start=1):
                 missing = set(names) - set(d.features)
                 extra = set(d.features) - set(names)

@@ -21,7 +21,7 @@ rejected) and within the bounds stated on the field.
 from __future__ import annotations
 
 import re
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TypeVar, overload
 
 import msgspec
 
@@ -146,6 +146,7 @@ class GcsDiagnostics(_Msg, frozen=True, tag=GCS_DIAGNOSTICS_SCHEMA):
 
 
 Message = UsvState | GcsAssignment | GcsDiagnostics
+_M = TypeVar("_M", UsvState, GcsAssignment, GcsDiagnostics)
 SCHEMAS: dict[str, type[Message]] = {
     USV_STATE_SCHEMA: UsvState,
     GCS_ASSIGNMENT_SCHEMA: GcsAssignment,
@@ -218,7 +219,11 @@ def encode_unchecked(msg: Message) -> bytes:
     return _ENCODER.encode(msg)
 
 
-def decode(raw: bytes | bytearray | memoryview | str, expected: type[Message] | None = None) -> Message:
+@overload
+def decode(raw: bytes | bytearray | memoryview | str, expected: type[_M]) -> _M: ...
+@overload
+def decode(raw: bytes | bytearray | memoryview | str, expected: None = None) -> Message: ...
+def decode(raw: bytes | bytearray | memoryview | str, expected: type[_M] | None = None) -> Message:
     """Decode and validate one payload (its ``schema`` selects the type). With ``expected``, the
     payload must be of that type. Raises :class:`SchemaError`, never anything else."""
     try:
@@ -250,9 +255,9 @@ def decode_usv_state(raw: bytes | bytearray | memoryview | str, key: str | None 
     return msg
 
 
-def _schema_of(raw: object) -> object:
+def _schema_of(raw: bytes | bytearray | memoryview | str) -> object:
     try:
-        return _HEADER_DECODER.decode(raw).schema  # type: ignore[arg-type]
+        return _HEADER_DECODER.decode(raw).schema
     except Exception:  # noqa: BLE001
         return None
 

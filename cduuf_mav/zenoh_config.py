@@ -20,7 +20,10 @@ import argparse
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    import zenoh
 
 ZenohMode = Literal["peer", "client", "router"]
 RENDEZVOUS_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -76,7 +79,7 @@ def _check_endpoint(ep: str) -> str:
     return ep
 
 
-def build_config(opts: ZenohOptions | None = None):  # -> zenoh.Config
+def build_config(opts: ZenohOptions | None = None) -> zenoh.Config:
     """A ``zenoh.Config`` for ``opts`` (default: the one-machine loopback peer convention).
     Raises ZenohConfigError on a bad option."""
     import zenoh
@@ -103,6 +106,7 @@ def build_config(opts: ZenohOptions | None = None):  # -> zenoh.Config
             listen = (EPHEMERAL_LOOPBACK,)
         elif connect is None:
             connect = ()
+    assert connect is not None and listen is not None  # every branch above set both
     for ep in (*connect, *listen):
         _check_endpoint(ep)
     settings.append(("connect/endpoints", json.dumps(list(connect))))
@@ -122,7 +126,7 @@ def build_config(opts: ZenohOptions | None = None):  # -> zenoh.Config
     return conf
 
 
-def open_session(opts: ZenohOptions | None = None):  # -> zenoh.Session
+def open_session(opts: ZenohOptions | None = None) -> zenoh.Session:
     """Open a Zenoh session with :func:`build_config`. Raises ZenohConfigError if Zenoh refuses
     the configuration or cannot open (e.g. a listen endpoint already in use)."""
     import zenoh

@@ -24,7 +24,7 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
@@ -42,7 +42,7 @@ from sitl.telemetry import (  # the rates and UID_PREFIX are re-exported (__all_
     autopilot_version,
     rates_with,
 )
-from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, SetpointError, setpoint_from_ned
+from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, Setpoint, SetpointError, setpoint_from_ned
 
 __all__ = ["API_RATES_HZ", "BOAT_RATES_HZ", "GCS_RATES_HZ", "UID_PREFIX", "REJECT_KINDS", "Link", "LinkSpec",
            "MavlinkNode", "rates_with"]
@@ -81,6 +81,21 @@ class VehicleLike(Protocol):
     failsafe: bool
     home: tuple[float, float, float]
     events: list[tuple[int, str]]
+
+    def step(self, dt_s: float, t_s: float) -> None: ...
+
+
+class UavLike(VehicleLike, Protocol):
+    """What the ``uav`` profile needs on top (``sitl.vehicle.Vehicle``): setpoints and commands."""
+
+    rejected_setpoints: int
+
+    def on_setpoint(self, sp: Setpoint, t_s: float) -> None: ...
+    def arm(self, arm: bool, force: bool, t_s: float) -> int: ...
+    def set_mode(self, mode: FlightMode, t_s: float) -> int: ...
+    def takeoff(self, alt_amsl_m: float, t_s: float) -> int: ...
+    def land(self, t_s: float) -> int: ...
+    def return_to_launch(self, t_s: float) -> int: ...
 
 
 @dataclass
@@ -331,10 +346,10 @@ class MavlinkNode:
 
     # ---- offboard -------------------------------------------------------------------------
     def _on_setpoint(self, msg: Any, now: float) -> None:
-        v = self.vehicle
         if self.profile != "uav":
             self._reject("bad_setpoint", now)
             return
+        v = cast(UavLike, self.vehicle)
         frame = msg.coordinate_frame
         try:
             if frame == ml.MAV_FRAME_LOCAL_NED:
@@ -418,6 +433,7 @@ class MavlinkNode:
                 return ACCEPTED, None
             self._reject("unsupported_cmd", now)
             return UNSUPPORTED, None
+        v = cast(UavLike, v)  # the uav profile's vehicle
         if cmd == ml.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 self._reject("bad_command", now)

@@ -108,7 +108,7 @@ def measured(node: MavlinkNode) -> tuple[list[float], list[float]]:
     v = node.vehicle
     if node.noise is None:
         return v.pos, v.vel
-    return node.noise()  # type: ignore[return-value]
+    return node.noise()
 
 
 def local_position_ned(node: MavlinkNode, link: Link, now: float) -> Any:

@@ -90,7 +90,7 @@ def setpoint_from_ned(type_mask: int, pos_ned: tuple[float, float, float],
     """
     if type_mask & MASK_FORCE:
         raise SetpointError("force setpoints (type_mask bit 9) are not supported")
-    groups = []
+    groups: list[tuple[float, float, float] | None] = []
     for mask, vals, lim in ((MASK_POS, pos_ned, LIMIT_POS_M), (MASK_VEL, vel_ned, LIMIT_VEL_MPS),
                             (MASK_ACC, acc_ned, LIMIT_ACC_MPS2)):
         bits = type_mask & mask

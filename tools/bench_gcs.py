@@ -50,6 +50,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -151,7 +152,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     model = np.maximum(controller - solver, 0.0)
     period = 1.0 / rate_hz
     gcs_proc = (built - start) + model + (sent - solved)
-    res = {}
+    res: dict[str, Any] = {}
     if replay_ticks and snaps:
         from cduuf_mav.controller import Controller
 
@@ -170,7 +171,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "scenario": scenario_name, "recording": record, "prewarm": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "spin": station.slot_spin, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
+        "scenario": scenario_name, "recording": record, "prewarm_on": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "spin": station.slot_spin, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
         "phase_shifts": int(getattr(station, "phase_shifts", 0)),
@@ -237,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm"] else "off"
+    warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm_on"] else "off"
     print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "

@@ -28,6 +28,7 @@ import statistics
 import subprocess
 import sys
 import time
+from typing import cast
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
@@ -93,7 +94,7 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
             for key, _ in sel.select(0.005):
                 try:
                     while True:
-                        key.fileobj.recvfrom(4096)
+                        cast(socket.socket, key.fileobj).recvfrom(4096)
                 except BlockingIOError:
                     pass
         for i in range(n):
@@ -119,7 +120,7 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
                     send_sp(i, now)
             for key, _ in sel.select(0.002):
                 i = key.data
-                s = key.fileobj
+                s = cast(socket.socket, key.fileobj)
                 while True:
                     try:
                         data = s.recv(4096)
@@ -171,7 +172,12 @@ def micro() -> dict[str, float]:
     v.on_setpoint(sp, 0.0)
     v.set_mode(FlightMode.OFFBOARD, 0.0)
     n = 20000
-    t_scalar = timeit.timeit(lambda: (v.on_setpoint(sp, 0.0), v.step(0.01, 0.0)), number=n) / n
+
+    def scalar_tick() -> None:
+        v.on_setpoint(sp, 0.0)
+        v.step(0.01, 0.0)
+
+    t_scalar = timeit.timeit(scalar_tick, number=n) / n
     p, vel, a = np.zeros(3), np.zeros(3), np.array([0.1, 0.2, 0.0])
 
     def np_step() -> None:

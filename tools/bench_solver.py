@@ -17,16 +17,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
-from cduuf_mav.config import load_config
+from cduuf_mav.config import ControllerConfig, load_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import FleetSnapshot
-from cduuf_mav.scenario import load_scenario
+from cduuf_mav.scenario import Scenario, load_scenario
 
 
-def record(scenario: str, seed: int, profile: str, duration: float | None) -> tuple[list[FleetSnapshot], object, object]:
+def record(scenario: str, seed: int, profile: str, duration: float | None) -> tuple[list[FleetSnapshot], Scenario, ControllerConfig]:
     """Fly the scenario once (gurobi) and return every tick's snapshot."""
     sc = load_scenario(scenario)
     cfg = load_config(overrides={**sc.controller, "profile": profile, "backend": "gurobi"})
@@ -62,15 +63,17 @@ def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip
     ctl = Controller(cfg_b, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
     stride = max(1, int(np.ceil(len(snaps) / max_ticks)))
     chosen = snaps[::stride][:max_ticks]
-    if hasattr(ctl._backend, "mip_start"):
-        ctl._backend.mip_start = mip_start
+    solver_backend: Any = ctl._backend
+    if hasattr(solver_backend, "mip_start"):
+        solver_backend.mip_start = mip_start
     ctl.tick(chosen[0])  # the first tick builds the model: reported apart
     build = []
     t0 = time.perf_counter()
     ctl2 = Controller(cfg_b, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
     ctl2.tick(chosen[0])
     build.append(time.perf_counter() - t0)
-    wall, solver, setup, statuses = [], [], [], {}
+    wall, solver, setup = [], [], []
+    statuses: dict[str, int] = {}
     for snap in chosen[1:]:
         t1 = time.perf_counter()
         ctl.problem(snap)

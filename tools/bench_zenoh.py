@@ -80,6 +80,7 @@ def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: in
         end = time.monotonic() + 15.0
         while not view.snapshot().available.all():
             if time.monotonic() > end or proc.poll() is not None:
+                assert proc.stderr is not None  # stderr=PIPE
                 raise RuntimeError(f"no samples from the emulator: {proc.stderr.read().decode() if proc.poll() is not None else 'timeout'}")
             time.sleep(0.05)
         time.sleep(warmup_s)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from cduuf_mav.fleet import TickResult
 from cduuf_mav.usv_schema import (
@@ -17,6 +18,9 @@ from cduuf_mav.usv_schema import (
     gcs_diagnostics_key,
 )
 
+if TYPE_CHECKING:
+    import zenoh
+
 log = logging.getLogger(__name__)
 
 
@@ -27,12 +31,12 @@ def _finite(x: float) -> float:
 class GcsPublisher:
     """Two Zenoh publishers on an open session (kept referenced: dropping them undeclares them)."""
 
-    def __init__(self, session: object, fleet: str) -> None:
+    def __init__(self, session: zenoh.Session, fleet: str) -> None:
         import zenoh
 
         enc = zenoh.Encoding(ENCODING)
-        self._assign = session.declare_publisher(gcs_assignment_key(fleet), encoding=enc)  # type: ignore[attr-defined]
-        self._diag = session.declare_publisher(gcs_diagnostics_key(fleet), encoding=enc)  # type: ignore[attr-defined]
+        self._assign = session.declare_publisher(gcs_assignment_key(fleet), encoding=enc)
+        self._diag = session.declare_publisher(gcs_diagnostics_key(fleet), encoding=enc)
         self.failures = 0
 
     def publish(

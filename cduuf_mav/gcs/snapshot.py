@@ -43,11 +43,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cduuf_mav.fleet import FleetSnapshot
 from cduuf_mav.vehicle_link.base import UavSample
+
+if TYPE_CHECKING:
+    from cduuf_mav.fleet_view import FleetViewSnapshot
 
 
 @dataclass(frozen=True)
@@ -130,7 +134,7 @@ def uav_rows(
         pos[below, 2] = 0.0
         vel[below, 2] = np.maximum(vel[below, 2], 0.0)
     for k in np.flatnonzero(lost):
-        u = inputs[k]
+        u = inputs[int(k)]
         pos[k], vel[k] = braking_state(pos0[k], vel0[k], u.accel_limit_mps2, float(age[k]))
     return pos, vel, controlled, age, lost
 
@@ -142,7 +146,7 @@ def build_snapshot(
     uavs: Sequence[UavInput],
     uav_features: np.ndarray,
     uav_accel_limit_mps2: np.ndarray,
-    fleet: object,
+    fleet: FleetViewSnapshot,
     rules: StaleRules = StaleRules(),
     period_s: float = 0.0,
     sampling_margin_scale: float = 0.0,
@@ -159,12 +163,12 @@ def build_snapshot(
         margin = margin + sampling_margin_m(uav_accel_limit_mps2, np.where(lost, period_s, age), period_s,
                                             sampling_margin_scale)
     f = fleet
-    usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)  # type: ignore[attr-defined]
+    usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)
     dt = np.clip(usv_age, 0.0, rules.max_propagation_s)[:, None]
-    acc = np.where(f.accel_known[:, None], f.accel_enu_mps2, 0.0)  # type: ignore[attr-defined]
-    eta = f.position_enu_m + f.velocity_enu_mps * dt + 0.5 * acc * dt * dt  # type: ignore[attr-defined]
-    nu = f.velocity_enu_mps + acc * dt  # type: ignore[attr-defined]
-    feats = np.asarray(f.features, dtype=float)  # type: ignore[attr-defined]
+    acc = np.where(f.accel_known[:, None], f.accel_enu_mps2, 0.0)
+    eta = f.position_enu_m + f.velocity_enu_mps * dt + 0.5 * acc * dt * dt
+    nu = f.velocity_enu_mps + acc * dt
+    feats = np.asarray(f.features, dtype=float)
     feats = np.where(np.isnan(feats), 0.0, feats)  # a never-heard USV: features 0
     snap = FleetSnapshot(
         t_s=float(t_s),
@@ -173,12 +177,12 @@ def build_snapshot(
         uav_velocity_enu_mps=p,
         uav_features=np.asarray(uav_features, dtype=float),
         uav_accel_limit_mps2=np.asarray(uav_accel_limit_mps2, dtype=float),
-        usv_ids=tuple(int(j) for j in f.usv_ids),  # type: ignore[attr-defined]
+        usv_ids=tuple(int(j) for j in f.usv_ids),
         usv_position_enu_m=eta,
         usv_velocity_enu_mps=nu,
         usv_accel_enu_mps2=acc,
         usv_features=feats,
-        usv_available=np.asarray(f.available, dtype=bool).copy(),  # type: ignore[attr-defined]
+        usv_available=np.asarray(f.available, dtype=bool).copy(),
         uav_controlled=controlled,
         uav_margin_m=margin,
     )

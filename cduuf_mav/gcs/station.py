@@ -666,10 +666,12 @@ class GroundStation:
         The tick itself then does all of its work again, on the newest data."""
         try:
             now_unix = time.time()
-            inputs = [UavInput(ln.latest_sample(), ln.link_alive(), last_accel[i], self.uav_limits[i], ln.status().offboard)
-                      for i, ln in enumerate(self.links)]
-            if any(u.sample is None for u in inputs):
-                return
+            inputs = []
+            for i, ln in enumerate(self.links):
+                smp = ln.latest_sample()
+                if smp is None:
+                    return
+                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], self.uav_limits[i], ln.status().offboard))
             fv = self.fleet_view.snapshot(now_unix)
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
                                      self.settings.stale, period, margin_scale)

@@ -13,18 +13,30 @@ missing or its licence refuses the model (the reason is logged once).
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING, Protocol
 
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
 BACKENDS = ("gurobi", "scip", "cvxpy")
 
-__all__ = ["BACKENDS", "BackendUnavailable", "Solution", "TickProblem", "make_backend"]
+__all__ = ["BACKENDS", "BackendUnavailable", "MiqpBackend", "Solution", "TickProblem", "make_backend"]
 
 
-def make_backend(config: ControllerConfig, name: str | None = None):
+class MiqpBackend(Protocol):
+    """The interface every backend implements."""
+
+    name: str
+
+    def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution: ...
+
+
+def make_backend(config: ControllerConfig, name: str | None = None) -> MiqpBackend:
     """Instantiate the backend ``name`` (default: ``config.backend``; ``auto`` = gurobi, else
     scip). Raises BackendUnavailable when an explicitly named backend cannot run here."""
     name = name or config.backend

@@ -257,9 +257,10 @@ def best_by_enumeration(prob: TickProblem, solve_qp: Callable[[np.ndarray], Solu
     order = np.argsort(sums[np.isfinite(sums)], kind="stable")
     perms, sums = perms[np.isfinite(sums)][order], sums[np.isfinite(sums)][order]
     best: Solution | None = None
+    best_obj = np.inf  # best.objective once best is set
     solved = 0
     for perm, bound in zip(perms, sums):
-        if best is not None and bound >= best.objective + margin_rel * (1.0 + abs(best.objective)):
+        if best is not None and bound >= best_obj + margin_rel * (1.0 + abs(best_obj)):
             return best  # nothing left can beat it
         assign = -np.ones(prob.n_a, dtype=int)
         assign[rows] = perm
@@ -270,8 +271,8 @@ def best_by_enumeration(prob: TickProblem, solve_qp: Callable[[np.ndarray], Solu
                 return None
             sol = solve_qp(assign)
             solved += 1
-        if sol.ok and sol.objective is not None and (best is None or sol.objective < best.objective):
-            best = sol
+        if sol.ok and sol.objective is not None and (best is None or sol.objective < best_obj):
+            best, best_obj = sol, sol.objective
     return best  # every assignment's QP is known (or infeasible): best is the optimum, None if none
 
 

@@ -39,7 +39,7 @@ from cduuf_mav.miqp.problem import Solution, TickProblem, assignment_to_alpha
 try:  # pragma: no cover - depends on the installation (a dependency; without it the backends' own QPs answer)
     import quadprog
 except Exception:  # noqa: BLE001
-    quadprog = None  # type: ignore[assignment]
+    quadprog = None
 
 
 def layout_key(prob: TickProblem, assign: np.ndarray) -> tuple:
@@ -219,8 +219,9 @@ class DualQPs:
         if quadprog is None:
             return None
         key = layout_key(prob, assign)
-        qp = self._layouts.pop(key, False)
-        if qp is False:
+        if key in self._layouts:
+            qp = self._layouts.pop(key)
+        else:
             qp = build(prob, assign)
             self.builds += 1
             if len(self._layouts) >= self.kept:

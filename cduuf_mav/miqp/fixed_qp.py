@@ -63,10 +63,13 @@ def _solve(prob: TickProblem, assign: np.ndarray, t0: float) -> Solution:
     if soft:
         p_diag[isv[ctl_rows]] = 2.0 * prob.w_match
     nc = ctl_rows.size
-    blocks_r, blocks_c, blocks_v, rhs_parts = [], [], [], []
+    blocks_r: list[np.ndarray] = []
+    blocks_c: list[np.ndarray] = []
+    blocks_v: list[np.ndarray] = []
+    rhs_parts: list[np.ndarray] = []
     r0 = 0
     # (17b): b_ij . u_i - delta_ij <= rhs_ij - b_ij . u_fixed_i, one row per controlled (i, j)
-    r = r0 + np.arange(nc * n_s).reshape(nc, n_s)
+    r: np.ndarray = r0 + np.arange(nc * n_s).reshape(nc, n_s)
     bb = prob.clf_b[ctl_rows]  # (nc, n_s, 3)
     cu = np.broadcast_to(iu[ctl_rows][:, None, :], bb.shape)
     blocks_r += [np.broadcast_to(r[..., None], bb.shape).ravel(), r.ravel()]

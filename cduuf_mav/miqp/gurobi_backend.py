@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,7 @@ try:  # pragma: no cover - depends on the installation
     _IMPORT_ERROR: str | None = None
 except Exception as exc:  # noqa: BLE001 - any import failure means "not available"
     gp = None  # type: ignore[assignment]
-    GRB = None  # type: ignore[assignment]
+    GRB = None  # type: ignore[assignment, misc]
     _IMPORT_ERROR = f"gurobipy not importable: {exc}"
 
 _LICENCE_CODES = {10009, 10010}  # no licence / model too large for the size-limited licence
@@ -82,9 +83,11 @@ class _Formulation:
         self.u = [[m.addVar(lb=-1.0, ub=1.0, name=f"u[{i},{a}]") for a in range(3)] for i in range(n_a)]
         self.d = [[m.addVar(lb=0.0, ub=dm, name=f"d[{i},{j}]") for j in range(n_s)] for i in range(n_a)]
         # alpha: binary variables, or (fixed assignment) the constants 0/1 of ``assign``
+        self.al: list[list[Any]]  # gp.Var (binary), or the constants 0.0 / 1.0 (fixed assignment)
         if binary:
             self.al = [[m.addVar(vtype=GRB.BINARY, name=f"a[{j},{i}]") for i in range(n_a)] for j in range(n_s)]
         else:
+            assert self.assign is not None
             fixed = assignment_to_alpha(self.assign, n_s)
             self.al = [[float(fixed[j, i]) for i in range(n_a)] for j in range(n_s)]
         self.u_flat = [v for row in self.u for v in row]
@@ -93,7 +96,7 @@ class _Formulation:
         self.x_flat = self.u_flat + self.d_flat + self.al_flat
 
         def matched(i: int, j: int) -> bool:  # does the (17d) family of (i, j) bind here?
-            return binary or self.assign[i] == j
+            return self.assign is None or self.assign[i] == j  # None: binary
         # (17b): b @ u_i - delta_ij <= rhs
         self.clf = [[m.addLConstr(gp.LinExpr([0.0] * 3, self.u[i]) - self.d[i][j], GRB.LESS_EQUAL, 0.0)
                      for j in range(n_s)] for i in range(n_a)]
@@ -175,7 +178,7 @@ class _Formulation:
         if self.assign_rows and (self._last_ctl is None or not np.array_equal(ctl, self._last_ctl)):
             m.setAttr("RHS", self.assign_rows, ctl.tolist())
             self._last_ctl = ctl
-        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
+        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.array([prob.c_assign, prob.l_slack, prob.w_match], dtype=np.float64).tobytes()
         if key != self._m_key:
             obj = gp.QuadExpr()
             for i in range(n_a):
@@ -215,7 +218,7 @@ class _Formulation:
             n_u, n_d = 3 * prob.n_a, prob.n_a * prob.n_s
             u = x[:n_u].reshape(prob.n_a, 3)
             d = x[n_u:n_u + n_d].reshape(prob.n_a, prob.n_s)
-            al = x[n_u + n_d:].reshape(prob.n_s, prob.n_a) if self.al_flat else assignment_to_alpha(self.assign, prob.n_s)
+            al = x[n_u + n_d:].reshape(prob.n_s, prob.n_a) if self.assign is None else assignment_to_alpha(self.assign, prob.n_s)
             return Solution(status="optimal", u=u, delta=d, alpha=np.round(al), objective=float(m.ObjVal),
                             solver_time_s=runtime, extra=extra)
         if st in (GRB.INFEASIBLE, GRB.INF_OR_UNBD):

@@ -62,7 +62,7 @@ class ScipBackend:
         self.cfg = config
         self._shape: tuple | None = None
         self._m_key: bytes | None = None
-        self.model = None
+        self.model: scip.Model = None  # type: ignore[assignment]  # built by _build() before any use
         self.builds = 0
         self._prev: np.ndarray | None = None
         self.certify = bool(getattr(config, "certify_assignment", True))
@@ -173,7 +173,7 @@ class ScipBackend:
                 else:
                     m.chgVarLb(self.al[j][i], 0.0)
                     m.chgVarUb(self.al[j][i], 1.0 if prob.available[j] else 0.0)
-        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.float64([prob.c_assign, prob.l_slack, prob.w_match]).tobytes()
+        key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.array([prob.c_assign, prob.l_slack, prob.w_match], dtype=np.float64).tobytes()
         if key != self._m_key:
             obj = scip.quicksum(t for row in self.tu for t in row)
             obj += scip.quicksum(self.td[i][j] for i in range(n_a) for j in range(n_s) if prob.m[j, i])
@@ -274,6 +274,7 @@ class ScipBackend:
         t = float(m.getSolvingTime())
         if st in ("optimal", "gaplimit"):  # gaplimit: solved to the configured gap
             sol = m.getBestSol()
+            assert sol is not None  # optimal / gaplimit: SCIP holds a solution
             u = np.array([[sol[v] for v in row] for row in self.u])
             d = np.array([[sol[v] for v in row] for row in self.d])
             al = np.array([[sol[v] for v in row] for row in self.al])

@@ -105,9 +105,9 @@ class SimRecordingHook:
             self._usv_seq[sid] = seq + 1
             st = UsvState(
                 usv_id=int(sid), t_s=float(snap.t_s), stamp_unix_s=t,
-                position_enu_m=tuple(float(v) for v in snap.usv_position_enu_m[k]),
-                velocity_enu_mps=tuple(float(v) for v in snap.usv_velocity_enu_mps[k]),
-                accel_enu_mps2=tuple(float(v) for v in snap.usv_accel_enu_mps2[k]),
+                position_enu_m=_vec3(snap.usv_position_enu_m[k]),
+                velocity_enu_mps=_vec3(snap.usv_velocity_enu_mps[k]),
+                accel_enu_mps2=_vec3(snap.usv_accel_enu_mps2[k]),
                 features={nm: float(snap.usv_features[k, c]) for c, nm in enumerate(names)},
                 seq=seq, source="sim",
             )
@@ -123,6 +123,10 @@ class SimRecordingHook:
                                                          0, 0, 0, 0, 0, 0, an, ae, ad, 0, 0)
             rec.mavlink_out(self._gcs.file.last, int(uid), t)
         self.ticks += 1
+
+
+def _vec3(row: np.ndarray) -> tuple[float, float, float]:
+    return float(row[0]), float(row[1]), float(row[2])
 
 
 def _cms(v_mps: float) -> int:

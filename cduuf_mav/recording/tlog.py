@@ -236,7 +236,7 @@ class TlogReadResult:
             f"{self.bytes_used}/{self.size_bytes} bytes used; {parts}"
         )
 
-    def decode(self, frame: TlogFrame) -> object | None:
+    def decode(self, frame: TlogFrame) -> _dialect.MAVLink_message | None:
         """The frame as a pymavlink message (``ardupilotmega`` dialect), or None if it cannot be
         decoded (unknown message id)."""
         return decode_frame(frame.data)
@@ -246,7 +246,7 @@ _decoder = _dialect.MAVLink(None)
 _decoder.robust_parsing = True
 
 
-def decode_frame(data: bytes) -> object | None:
+def decode_frame(data: bytes) -> _dialect.MAVLink_message | None:
     """Decode one raw frame with pymavlink (``ardupilotmega`` dialect); None when undecodable."""
     try:
         return _decoder.decode(bytearray(data))

@@ -39,7 +39,7 @@ import numpy as np
 
 from cduuf_mav.fleet import PAPER_FEATURES, FeatureRule, FleetSnapshot
 from cduuf_mav.frames import geodetic_to_enu, ned_to_enu_scalar
-from cduuf_mav.recording.tlog import TlogReadResult, decode_frame, read_tlog
+from cduuf_mav.recording.tlog import TlogFrame, TlogReadResult, decode_frame, read_tlog
 from cduuf_mav.replay.engine import ReplayInput
 
 MSG_HEARTBEAT = 0
@@ -57,12 +57,12 @@ class _S(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     pass
 
 
-class FeatureDecl(_S):
+class FeatureDecl(_S, frozen=True):
     name: str
     rule: Literal["ge", "le"] = "ge"
 
 
-class MemberDecl(_S):
+class MemberDecl(_S, frozen=True):
     sysid: int
     features: dict[str, float]
     id: int | None = None
@@ -71,7 +71,7 @@ class MemberDecl(_S):
     name: str = ""
 
 
-class Mapping(_S):
+class Mapping(_S, frozen=True):
     uav: list[MemberDecl] = []
     usv: list[MemberDecl] = []
     datum: tuple[float, float, float] | None = None
@@ -211,23 +211,23 @@ def inputs_from_tlog(tlog_path: str | Path, mapping: Mapping, *, tick_hz: float 
     xi = np.array([m.decl.accel_limit_mps2 for m in uavs], dtype=float)
     undecodable = 0
 
-    def apply(f: object) -> None:
+    def apply(f: TlogFrame) -> None:
         nonlocal undecodable
-        h = f.header  # type: ignore[attr-defined]
+        h = f.header
         if h.msgid == MSG_SET_POSITION_TARGET_LOCAL_NED:
-            msg = decode_frame(f.data)  # type: ignore[attr-defined]
+            msg = decode_frame(f.data)
             if msg is None:
                 undecodable += 1
                 return
             tgt = uav_by_sys.get(int(msg.target_system))
             if tgt is not None and not (int(msg.type_mask) & _ACCEL_IGNORE_BITS) and int(msg.coordinate_frame) == 1:
                 tgt.setpoint = np.array(ned_to_enu_scalar(msg.afx, msg.afy, msg.afz), dtype=float)
-                tgt.t_setpoint = f.t_s  # type: ignore[attr-defined]
+                tgt.t_setpoint = f.t_s
             return
         m = used.get(h.sysid)
         if m is None:
             return
-        msg = decode_frame(f.data)  # type: ignore[attr-defined]
+        msg = decode_frame(f.data)
         if msg is None:
             undecodable += 1
             return
@@ -235,12 +235,12 @@ def inputs_from_tlog(tlog_path: str | Path, mapping: Mapping, *, tick_hz: float 
         if h.msgid == MSG_LOCAL_POSITION_NED:
             m.lpn_pos = np.array(ned_to_enu_scalar(msg.x, msg.y, msg.z), dtype=float) + np.asarray(m.decl.local_origin_enu_m)
             m.lpn_vel = np.array(ned_to_enu_scalar(msg.vx, msg.vy, msg.vz), dtype=float)
-            m.t_lpn = f.t_s  # type: ignore[attr-defined]
+            m.t_lpn = f.t_s
         else:
             if datum is not None:
                 m.gpi_pos = geodetic_to_enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, datum)
             m.gpi_vel = np.array(ned_to_enu_scalar(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01), dtype=float)
-            m.t_gpi = f.t_s  # type: ignore[attr-defined]
+            m.t_gpi = f.t_s
 
     used = {m.decl.sysid: m for m in (*uavs, *usvs)}
     n = len(frames)

@@ -167,7 +167,7 @@ class VehicleLink(abc.ABC):
         main mode 6) and wait until the heartbeat shows it. Raises CommandDenied / LinkTimeout."""
 
     @abc.abstractmethod
-    def send_accel_enu(self, accel_enu_mps2: np.ndarray) -> float:
+    def send_accel_enu(self, accel_enu_mps2: np.ndarray | tuple[float, ...]) -> float:
         """Send one acceleration setpoint (ENU m/s^2; SET_POSITION_TARGET_LOCAL_NED, type_mask
         3135 on the wire) and make it the one the keep-alive repeats. Returns the send time
         (perf_counter s). Never blocks on the network and never raises."""

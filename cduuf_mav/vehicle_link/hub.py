@@ -56,7 +56,7 @@ class LinkHub:
         # select(2), not epoll: its timeout has microsecond resolution (epoll rounds up to
         # milliseconds, which would make the loop wake up to 1 ms late for its tick); a fleet's
         # handful of sockets is what select is good at
-        self._sel = selectors.SelectSelector()
+        self._sel: selectors.BaseSelector = selectors.SelectSelector()
         self._rfd, self._wfd = os.pipe()
         os.set_blocking(self._rfd, False)
         os.set_blocking(self._wfd, False)

@@ -223,7 +223,7 @@ class MavsdkLink(VehicleLink):
         if self._wake is not None:
             self._loop.call_soon_threadsafe(self._wake.set)
 
-    def send_accel_enu(self, accel_enu_mps2: np.ndarray) -> float:
+    def send_accel_enu(self, accel_enu_mps2: np.ndarray | tuple[float, ...]) -> float:
         self._setpoint = np.asarray(accel_enu_mps2, dtype=float).reshape(3).copy()
         self._setpoint_mono_s = t = time.perf_counter()
         self._streaming = True

@@ -36,7 +36,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import common as ml
@@ -192,7 +192,7 @@ def _enable_kernel_stamps(sock: socket.socket) -> bool:
     return True
 
 
-def _kernel_stamp(ancdata: list[tuple[int, int, bytes]]) -> float | None:
+def _kernel_stamp(ancdata: Sequence[tuple[int, int, bytes]]) -> float | None:
     """The SCM_TIMESTAMPNS receive time in ``recvmsg``'s control data (Unix s), or None."""
     for level, kind, data in ancdata:
         if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
@@ -245,7 +245,7 @@ class PymavlinkLink(VehicleLink):
         self._offset_s = math.inf
         self._kernel_stamps = False
         self._last_boot_ms = -1
-        self._setpoint: np.ndarray | None = None  # caller's last accel (ENU); None = hold
+        self._setpoint: np.ndarray | tuple[float, ...] | None = None  # caller's last accel (ENU); None = hold
         self._setpoint_mono_s = -math.inf
         self._last_send_mono_s = -math.inf
         self._streaming = False
@@ -319,6 +319,7 @@ class PymavlinkLink(VehicleLink):
         # perf_counter through one (time.time, perf_counter) pair per drain
         stamps = self._kernel_stamps
         mono_minus_unix = time.perf_counter() - time.time()
+        anc: Sequence[tuple[int, int, bytes]]
         for _ in range(_RX_BATCH):
             try:
                 if stamps:
@@ -378,25 +379,25 @@ class PymavlinkLink(VehicleLink):
         w = self._writer
         return w is not None and (w.addr is None or w.addr == addr)
 
-    def _handle(self, msg: object, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
-        if msg.get_srcSystem() != self.sysid:  # type: ignore[attr-defined]
+    def _handle(self, msg: ml.MAVLink_message, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        if msg.get_srcSystem() != self.sysid:
             return
         self.frames_in += 1
-        mid = msg.get_msgId()  # type: ignore[attr-defined]
+        mid = msg.get_msgId()
         if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             m = msg
-            self._local_position(int(m.time_boot_ms), (m.x, m.y, m.z, m.vx, m.vy, m.vz), t_mono, t_unix)  # type: ignore[attr-defined]
+            self._local_position(int(m.time_boot_ms), (m.x, m.y, m.z, m.vx, m.vy, m.vz), t_mono, t_unix)
             return
-        if msg.get_srcComponent() != self.compid:  # type: ignore[attr-defined]
+        if msg.get_srcComponent() != self.compid:
             return
         if mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
             with self._cond:
                 if self._writer is not None and self._writer.addr is None:
                     self._writer.addr = addr
                 s = self._status
-                cm = int(msg.custom_mode)  # type: ignore[attr-defined]
+                cm = int(msg.custom_mode)
                 self._status = VehicleStatus(
-                    armed=bool(msg.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED),  # type: ignore[attr-defined]
+                    armed=bool(msg.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED),
                     offboard=((cm >> 16) & 0xFF) == PX4_MAIN_OFFBOARD,
                     mode=mode_name(cm),
                     landed_state=s.landed_state,
@@ -405,17 +406,17 @@ class PymavlinkLink(VehicleLink):
                 self._cond.notify_all()
         elif mid == ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             s = self._status
-            self._status = VehicleStatus(s.armed, s.offboard, s.mode, int(msg.landed_state), max(s.last_heard_mono_s, t_mono))  # type: ignore[attr-defined]
+            self._status = VehicleStatus(s.armed, s.offboard, s.mode, int(msg.landed_state), max(s.last_heard_mono_s, t_mono))
         elif mid == ml.MAVLINK_MSG_ID_PARAM_VALUE:
-            pid = msg.param_id  # type: ignore[attr-defined]
+            pid = msg.param_id
             if isinstance(pid, bytes):
                 pid = pid.decode("ascii", "replace")
             with self._cond:
-                self._params[pid.rstrip("\x00")] = float(msg.param_value)  # type: ignore[attr-defined]
+                self._params[pid.rstrip("\x00")] = float(msg.param_value)
                 self._cond.notify_all()
         elif mid == ml.MAVLINK_MSG_ID_COMMAND_ACK:
             with self._cond:
-                self._acks[int(msg.command)] = int(msg.result)  # type: ignore[attr-defined]
+                self._acks[int(msg.command)] = int(msg.result)
                 self._cond.notify_all()
 
     def _touch(self, t_mono: float) -> None:
@@ -432,17 +433,17 @@ class PymavlinkLink(VehicleLink):
         return self._offset_s
 
     # ---- sending -------------------------------------------------------------------------------
-    def _send(self, msg: object) -> None:
+    def _send(self, msg: ml.MAVLink_message) -> None:
         if self._mav is None:
             return
         with self._send_lock:
             try:
-                self._mav.send(msg)  # type: ignore[arg-type]
+                self._mav.send(msg)
             except Exception:  # noqa: BLE001 - a send failure is not fatal to the loop
                 return
             self.frames_out += 1
 
-    def _send_accel_frame(self, a_enu: np.ndarray | tuple[float, float, float]) -> None:
+    def _send_accel_frame(self, a_enu: np.ndarray | tuple[float, ...]) -> None:
         """Encode (``encode_accel_setpoint``) and send one acceleration setpoint (ENU m/s^2)."""
         n, e, d = enu_to_ned_scalar(float(a_enu[0]), float(a_enu[1]), float(a_enu[2]))
         mav, w = self._mav, self._writer
@@ -566,7 +567,7 @@ class PymavlinkLink(VehicleLink):
             raise CommandDenied(f"UAV {self.uav_id}: offboard denied (MAV_RESULT {r})")
         self._wait_status(lambda s: s.offboard, max(0.5, deadline - time.perf_counter()), "offboard mode in the heartbeat")
 
-    def _wait_status(self, pred, timeout_s: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    def _wait_status(self, pred: Callable[[VehicleStatus], bool], timeout_s: float, what: str) -> None:
         deadline = time.perf_counter() + timeout_s
         with self._cond:
             while not pred(self._status):
@@ -575,7 +576,7 @@ class PymavlinkLink(VehicleLink):
                     raise LinkTimeout(f"UAV {self.uav_id}: no {what} within {timeout_s:.1f} s")
                 self._cond.wait(min(left, 0.1))
 
-    def send_accel_enu(self, accel_enu_mps2: np.ndarray) -> float:
+    def send_accel_enu(self, accel_enu_mps2: np.ndarray | tuple[float, ...]) -> float:
         a = accel_enu_mps2 if type(accel_enu_mps2) is tuple else np.asarray(accel_enu_mps2, dtype=float).reshape(3)
         self._setpoint = a
         self._setpoint_mono_s = time.perf_counter()
