@@ -59,7 +59,7 @@ class TruthWriter:
         self._fh.flush()
         self._last_flush = clock()
 
-    def write(self, t_unix_s: float, t_src_s: float, positions: Sequence[Sequence[float]]) -> None:
+    def write(self, t_unix_s: float, t_src_s: float, positions: Sequence[Sequence[float] | np.ndarray]) -> None:
         """One row: ``positions`` in ``ids`` order, ENU m."""
         fh = self._fh
         if fh is None:
