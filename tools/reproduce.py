@@ -16,7 +16,7 @@ Writes a Markdown file (``--out``, default docs/reproduce.md) and prints the sam
 ran at, date, machine, command; per scenario x profile the landed count, landing times, minimum
 inter-UAV distance, final-window error, switches, lowest altitude, infeasible and fallback
 ticks; the no-CBF separation losses; the paper's assignments (sinusoid seed 19, circles seed 5);
-the literal profile's plateau. Then checks the invariants the README and docs claim (every UAV
+the literal profile's plateau; per seed, the rows of docs/simulator.md's tables. Then checks the invariants the README and docs claim (every UAV
 landed on a compatible USV, no pair below D_min with the CBF, no infeasible or fallback tick in
 the default profile, seed 19's assignments, ...) and exits 1 naming each that fails.
 
@@ -308,6 +308,31 @@ def report(sweeps: list[tuple[Sweep, list[int]]], runs: dict[Job, dict[str, Any]
     L += _md_table(["seed", "trailing UAV", "its final-window (28-30 s) max error (m)",
                     f"its error at t = {hi:g} s (m)", f"its max error over {lo:g}-{hi:g} s (m)", "the other UAVs' final-window error (m)",
                     "assignment", "switches", "min distance (m)", "lowest UAV z (m)", "fallback ticks"], rows)
+
+    # per seed (docs/simulator.md's tables)
+    L += ["", "## Per seed", "",
+          "Each row is what `cduuf sim --scenario NAME --seed S [--set profile=literal]` prints and stores in",
+          "summary.json. Run wall: this machine, with the other runs beside it.", ""]
+    for sw, seeds in sweeps:
+        L += [f"`{sw.scenario}`, {sw.profile} profile:", ""]
+        rows = []
+        for k in seeds:
+            s = runs[(sw.scenario, sw.profile, k)]
+            segs = s["assignment_segments"]
+            fb = s["first_below_d_min"]
+            m = s["min_distance"]
+            last = _last_landing(s)
+            rows.append([
+                str(k), f"{_a(segs[0]['assignment'])} -> {_a(s['final_assignment'])}", str(s["switches"]),
+                f"{_fw_max(s):.4f}", "-" if last is None else f"{last:.2f}",
+                f"{m['distance_m']:.3f}, {m['pair'][0]}-{m['pair'][1]}, {m['t_s']:.2f}",
+                "-" if fb is None else f"{fb['t_s']:.2f} s, UAV {fb['pair'][0]}-{fb['pair'][1]}",
+                f"{_lowest_z(s):.2f}", f"{s['infeasible_ticks']} / {s['fallback_ticks']}", f"{s['run_wall_s']:.1f}",
+            ])
+        L += _md_table(["seed", "first -> final assignment", "switches", "max final-window error (m)",
+                        "last landing (s)", "min distance (m), pair, t (s)", "first < D_min", "lowest z (m)",
+                        "infeasible / fallback ticks", "run wall (s)"], rows)
+        L.append("")
 
     # checks
     failed = [c for c in checks if not c[1]]
