@@ -371,7 +371,8 @@ def run_checks(sweeps: list[tuple[Sweep, list[int]]], runs: dict[Job, dict[str, 
                       [f"seed {k}: {s['failed_usv_ticks']} ticks" for k, s in rs.items() if s["failed_usv_ticks"]])
             if sw.scenario != "paper-sinusoid-nocbf":
                 check(f"{tag}: with the CBF no pair below D_min",
-                      [f"seed {k}: {_md(s)}" for k, s in rs.items() if s["first_below_d_min"] is not None])
+                      [f"seed {k}: first at t = {fb['t_s']:.2f} s, UAV {fb['pair'][0]}-{fb['pair'][1]}; min {_md(s)}"
+                       for k, s in rs.items() if (fb := s["first_below_d_min"]) is not None])
         else:
             if sw.scenario == "paper-sinusoid":
                 bad = []
