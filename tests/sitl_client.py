@@ -13,8 +13,8 @@ import time
 from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as ml  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as ml
 
 ACC_MASK = 3135  # MAVSDK's acceleration-only type_mask
 

@@ -17,16 +17,16 @@ import time
 from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.usv_bridge import UsvBridge, compass_to_enu_yaw, open_mavlink  # noqa: E402
-from cduuf_mav.fleet_view import FleetView  # noqa: E402
-from cduuf_mav.frames import enu_to_geodetic  # noqa: E402
-from cduuf_mav.paths import CirclePath  # noqa: E402
-from cduuf_mav.zenoh_config import ZenohOptions, open_session  # noqa: E402
+from bridge.usv_bridge import UsvBridge, compass_to_enu_yaw, open_mavlink
+from cduuf_mav.fleet_view import FleetView
+from cduuf_mav.frames import enu_to_geodetic
+from cduuf_mav.paths import CirclePath
+from cduuf_mav.zenoh_config import ZenohOptions, open_session
 
 DATUM = (30.5, 114.4, 0.0)
 POS_TOL_M = 0.05
@@ -57,7 +57,7 @@ class BoatStandIn:
         self.t0 = time.monotonic()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
-    def __enter__(self) -> "BoatStandIn":
+    def __enter__(self) -> BoatStandIn:
         self.thread.start()
         return self
 

@@ -334,7 +334,7 @@ def test_surface_barrier_bound():
 def _closed_loop_min_separation(sc, margin, duration_s=10.0, seed=0):
     """Fly ``sc`` with per-UAV margins; return each pair's minimum distance (n_a, n_a) and the statuses."""
     cfg = default_config()
-    n_a, n_s = len(sc.uavs), len(sc.usvs)
+    n_a = len(sc.uavs)
     ctl = _ctl(sc, cfg)
     q, p = sc.uav_initial_states(seed)
     dmin = np.full((n_a, n_a), np.inf)

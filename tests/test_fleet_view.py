@@ -124,7 +124,7 @@ def test_snapshot_thread_safe_under_concurrent_ingest() -> None:
         for _ in range(300):
             s = v.snapshot()
             assert s.position_enu_m.shape == (6, 3) and s.features.shape == (6, 2)
-    except BaseException as exc:  # pragma: no cover
+    except BaseException as exc:  # noqa: BLE001  # pragma: no cover - kept for the assert below
         errors.append(exc)
     finally:
         stop.set()

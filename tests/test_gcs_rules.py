@@ -13,8 +13,8 @@ from cduuf_mav.gcs.snapshot import (
     braking_state,
     build_snapshot,
     lost_margin_m,
-    sampling_margin_m,
     mission_epoch_unix_s,
+    sampling_margin_m,
 )
 from cduuf_mav.gcs.touchdown import TouchdownDetector, TouchdownRules
 from cduuf_mav.usv_schema import UsvState, encode, usv_state_key

@@ -14,7 +14,13 @@ from mcap.reader import make_reader
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.recording import Recorder, RecordingError, read_manifest
 from cduuf_mav.recording.mcap_log import (
-    SCHEMAS, TOPIC_SNAPSHOT, TOPIC_TICK, read_mcap, result_from_dict, result_to_dict, snapshot_from_dict,
+    SCHEMAS,
+    TOPIC_SNAPSHOT,
+    TOPIC_TICK,
+    read_mcap,
+    result_from_dict,
+    result_to_dict,
+    snapshot_from_dict,
     snapshot_to_dict,
 )
 from cduuf_mav.recording.tlog import read_tlog
@@ -65,7 +71,7 @@ def test_recorder_writes_standard_files(tmp_path: Path) -> None:
                    extra={"seed": 3}, start_unix_s=T0)
     assert read_manifest(folder).status == "recording"
     snaps = [_snap(rng, 0.02 * k) for k in range(20)]
-    for k, s in enumerate(snaps):
+    for s in snaps:
         rec.decision(s, _result(rng), t_unix_s=T0 + s.t_s)
         rec.usv_sample(1, b'{"schema": "cduuf.usv_state.v1", "usv_id": 1}', t_unix_s=T0 + s.t_s)
     rec.usv_sample(2, b"\xffnot json", t_unix_s=T0 + 1)
@@ -97,7 +103,7 @@ def test_recorder_writes_standard_files(tmp_path: Path) -> None:
         jsonschema = pytest.importorskip("jsonschema")
         fh.seek(0)
         n = 0
-        for schema, channel, message in make_reader(fh).iter_messages():
+        for schema, _channel, message in make_reader(fh).iter_messages():
             jsonschema.validate(json.loads(message.data), json.loads(schema.data))
             n += 1
         assert n == 20 * 2 + 20 * 2 + 21 + 1

@@ -11,14 +11,15 @@ import threading
 import time
 
 import pytest
+
 from sitl_client import Client
 from test_sitl_pymavlink import check_double_integrator
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as ml  # noqa: E402
+from pymavlink.dialects.v20 import common as ml
 
-from sitl.host import UavConfig, start_uavs  # noqa: E402
-from sitl.px4_modes import FlightMode  # noqa: E402
+from sitl.host import UavConfig, start_uavs
+from sitl.px4_modes import FlightMode
 
 pytestmark = pytest.mark.integration
 

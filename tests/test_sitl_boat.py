@@ -5,11 +5,11 @@ import math
 
 import numpy as np
 import pytest
-from sitl_client import Client
 
 from cduuf_mav.frames import geodetic_to_enu
 from cduuf_mav.paths import CirclePath, SinusoidPath
 from sitl.host import start_boat
+from sitl_client import Client
 
 pytestmark = pytest.mark.integration
 

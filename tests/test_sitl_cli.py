@@ -9,9 +9,9 @@ import sys
 import time
 
 import pytest
-from sitl_client import Client
 
 from cduuf_mav.scenario import load_scenario
+from sitl_client import Client
 
 pytestmark = pytest.mark.integration
 

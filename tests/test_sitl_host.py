@@ -156,7 +156,7 @@ def test_telemetry_leaves_on_the_physics_grid_in_one_burst():
             for i, s in enumerate(socks):
                 try:
                     data = s.recv(4096)
-                except (socket.timeout, BlockingIOError):
+                except (TimeoutError, BlockingIOError):
                     continue
                 for m in ml.MAVLink(None).parse_buffer(data) or []:
                     if m.get_type() == "LOCAL_POSITION_NED":

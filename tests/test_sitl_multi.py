@@ -2,11 +2,11 @@
 own port: each follows its own acceleration, none hears another's setpoints."""
 
 import pytest
-from sitl_client import Client
-from test_sitl_pymavlink import check_double_integrator
 
 from sitl.host import UavConfig, start_uavs
 from sitl.px4_modes import FlightMode
+from sitl_client import Client
+from test_sitl_pymavlink import check_double_integrator
 
 pytestmark = pytest.mark.integration
 

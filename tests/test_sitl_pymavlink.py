@@ -12,11 +12,11 @@ import math
 import statistics
 
 import pytest
-from sitl_client import Client
 
 from sitl.host import UavConfig, start_uavs
 from sitl.mavlink_node import UID_PREFIX
 from sitl.px4_modes import FlightMode
+from sitl_client import Client
 
 pytestmark = [pytest.mark.integration, pytest.mark.interop]
 

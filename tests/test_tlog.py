@@ -14,7 +14,14 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.recording.tlog import (
-    TlogError, TlogWriter, crc_ok, decode_frame, parse_header, read_tlog, split_frames, write_tlog,
+    TlogError,
+    TlogWriter,
+    crc_ok,
+    decode_frame,
+    parse_header,
+    read_tlog,
+    split_frames,
+    write_tlog,
 )
 
 T0_US = 1_797_000_000_000_000  # a plausible Unix time in microseconds

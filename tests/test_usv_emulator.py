@@ -100,8 +100,9 @@ def test_zenoh_options() -> None:
     text = str(conf)
     assert "127.0.0.1:7447" in text
     o = ZenohOptions(mode="client", connect=("tcp/10.0.0.2:7447",), overrides=(("transport/shared_memory/enabled", "false"),))
-    from cduuf_mav.zenoh_config import add_zenoh_arguments, options_from_args
     import argparse
+
+    from cduuf_mav.zenoh_config import add_zenoh_arguments, options_from_args
 
     ap = argparse.ArgumentParser()
     add_zenoh_arguments(ap)
