@@ -1,6 +1,8 @@
 """Ground-station fault handling with real processes over loopback: a UAV emulator killed in
 flight (the others still land, nobody comes closer than D_min, the lost UAV is reported) and a USV
-that goes silent (the UAV it carried is reassigned and lands elsewhere). Ports 22500-22699."""
+that goes silent (the UAV it carried is reassigned and lands elsewhere), a ground station frozen
+past the vehicles' offboard-loss timeout (it re-takes them), and one killed and replaced by a new
+one mid-mission (the new one re-takes them). Ports 22500-22699."""
 
 from __future__ import annotations
 
@@ -207,3 +209,101 @@ def test_silent_usv_its_uav_is_reassigned(tmp_path):
     for u in carried:
         assert tds[u]["usv"] != silent
     assert s["first_below_d_min"] is None
+
+
+def _stack(tmp_path: Path, port: int, fleet: str, gcs_extra: tuple[str, ...] = (), name: str = "gcs") -> tuple[Proc, Proc]:
+    """The emulators of paper-sinusoid's 5 UAVs and a ground station (JSON events) on ``port``."""
+    zen = f"tcp/127.0.0.1:{port + 40}"
+    sitl = Proc(["sitl", "--scenario", "paper-sinusoid", "--api-remote-base", str(port), "--api-local-base", str(port + 20),
+                 "--gcs-port", "0", "--log-level", "WARNING"], tmp_path / "sitl.log")
+    return sitl, _gcs(tmp_path, port, fleet, gcs_extra, name)
+
+
+def _gcs(tmp_path: Path, port: int, fleet: str, extra: tuple[str, ...] = (), name: str = "gcs") -> Proc:
+    zen = f"tcp/127.0.0.1:{port + 40}"
+    return Proc(["gcs", "--scenario", "paper-sinusoid", "--events", "json", "--api-port-base", str(port),
+                 "--fleet", fleet, "--zenoh-listen", zen, "--zenoh-connect", zen, "--out", str(tmp_path / name),
+                 "--no-figures", "--no-record", "--time-limit", "40", *extra], tmp_path / f"{name}.log", stdout_pipe=True)
+
+
+def _usv(tmp_path: Path, port: int, fleet: str) -> Proc:
+    zen = f"tcp/127.0.0.1:{port + 40}"
+    return Proc(["usv", "--scenario", "paper-sinusoid", "--fleet", fleet, "--epoch", repr(time.time()),
+                 "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], tmp_path / "usv.log")
+
+
+def test_frozen_ground_station_keepalive_then_retake(tmp_path):
+    """The ground station frozen (SIGSTOP) for 2.5 s at mission time 6 s. Its keep-alive process
+    takes over after 3 tick periods of silence and brakes every UAV to a stop (without it each
+    UAV would fly its last acceleration until its COM_OF_LOSS_T, 1 s, ran out); here it gives up
+    after 1 s (``--keepalive-give-up 1``), so the vehicles' own failsafe puts the stopped UAVs in
+    Hold before the ground station runs again, which then asks each for offboard (the setpoint
+    stream kept going) and lands every one on a compatible USV, no pair closer than D_min."""
+    import os
+    import signal
+
+    port, fleet = 22640, "t5faultfreeze"
+    sc = load_scenario("paper-sinusoid")
+    procs: list[Proc] = []
+    try:
+        sitl, gcs = _stack(tmp_path, port, fleet, ("--keepalive-give-up", "1.0"))
+        procs += [sitl, gcs]
+        q = _events(gcs)
+        _next(q, lambda e: e["event"] == "ready", 60, "ready")
+        procs.append(_usv(tmp_path, port, fleet))
+        _next(q, lambda e: e["event"] == "progress" and e["t_s"] >= 6.0, 30, "mission time 6 s")
+        os.kill(gcs.p.pid, signal.SIGSTOP)
+        try:
+            time.sleep(2.5)
+        finally:
+            os.kill(gcs.p.pid, signal.SIGCONT)
+        back = _next(q, lambda e: e["event"] == "retake", 20, "a UAV re-taken")
+        assert 1 <= back["uav"] <= 5
+        end = _next(q, lambda e: e["event"] == "end", 60, "mission end")
+        assert end["reason"] == "all down", end
+        gcs.p.wait(timeout=30)
+        assert gcs.p.returncode == 0, gcs.text()[-2000:]
+        s = json.loads((tmp_path / "gcs" / "summary.json").read_text())
+        assert s["verdict"]["ok"], s["verdict"]
+        assert s["first_below_d_min"] is None and s["min_distance"]["distance_m"] >= 1.0
+        assert s["gcs"]["lost_uavs"], "no UAV left offboard during the freeze: the test proved nothing"
+        assert set(s["gcs"]["lost_uavs"]) <= {int(u) for u in s["gcs"]["retakes"]}  # every one that left came back
+        _landed_ok(sc, {int(u): v for u, v in s["gcs"]["touchdowns"].items()}, [1, 2, 3, 4, 5])
+        assert re.search(r"keep-alive: took over 1 time\(s\), sent [1-9]", gcs.text()), gcs.text()[-2000:]
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def test_new_ground_station_retakes_the_fleet_mid_mission(tmp_path):
+    """The ground station killed (SIGKILL) at mission time 6 s; the vehicles fall to their own
+    failsafe (Hold); a new ground station started on the same ports re-takes them all (arm,
+    stream, offboard) and lands them on compatible USVs."""
+    port, fleet = 22660, "t5faultrestart"
+    sc = load_scenario("paper-sinusoid")
+    procs: list[Proc] = []
+    try:
+        sitl, gcs = _stack(tmp_path, port, fleet)
+        procs += [sitl, gcs]
+        q = _events(gcs)
+        _next(q, lambda e: e["event"] == "ready", 60, "ready")
+        procs.append(_usv(tmp_path, port, fleet))
+        _next(q, lambda e: e["event"] == "progress" and e["t_s"] >= 6.0, 30, "mission time 6 s")
+        gcs.kill()
+        time.sleep(1.5)  # past COM_OF_LOSS_T: the vehicles are in Hold
+        second = _gcs(tmp_path, port, fleet, name="gcs2")
+        procs.append(second)
+        q2 = _events(second)
+        _next(q2, lambda e: e["event"] == "ready", 60, "the second ground station ready")
+        _next(q2, lambda e: e["event"] == "started", 30, "the second mission start")
+        end = _next(q2, lambda e: e["event"] == "end", 60, "mission end")
+        assert end["reason"] == "all down", end
+        second.p.wait(timeout=30)
+        assert second.p.returncode == 0, second.text()[-2000:]
+        s = json.loads((tmp_path / "gcs2" / "summary.json").read_text())
+        assert s["verdict"]["ok"], s["verdict"]
+        assert read_trajectory_csv(tmp_path / "gcs2" / "trajectory.csv").t_s[0] > 6.0  # the mission clock went on
+        _landed_ok(sc, {int(u): v for u, v in s["gcs"]["touchdowns"].items()}, [1, 2, 3, 4, 5])
+    finally:
+        for p in reversed(procs):
+            p.stop()

@@ -108,6 +108,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--touchdown-speed", type=_positive, default=0.25, metavar="MPS", help="touchdown: relative speed under (default 0.25 m/s)")
     r.add_argument("--touchdown-hold", type=float, default=0.5, metavar="S", help="touchdown: for this long (default 0.5 s)")
     r.add_argument("--linger", type=float, default=1.0, metavar="S", help="keep tracking this long once all are down (default 1 s)")
+    k = ap.add_argument_group("when this process goes silent (docs/gcs.md, Keep-alive and re-take)")
+    k.add_argument("--no-keepalive", action="store_true",
+                   help="no keep-alive process (default on with the pymavlink link: it brakes the UAVs to a stop and "
+                        "holds them when this process stalls, freezes or crashes)")
+    k.add_argument("--keepalive-give-up", type=_positive, default=10.0, metavar="S",
+                   help="the keep-alive leaves the UAVs to their own failsafe after this long without us (default 10 s)")
+    k.add_argument("--retake-interval", type=float, default=0.5, metavar="S",
+                   help="ask a UAV out of offboard (its failsafe's Hold or Land) for offboard again this often (default 0.5 s; 0: never)")
     ap.add_argument("--events", choices=("text", "json"), default="text",
                     help="text lines on stderr (default) or JSON lines on stdout")
     add_zenoh_arguments(ap)
@@ -201,6 +209,8 @@ def main(argv: list[str]) -> int:
         require_vehicle_features=args.scenario is None, align_to_telemetry=not args.no_align,
         tick_trigger=args.tick_trigger,
         realtime_priority=max(0, min(99, args.rt_priority)), loop_cpu=args.loop_cpu,
+        keepalive=not args.no_keepalive, keepalive_give_up_s=args.keepalive_give_up,
+        retake_interval_s=max(0.0, args.retake_interval),
     )
     printer = _Printer(args.events)
     recorder = None

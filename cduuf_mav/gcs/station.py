@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -129,6 +129,17 @@ class GcsSettings:
     --trigger-spin on``)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
+    keepalive: bool = True
+    """pymavlink links: run the setpoint keep-alive process (``cduuf_mav.gcs.keepalive``), which
+    brakes every UAV to a stop and holds it there when this process goes silent (frozen, stalled
+    or crashed) for ``keepalive_silence_periods`` tick periods."""
+    keepalive_silence_periods: float = 3.0
+    keepalive_give_up_s: float = 10.0
+    """The keep-alive process stops after this long without a feed (the autopilots' failsafe then)."""
+    retake_interval_s: float = 0.5
+    """A UAV heard, armed and out of offboard (its own failsafe put it in Hold or Land: e.g. after
+    a ground-station stall longer than COM_OF_LOSS_T) and not down on a deck is asked for offboard
+    again every this many seconds, the setpoint stream kept going (PX4's rule). 0: never."""
 
 
 @dataclass
@@ -170,6 +181,8 @@ class RunOutcome:
     """pymavlink: times the link hub's thread had to pump because a tick stalled the loop."""
     sampling_margin_scale: float = 0.0
     """the configuration's ``sampling_margin_scale`` the run used."""
+    retakes: dict[int, int] = field(default_factory=dict)
+    """per UAV id: times it came back into offboard after the ground station asked (re-taken)."""
 
 
 @dataclass
@@ -303,6 +316,7 @@ class GroundStation:
         self.uav_limits = np.array([u.accel_limit_mps2 for u in scenario.uavs], dtype=float)
         self.param_sources: dict[int, dict[str, tuple[float, str]]] = {}
         self.stop_event = threading.Event()
+        self.keepalive: Any = None  # cduuf_mav.gcs.keepalive.KeepAlive while it runs
         self._closed = False
 
     # ---- events -------------------------------------------------------------------------------
@@ -357,7 +371,33 @@ class GroundStation:
         time.sleep(s.hold_stream_s)
         self._parallel("arm", lambda ln: ln.arm(5.0))
         self._parallel("offboard", lambda ln: ln.start_offboard(5.0))
+        self._start_keepalive()
         self._emit("ready", backend=str(getattr(self.controller, "backend_name", "?")), params=self._param_report())
+
+    def _start_keepalive(self) -> None:
+        """The keep-alive process over the pymavlink links' sockets (``GcsSettings.keepalive``)."""
+        s = self.settings
+        if not s.keepalive or s.link != "pymavlink":
+            return
+        from cduuf_mav.gcs.keepalive import KeepAlive
+
+        eps = [getattr(ln, "keepalive_endpoint", lambda: None)() for ln in self.links]
+        if any(ep is None for ep in eps):
+            log.warning("keep-alive not started: a vehicle address is unknown")
+            return
+        silence = s.keepalive_silence_periods / s.rate_hz
+        self.keepalive = KeepAlive(eps, silence_s=silence, give_up_s=s.keepalive_give_up_s)
+        for ln in self.links:
+            ln.keepalive_yield_after_s = silence  # type: ignore[attr-defined]
+
+    def _stop_keepalive(self) -> None:
+        ka, self.keepalive = self.keepalive, None
+        if ka is None:
+            return
+        for ln in self.links:
+            if hasattr(ln, "keepalive_yield_after_s"):
+                ln.keepalive_yield_after_s = None
+        _quiet(ka.close)
 
     def _parallel(self, what: str, fn: Callable[[VehicleLink], None]) -> None:
         with ThreadPoolExecutor(max_workers=max(1, len(self.links))) as ex:
@@ -515,6 +555,8 @@ class GroundStation:
         warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
         opens = deadline = 0.0
         spin = self.slot_spin
+        retake_asked: dict[int, float] = {}  # UAV index -> perf_counter of the last offboard request
+        retakes: dict[int, int] = {}
 
         def burst_in() -> bool:
             return burst_complete(links, opens, deadline)
@@ -596,6 +638,8 @@ class GroundStation:
                     t3 = ln.send_accel_enu(tuple(rows[i]))
             last_accel = acc
             c3 = time.thread_time()
+            if self.keepalive is not None:  # after the sends: what to brake from if we go silent
+                self.keepalive.feed(snap.uav_controlled, snap.uav_velocity_enu_mps, acc, limits)
             if gc_was_enabled:
                 gc.enable()
             d = result.diagnostics
@@ -623,7 +667,12 @@ class GroundStation:
             min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
             for td in detector.update(snap, result.assignment):
                 self._emit("touchdown", uav=td.uav_id, usv=td.usv_id, t_s=td.t_s, error_m=td.error_m, speed_mps=td.speed_mps)
-            done = all(u in detector.down or u in lost for u in self.uav_ids)
+            if s.retake_interval_s > 0:
+                self._retake(t0, snap.uav_controlled, detector.down, retake_asked, retakes)
+            # done: every UAV down on a deck, or gone for good (link dead or disarmed; one that is
+            # heard, armed and out of offboard is still to be re-taken, unless re-taking is off)
+            done = all(u in detector.down or (u in lost and (s.retake_interval_s <= 0 or self._gone(i)))
+                       for i, u in enumerate(self.uav_ids))
             if done:
                 all_down_since = t_mission if all_down_since is None else all_down_since
             else:
@@ -643,6 +692,7 @@ class GroundStation:
         self.phase_shifts = 0 if aligner is None else aligner.shifts
         if gc_was_enabled:
             gc.enable()
+        self._stop_keepalive()  # the mission is over: no take-over of our own silence from here
         if hub is not None:
             hub.give_back()
         self._end_mission()
@@ -650,7 +700,32 @@ class GroundStation:
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
                           fallback_counts, sorted(lost_ever), len(timings), vehicle_rows,
-                          0 if hub is None else hub.stall_pumps, margin_scale)
+                          0 if hub is None else hub.stall_pumps, margin_scale, retakes)
+
+    def _gone(self, i: int) -> bool:
+        """UAV index ``i`` cannot be re-taken: its link is dead or it is disarmed."""
+        ln = self.links[i]
+        return not ln.link_alive() or not ln.status().armed
+
+    def _retake(self, now: float, controlled: np.ndarray, down: Mapping[int, Touchdown],
+                asked: dict[int, float], retakes: dict[int, int]) -> None:
+        """Ask the UAVs that are heard, armed, out of offboard and not down on a deck for offboard
+        again (``GcsSettings.retake_interval_s`` apart); count and report those that came back."""
+        for i, ln in enumerate(self.links):
+            uid = ln.uav_id
+            if controlled[i]:
+                if i in asked:  # it was out and is ours again
+                    del asked[i]
+                    retakes[uid] = retakes.get(uid, 0) + 1
+                    self._emit("retake", uav=uid, count=retakes[uid])
+                continue
+            if uid in down or not ln.link_alive():
+                continue
+            st = ln.status()
+            if not st.armed or st.offboard or now - asked.get(i, -math.inf) < self.settings.retake_interval_s:
+                continue
+            if ln.request_offboard():
+                asked[i] = now
 
     def _lost_mask(self, inputs: Sequence[UavInput], ages: np.ndarray) -> np.ndarray:
         """Per UAV: lost (link dead or newest sample older than the lost threshold), as in snapshot.py."""
@@ -707,6 +782,7 @@ class GroundStation:
         if self._closed:
             return
         self._closed = True
+        self._stop_keepalive()
         for ln in self.links:
             _quiet(ln.close)
         if self.hub is not None:
@@ -780,6 +856,7 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "landed": len(tds),
             "all_landed": all(u in tds for u in uav_ids),
             "lost_uavs": outcome.lost_uavs,
+            "retakes": {str(u): n for u, n in sorted(outcome.retakes.items())},
             "fallback_counts": outcome.fallback_counts,
             "param_sources": {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in outcome.param_sources.items()},
             "lost_margin_rule": {"speed_mps": settings.stale.lost_margin_speed_mps,

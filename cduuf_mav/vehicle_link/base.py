@@ -166,6 +166,13 @@ class VehicleLink(abc.ABC):
         """Switch to offboard the PX4 way (setpoints already streaming, then DO_SET_MODE
         main mode 6) and wait until the heartbeat shows it. Raises CommandDenied / LinkTimeout."""
 
+    def request_offboard(self) -> bool:
+        """Ask for offboard again without waiting for the answer (the PX4 way: the setpoint
+        stream kept going, the hold setpoint if none is set, then DO_SET_MODE main mode 6): for
+        re-taking a UAV that its own failsafe put in Hold or Land. Returns whether the request
+        went out (False: this link cannot, or is closed)."""
+        return False
+
     @abc.abstractmethod
     def send_accel_enu(self, accel_enu_mps2: np.ndarray | tuple[float, ...]) -> float:
         """Send one acceleration setpoint (ENU m/s^2; SET_POSITION_TARGET_LOCAL_NED, type_mask

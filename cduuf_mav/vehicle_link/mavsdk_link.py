@@ -287,6 +287,22 @@ class MavsdkLink(VehicleLink):
                 time.sleep(0.3)  # e.g. no recent setpoint yet: keep streaming and retry
         self._wait(lambda s: s.offboard, max(0.5, deadline - time.perf_counter()), "offboard mode")
 
+    def request_offboard(self) -> bool:
+        if self._closed or not self._started or "offboard" not in self._plugins:
+            return False
+        if not self._streaming or time.perf_counter() - self._setpoint_mono_s > 0.1:
+            self.start_hold_stream()  # an old setpoint is not repeated: the hold setpoint streams
+        offboard = self._plugins["offboard"]
+
+        async def call() -> None:
+            try:
+                await offboard.start()
+            except Exception:  # noqa: BLE001 - denied or no answer: the ground station asks again later
+                pass
+
+        asyncio.run_coroutine_threadsafe(call(), self._loop)
+        return True
+
     def land(self, timeout_s: float = 2.0) -> bool:
         self._streaming = False
         try:

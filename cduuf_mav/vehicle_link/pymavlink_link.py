@@ -37,6 +37,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import common as ml
@@ -54,6 +55,9 @@ from cduuf_mav.vehicle_link.base import (
     hold_accel_enu,
 )
 from cduuf_mav.vehicle_link.hub import LinkHub
+
+if TYPE_CHECKING:
+    from cduuf_mav.gcs.keepalive import Endpoint
 
 ACCEL_TYPE_MASK = 3135
 """SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, velocity, yaw, yaw rate (MAVSDK's)."""
@@ -251,6 +255,9 @@ class PymavlinkLink(VehicleLink):
         self._streaming = False
         self.frames_in = 0
         self.frames_out = 0
+        self.keepalive_yield_after_s: float | None = None
+        """While a keep-alive process serves this UAV: this link's own keep-alive stops repeating
+        the caller's setpoint once it is this old (s), leaving the silence to that process."""
 
     # ---- lifecycle -------------------------------------------------------------------------
     def connect(self, timeout_s: float = 10.0) -> None:
@@ -478,6 +485,9 @@ class PymavlinkLink(VehicleLink):
         if not self._streaming or now - self._last_send_mono_s < DEFAULT_STREAM_PERIOD_S:
             return
         sp = self._setpoint
+        yield_after = self.keepalive_yield_after_s
+        if sp is not None and yield_after is not None and now - self._setpoint_mono_s > yield_after:
+            return  # the keep-alive process owns the silence (cduuf_mav.gcs.keepalive)
         if sp is None or now - self._setpoint_mono_s > HOLD_AFTER_SILENCE_S:
             smp = self._sample
             sp = hold_accel_enu(None if smp is None else smp.velocity_enu_mps, self.accel_limit_mps2)
@@ -566,6 +576,25 @@ class PymavlinkLink(VehicleLink):
                 continue
             raise CommandDenied(f"UAV {self.uav_id}: offboard denied (MAV_RESULT {r})")
         self._wait_status(lambda s: s.offboard, max(0.5, deadline - time.perf_counter()), "offboard mode in the heartbeat")
+
+    def keepalive_endpoint(self) -> Endpoint | None:
+        """Where the keep-alive process sends this UAV's setpoints from and to (this link's
+        socket and the vehicle's address), None before the vehicle was heard."""
+        from cduuf_mav.gcs.keepalive import Endpoint
+
+        w = self._writer
+        if w is None or w.addr is None or self._sock is None or self._closed:
+            return None
+        return Endpoint(self._sock.fileno(), (str(w.addr[0]), int(w.addr[1])), self.sysid, self.compid, self._src)
+
+    def request_offboard(self) -> bool:
+        if self._closed or self._mav is None:
+            return False
+        if not self._streaming or time.perf_counter() - self._setpoint_mono_s > 0.1:
+            self.start_hold_stream()  # an old setpoint is not repeated: the hold setpoint streams
+        self._command(ml.MAV_CMD_DO_SET_MODE, float(ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ml.MAV_MODE_FLAG_SAFETY_ARMED),
+                      float(PX4_MAIN_OFFBOARD))
+        return True
 
     def _wait_status(self, pred: Callable[[VehicleStatus], bool], timeout_s: float, what: str) -> None:
         deadline = time.perf_counter() + timeout_s
