@@ -213,7 +213,6 @@ def test_silent_usv_its_uav_is_reassigned(tmp_path):
 
 def _stack(tmp_path: Path, port: int, fleet: str, gcs_extra: tuple[str, ...] = (), name: str = "gcs") -> tuple[Proc, Proc]:
     """The emulators of paper-sinusoid's 5 UAVs and a ground station (JSON events) on ``port``."""
-    zen = f"tcp/127.0.0.1:{port + 40}"
     sitl = Proc(["sitl", "--scenario", "paper-sinusoid", "--api-remote-base", str(port), "--api-local-base", str(port + 20),
                  "--gcs-port", "0", "--log-level", "WARNING"], tmp_path / "sitl.log")
     return sitl, _gcs(tmp_path, port, fleet, gcs_extra, name)

@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="setpoint keep-alive (started by cduuf gcs, not by hand)")
     ap.add_argument("spec", help="JSON: feed fd, silence_s, rate_hz, give_up_s, endpoints")
     args = ap.parse_args(argv)
-    import cduuf_mav.frames  # noqa: F401 - loaded now, not at the first take-over
+    import cduuf_mav.frames  # loaded now, not at the first take-over
     import cduuf_mav.vehicle_link.pymavlink_link  # noqa: F401
 
     spec = json.loads(args.spec)

@@ -382,11 +382,12 @@ class GroundStation:
         from cduuf_mav.gcs.keepalive import KeepAlive
 
         eps = [getattr(ln, "keepalive_endpoint", lambda: None)() for ln in self.links]
-        if any(ep is None for ep in eps):
+        known = [ep for ep in eps if ep is not None]
+        if len(known) != len(eps):
             log.warning("keep-alive not started: a vehicle address is unknown")
             return
         silence = s.keepalive_silence_periods / s.rate_hz
-        self.keepalive = KeepAlive(eps, silence_s=silence, give_up_s=s.keepalive_give_up_s)
+        self.keepalive = KeepAlive(known, silence_s=silence, give_up_s=s.keepalive_give_up_s)
         for ln in self.links:
             ln.keepalive_yield_after_s = silence  # type: ignore[attr-defined]
 
