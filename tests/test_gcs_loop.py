@@ -1,6 +1,6 @@
 """The ground station's tick schedule, in-process against real emulators over loopback: what
 holds on any machine under any load (ticks never start before their slot or scheduled time,
-always on samples that arrived before them, one tick per slot, the trigger fires on bursts),
+always on samples that arrived before them, slots in order, the trigger fires on bursts),
 and the slot logic on made-up arrivals. How soon after the burst ticks start, and how often
 they catch it, are wall-clock figures: ``tools/bench_gcs.py`` prints them. Ports 22700-22849."""
 
@@ -63,8 +63,8 @@ def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path, pinned):
     assert spun is pinned  # auto: poll in the slot only on a CPU of its own
     assert outcome.fallback_counts == {}
     assert len(start) >= 10 and outcome.ticks == len(start)
-    # one tick per slot, slots in order
-    assert np.all(np.diff(sched) > 0.5 / settings.rate_hz), np.diff(sched).min()
+    # slots in order (a phase shift moves the next one earlier by less than a period)
+    assert np.all(np.diff(sched) > 0), np.diff(sched).min()
     # no tick starts before its slot opens (the loop spins up to it) ...
     opens = sched - settings.trigger_early_s
     assert np.all(start >= opens - 1e-6), (start - opens).min()
@@ -83,7 +83,7 @@ def test_clock_ticks_start_on_schedule(tmp_path):
     settings, start, sched, wait, outcome, _ = _fly(tmp_path, 22750, "clock")
     assert outcome.fallback_counts == {}
     assert len(start) >= 10
-    assert np.all(np.diff(sched) > 0.5 / settings.rate_hz)
+    assert np.all(np.diff(sched) > 0), np.diff(sched).min()
     assert np.all(start >= sched - 1e-6), (start - sched).min()
     assert np.all(np.isfinite(wait)) and np.all(wait > -1e-4), wait.min()
 

@@ -71,16 +71,18 @@ def run_suite(py: Path, repo: Path, junit: Path, netns: str | None) -> tuple[int
     return proc.returncode, wall
 
 
-def results(junit: Path) -> dict[str, str]:
-    """{test id: passed | failed | error | skipped} from a JUnit XML file."""
-    got: dict[str, str] = {}
+def results(junit: Path) -> dict[str, tuple[str, str]]:
+    """{test id: (passed | failed | error | skipped, failure message)} from a JUnit XML file."""
+    got: dict[str, tuple[str, str]] = {}
     if not junit.exists():
         return got
     for case in ET.parse(junit).getroot().iter("testcase"):
         tid = f"{case.get('classname')}::{case.get('name')}"
-        kinds = {child.tag for child in case}
+        kinds = {child.tag: child for child in case}
+        bad = kinds.get("failure", kinds.get("error"))
+        msg = "" if bad is None else (bad.get("message") or "")[:300]
         got[tid] = ("failed" if "failure" in kinds else "error" if "error" in kinds
-                    else "skipped" if "skipped" in kinds else "passed")
+                    else "skipped" if "skipped" in kinds else "passed", msg)
     return got
 
 
@@ -103,14 +105,18 @@ def main(argv: list[str] | None = None) -> int:
             make_netns(ns)
         burners = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(args.burners)]
         per_test: dict[str, Counter[str]] = {}
+        messages: dict[str, list[str]] = {}
         walls, codes = [], []
         for k in range(args.runs):
             junit = work / f"junit-{k}.xml"
             code, wall = run_suite(py, repo, junit, ns)
             codes.append(code)
             walls.append(wall)
-            for tid, res in results(junit).items():
+            for tid, (res, msg) in results(junit).items():
                 per_test.setdefault(tid, Counter())[res] += 1
+                if msg:
+                    print(f"  {res}: {tid}: {msg}", flush=True)
+                    messages.setdefault(tid, []).append(msg)
             print(f"run {k + 1}/{args.runs}: exit {code}, {wall:.0f} s", flush=True)
     finally:
         for b in burners:
@@ -132,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tests: {n_tests}; every run of {n_tests - len(bad)} passed or skipped")
     for t, c in sorted(bad.items()):
         print(f"  {t}: passed {c['passed']}, failed {c['failed']}, error {c['error']}")
+        for m in messages.get(t, []):
+            print(f"    {m}")
     return 0 if all(c == 0 for c in codes) else 1
 
 
