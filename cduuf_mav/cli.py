@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fleet": ("cduuf_mav.commands.fleet", "watch the USV fleet view on Zenoh"),
     "gcs": ("cduuf_mav.commands.gcs", "run the ground station: MIQP in the loop over MAVLink and Zenoh"),
     "up": ("cduuf_mav.commands.up", "start the whole stack on loopback and fly a scenario end to end"),
+    "faults": ("cduuf_mav.commands.faults", "fault-injection proxies (MAVLink UDP, Zenoh TCP) for cduuf up --faults"),
     "replay": ("cduuf_mav.commands.replay", "replay a recording through the controller"),
 }
 

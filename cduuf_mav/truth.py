@@ -53,6 +53,8 @@ class TruthWriter:
         self.failed = False
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh: IO[str] | None = open(self.path, "a", buffering=1 << 16)  # noqa: SIM115 - closed in close()
+        if self._fh.tell() > 0 and not _ends_with_newline(self.path):
+            self._fh.write("\n")  # a predecessor killed mid-line: keep its cut line apart (skipped on reading)
         if self._fh.tell() == 0:
             cols = ["t_unix_s", "t_src_s"] + [f"{prefix}{i}_{c}" for i in self.ids for c in "xyz"]
             self._fh.write(",".join(cols) + "\n")
@@ -90,6 +92,12 @@ class TruthWriter:
                 fh.close()
             except OSError:
                 pass
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as fh:
+        fh.seek(-1, 2)
+        return fh.read(1) == b"\n"
 
 
 @dataclass

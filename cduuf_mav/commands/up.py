@@ -11,12 +11,24 @@ then the emulators (SIGTERM to their process groups, SIGKILL after a grace perio
 With no options it flies ``paper-sinusoid`` (the USV-6 charging failure at t = 3 s included).
 The run folder (``--out``, default ``runs/up-<scenario>-<UTC time>``) holds the ground station's
 trajectory.csv / ticks.csv / summary.json / figures, its recording, and the children's logs.
+
+Safety is judged on the emulators' ground truth: the UAV emulators write every UAV's true
+position (``truth_uav.csv``, 50 Hz), the USV emulators every USV's (``truth_usv.csv``); after the
+run the minimum inter-UAV distance over the mission on that truth goes into summary.json
+(``truth``) and the verdict (``verdict``, ``basis: truth``; the ground station's own, on what it
+measured, is kept as ``verdict_gcs``) is the ground station's rules with that distance.
+
+``--faults FILE`` (docs/faults.md) puts the fault-injection proxies (``cduuf faults``) between
+the processes (every UAV's MAVLink link, the USVs' Zenoh connection) and applies the profile's
+process faults (stop, kill, restart at a mission time); their counters go to ``faults.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
+import math
 import os
 import selectors
 import signal
@@ -55,6 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-pin", action="store_true",
                     help="do not give the ground station's control loop a CPU of its own (default on >= 2 CPUs: "
                          "the loop thread on the last CPU, the emulators on the others; docs/gcs.md)")
+    f = ap.add_argument_group("fault injection (docs/faults.md)")
+    f.add_argument("--faults", default=None, metavar="NAME|FILE",
+                   help="fault profile (TOML file, or a packaged name such as loss20-delay50): proxies on every "
+                        "MAVLink and Zenoh link, and process faults")
+    f.add_argument("--fault-seed", type=int, default=None, metavar="N", help="override the profile's seed")
+    f.add_argument("--fault-port-base", type=_port, default=None, metavar="PORT",
+                   help="UDP port of UAV 1's proxy, where its emulator sends (default: --api-port-base + 60)")
     return ap
 
 
@@ -84,9 +103,12 @@ class Child:
     """A child process in its own process group (SIGTERMed by the kernel if ``cduuf up`` dies)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, stdout_pipe: bool = False,
-                 cpus: set[int] | None = None) -> None:
+                 cpus: set[int] | None = None, stdin_pipe: bool = False) -> None:
         """``cpus``: the CPUs the child may run on (None: all)."""
         self.name = name
+        self.argv = argv
+        self.cpus = cpus
+        self.injected = False  # killed on purpose by a process fault: its exit is not a failure
         self.log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
 
         def before_exec() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -94,7 +116,7 @@ class Child:
             restrict_self(cpus)
 
         self.proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if stdout_pipe else self.log,
+            argv, stdin=subprocess.PIPE if stdin_pipe else subprocess.DEVNULL, stdout=subprocess.PIPE if stdout_pipe else self.log,
             stderr=self.log, start_new_session=True, preexec_fn=before_exec if sys.platform == "linux" else None,
         )
 
@@ -106,8 +128,12 @@ class Child:
         return self.proc.poll() is None
 
     def send_signal(self, sig: int) -> None:
+        """``sig`` to the child's process group; a SIGTERM or SIGINT is followed by SIGCONT, so a
+        group stopped by a process fault handles it."""
         try:
             os.killpg(self.proc.pid, sig)
+            if sig in (signal.SIGTERM, signal.SIGINT):
+                os.killpg(self.proc.pid, signal.SIGCONT)
         except (ProcessLookupError, PermissionError):
             pass
 
@@ -124,10 +150,12 @@ class Child:
                 except subprocess.TimeoutExpired:
                     pass
         self.send_signal(signal.SIGKILL)  # anything left in the group
-        try:
-            self.log.close()
-        except OSError:
-            pass
+        for fh in (self.log, self.proc.stdin):
+            try:
+                if fh is not None:
+                    fh.close()
+            except OSError:
+                pass
         return self.proc.poll()
 
 
@@ -145,18 +173,207 @@ class _Stop(Exception):
     pass
 
 
+class _StartFailed(Exception):
+    pass
+
+
+TRUTH_UAV = "truth_uav.csv"
+TRUTH_USV = "truth_usv.csv"
+FAULTS_JSON = "faults.json"
+
+
+def _read_ready(child: Child, timeout_s: float) -> dict[str, Any] | None:
+    """The ``cduuf faults`` child's ready line (None if it exits or stays silent)."""
+    assert child.proc.stdout is not None
+    fd = child.proc.stdout.fileno()
+    deadline = time.monotonic() + timeout_s
+    buf = b""
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while time.monotonic() < deadline:
+            if not sel.select(timeout=0.2):
+                if not child.alive():
+                    return None
+                continue
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                return None
+            buf += chunk
+            if b"\n" in buf:
+                try:
+                    ev = json.loads(buf.split(b"\n", 1)[0])
+                except ValueError:
+                    return None
+                return ev if isinstance(ev, dict) and ev.get("event") == "ready" else None
+    return None
+
+
+def _tell(child: Child, msg: dict[str, Any]) -> None:
+    try:
+        assert child.proc.stdin is not None
+        child.proc.stdin.write((json.dumps(msg) + "\n").encode())
+        child.proc.stdin.flush()
+    except (OSError, ValueError):
+        pass  # it died: reported as an early exit
+
+
+def _schedule(profile: Any, t0_unix: float) -> list[tuple[float, int, str, Any]]:
+    """The profile's process faults as a heap of (Unix time, seq, "act", fault)."""
+    h = [(t0_unix + pf.at_s, k, "act", pf) for k, pf in enumerate(profile.process)]
+    heapq.heapify(h)
+    return h
+
+
+def _fire(what: str, pf: Any, procs: dict[str, Child | None], children: list[Child], logs: Path,
+          epoch: float | None, schedule: list[tuple[float, int, str, Any]]) -> dict[str, Any]:
+    """Apply one process fault step (``act``: the action; ``cont``: the end of a stop;
+    ``again``: a restart's new start); returns the event recorded in summary.json."""
+    now = time.time()
+    ev: dict[str, Any] = {"t_s": None if epoch is None else round(now - epoch, 3), "target": pf.target}
+    c = procs.get(pf.target)
+    if what == "again":
+        assert c is not None
+        k = sum(1 for x in children if x.name.startswith(pf.target))
+        new = Child(f"{pf.target}-{k}", c.argv, logs / f"{pf.target}-{k}.log", cpus=c.cpus)
+        children.append(new)
+        procs[pf.target] = new
+        ev.update(action="started again", pid=new.pid)
+        return ev
+    if c is None or not c.alive():
+        ev.update(action=pf.action if what == "act" else "cont", note="not running: skipped")
+        return ev
+    ev["pid"] = c.pid
+    if what == "cont":
+        c.send_signal(signal.SIGCONT)
+        ev["action"] = "SIGCONT"
+    elif pf.action == "stop":
+        c.send_signal(signal.SIGSTOP)
+        heapq.heappush(schedule, (now + pf.for_s, 10_000 + len(schedule), "cont", pf))
+        ev.update(action="SIGSTOP", for_s=pf.for_s)
+    else:  # kill, restart
+        c.injected = True
+        c.send_signal(signal.SIGKILL)
+        ev["action"] = "SIGKILL"
+        if pf.action == "restart":
+            heapq.heappush(schedule, (now + pf.for_s, 10_000 + len(schedule), "again", pf))
+            ev["restart_after_s"] = pf.for_s
+    return ev
+
+
+def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any = None,
+                   fault_events: list[dict[str, Any]] | None = None) -> tuple[str, Any]:
+    """After the run: the minimum inter-UAV distance on the UAV emulators' truth over the
+    mission (the ground station's first to last tick), the ground station's verdict rules
+    with that distance, both written into ``out/summary.json`` (``truth``, ``verdict`` with
+    ``basis: truth``, the ground station's own as ``verdict_gcs``; with a fault profile also
+    ``faults``: profile, process events, the proxies' counters). Returns (one line for a
+    person, the Verdict)."""
+    from cduuf_mav.gcs.verdict import Verdict, mission_verdict
+    from cduuf_mav.results import read_trajectory_csv, write_summary_json
+    from cduuf_mav.truth import read_truth, separation_report, touchdown_errors
+
+    summ = json.loads((out / "summary.json").read_text())
+    d_min = float(summ.get("d_min_m", 1.0))
+    traj = read_trajectory_csv(out / "trajectory.csv", scenario.uav_feature_matrix(), scenario.feature_rules)
+    g = summ.get("gcs", {})
+    tds = {int(u): (int(d["usv"]), float(d["t_s"])) for u, d in (g.get("touchdowns") or {}).items()}
+    section: dict[str, Any] = {"uav_file": TRUTH_UAV, "usv_file": TRUTH_USV}
+    missing: str | None = None
+    min_d = math.inf
+    line = "truth: none"
+    try:
+        uav = read_truth(out / TRUTH_UAV)
+    except (OSError, ValueError) as exc:
+        uav = None
+        missing = f"no ground truth from the UAV emulators ({exc})"
+    if uav is not None and (epoch is None or not traj.n_ticks):
+        missing = "no mission to judge on the ground truth"
+    elif uav is not None and epoch is not None:
+        window = (float(traj.t_s[0]), float(traj.t_s[-1]))
+        rep = separation_report(uav, d_min, epoch, window)
+        section.update(rep)
+        whole = separation_report(uav, d_min, epoch)
+        section["whole_file"] = {k: whole[k] for k in ("samples", "min_distance_m", "t_s", "pair", "samples_below_d_min")}
+        section["skipped_lines"] = uav.skipped_lines
+        t_m = uav.t_unix_s - epoch
+        covered = [float(t_m[0]), float(t_m[-1])] if len(t_m) else None
+        section["covers_s"] = covered
+        if rep["samples"] == 0:
+            missing = "no ground-truth sample in the mission window"
+        elif covered is not None and covered[1] < window[1] - 1.5:
+            missing = f"the UAV emulators' truth ends at t = {covered[1]:.2f} s, before the mission's last tick ({window[1]:.2f} s)"
+        if rep["min_distance_m"] is not None:
+            min_d = rep["min_distance_m"]
+            line = (f"truth: min inter-UAV distance {min_d:.3f} m at t = {rep['t_s']:.2f} s (UAV {rep['pair'][0]}-"
+                    f"{rep['pair'][1]}) over {rep['samples']} samples of the mission ({window[0]:.2f}-{window[1]:.2f} s); "
+                    f"{rep['samples_below_d_min']} below D_min {d_min:g} m")
+        try:
+            usv = read_truth(out / TRUTH_USV)
+            section["touchdown_error_m"] = touchdown_errors(uav, usv, tds, epoch)
+        except (OSError, ValueError):
+            section["touchdown_error_m"] = None
+    if missing:
+        line = f"truth: {missing}"
+    v = mission_verdict(traj, tds, str(g.get("end_reason", "?")), d_min, g.get("lost_uavs") or (),
+                        min_distance_m=min_d, distance_basis="the emulators' truth")
+    if missing:
+        v = Verdict(False, (*v.reasons, missing))
+    summ["truth"] = section
+    summ["verdict_gcs"] = summ.get("verdict")
+    summ["verdict"] = {"ok": v.ok, "reasons": list(v.reasons), "basis": "truth"}
+    if profile is not None:
+        try:
+            counters = json.loads((out / FAULTS_JSON).read_text())
+        except (OSError, ValueError):
+            counters = None
+        summ["faults"] = {"profile": profile.name, "seed": profile.seed, "description": profile.description,
+                          "process": fault_events or [], "links": None if counters is None else counters.get("links"),
+                          "totals": None if counters is None else fault_totals(counters.get("links") or {})}
+    write_summary_json(out / "summary.json", summ)
+    return line, v
+
+
+def fault_totals(links: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """faults.json's per-link counters summed per link kind and direction
+    (``mavlink.to_gcs``: every UAV link; ``zenoh.to_gcs``)."""
+    out: dict[str, dict[str, float]] = {}
+    for name, dirs in links.items():
+        kind = "mavlink" if name.startswith("uav") else name
+        for d in ("to_gcs", "from_gcs"):
+            c = (dirs or {}).get(d) or {}
+            acc = out.setdefault(f"{kind}.{d}", {})
+            for k, val in c.items():
+                if isinstance(val, int | float) and not k.startswith("delay_ms") and not k.startswith("late_ms"):
+                    acc[k] = acc.get(k, 0) + val
+    return out
+
+
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf up``; returns the exit status (2 on bad input, 1 on a failure,
     130 when interrupted)."""
     args = build_parser().parse_args(argv)
+    t_start_unix = time.time()
+    from cduuf_mav.faults.profile import FaultProfile, load_profile
     from cduuf_mav.scenario import ScenarioError, load_scenario
 
+    profile: FaultProfile | None = None
+    fault_base = args.fault_port_base if args.fault_port_base is not None else args.api_port_base + 60
     try:
         scenario = load_scenario(args.scenario)
         n_uav = len(scenario.uavs)
+        if args.faults is not None:
+            profile = load_profile(args.faults)  # ProfileError is a ValueError naming the field
+            if args.fault_seed is not None:
+                profile = profile.with_seed(args.fault_seed)
+            ranges = {"--api-port-base": args.api_port_base, "--api-local-base": args.api_local_base}
+            for opt, base in ranges.items():
+                if abs(base - fault_base) < n_uav:
+                    raise ValueError(f"--fault-port-base {fault_base}: its {n_uav} ports overlap {opt} {base}")
         for i in range(n_uav):
             _check_free(socket.SOCK_DGRAM, args.api_port_base + i, f"UAV {i + 1} ground-station port")
             _check_free(socket.SOCK_DGRAM, args.api_local_base + i, f"UAV {i + 1} emulator port")
+            if profile is not None:
+                _check_free(socket.SOCK_DGRAM, fault_base + i, f"UAV {i + 1} fault-proxy port")
         _check_free(socket.SOCK_STREAM, args.zenoh_port, "Zenoh")
     except (ScenarioError, ValueError) as exc:
         print(f"cduuf up: {exc}", file=sys.stderr)
@@ -168,12 +385,21 @@ def main(argv: list[str]) -> int:
     except OSError as exc:
         print(f"cduuf up: cannot create {out}: {exc.strerror}", file=sys.stderr)
         return 2
+    for name in (TRUTH_UAV, TRUTH_USV, FAULTS_JSON):  # the writers append: not onto a previous run's
+        (out / name).unlink(missing_ok=True)
     py = [sys.executable, "-m", "cduuf_mav.cli"]
     zen = f"tcp/127.0.0.1:{args.zenoh_port}"
     sc_arg = ["--scenario", args.scenario]
     seed = [] if args.seed is None else ["--seed", str(args.seed)]
-    sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-remote-base", str(args.api_port_base),
-                      "--api-local-base", str(args.api_local_base), "--gcs-port", str(args.qgc_port or 0)]
+    sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-remote-base", str(fault_base if profile else args.api_port_base),
+                      "--api-local-base", str(args.api_local_base), "--gcs-port", str(args.qgc_port or 0),
+                      "--truth", str(out / TRUTH_UAV)]
+    faults_argv = py + ["faults", "--profile", str(args.faults), "--uavs", str(n_uav), "--listen-base", str(fault_base),
+                        "--gcs-base", str(args.api_port_base), "--emulator-base", str(args.api_local_base),
+                        "--zenoh-upstream", str(args.zenoh_port), "--out", str(out / FAULTS_JSON),
+                        "--start-unix", repr(t_start_unix)]
+    if profile is not None:
+        faults_argv += ["--seed", str(profile.seed)]
     gcs_argv = py + ["gcs", *sc_arg, "--out", str(out), "--events", "json", "--link", args.link,
                      "--rate-hz", str(args.rate_hz), "--api-port-base", str(args.api_port_base), "--fleet", args.fleet,
                      "--zenoh-listen", zen, "--zenoh-connect", zen]
@@ -209,11 +435,29 @@ def main(argv: list[str]) -> int:
     verdict_line: str | None = None
     died: list[str] = []
     code: int | None = None
+    epoch: float | None = None
+    fault_events: list[dict[str, Any]] = []
+    schedule: list[tuple[float, int, str, Any]] = []  # (Unix time, seq, what, ProcessFault)
+    usv_zen = zen
+    faults: Child | None = None
     try:
+        if profile is not None:
+            faults = Child("faults", faults_argv, logs / "faults.log", stdout_pipe=True, stdin_pipe=True, cpus=emulator_cpus)
+            children.append(faults)
+            ready = _read_ready(faults, 20.0)
+            if ready is None:
+                died.append(f"the fault proxies did not start (code {faults.proc.poll()}); see {logs / 'faults.log'}")
+                raise _StartFailed
+            usv_zen = f"tcp/127.0.0.1:{ready['zenoh_port']}"
+            print(f"cduuf up: fault profile {profile.name} (seed {profile.seed}): proxies up (pid {faults.pid}); "
+                  + "; ".join(profile.describe().splitlines()), file=sys.stderr)
+            if profile.clock == "start":
+                schedule = _schedule(profile, t_start_unix)
         sitl = Child("sitl", sitl_argv, logs / "sitl.log", cpus=emulator_cpus)
         children.append(sitl)
         gcs = Child("gcs", gcs_argv, logs / "gcs.log", stdout_pipe=True)
         children.append(gcs)
+        procs: dict[str, Child | None] = {"sitl": sitl, "gcs": gcs, "usv": None}
         print(f"cduuf up: {scenario.name}: {n_uav} UAV emulators (pid {sitl.pid}), ground station (pid {gcs.pid}, "
               f"link {args.link}, {args.rate_hz:g} Hz); run folder {out}", file=sys.stderr)
         assert gcs.proc.stdout is not None
@@ -232,7 +476,14 @@ def main(argv: list[str]) -> int:
                 ready_deadline = time.monotonic() + 15.0
             if len(stop_requested) > 1:
                 raise _Stop
-            for dead in (c for c in children if c is not gcs and not c.alive()):
+            while schedule and schedule[0][0] <= time.time():
+                _, _, what, pf = heapq.heappop(schedule)
+                ev = _fire(what, pf, procs, children, logs, epoch, schedule)
+                fault_events.append(ev)
+                print(("\r\x1b[K" if tty else "") + f"cduuf up: process fault: {ev['target']} {ev['action']}"
+                      f"{' at t = ' + format(ev['t_s'], '.2f') + ' s' if ev['t_s'] is not None else ''}"
+                      f"{' (' + ev['note'] + ')' if ev.get('note') else ''}", file=sys.stderr, flush=True)
+            for dead in (c for c in children if c is not gcs and not c.alive() and not c.injected):
                 if not gcs_stopped:
                     died.append(f"{dead.name} exited early (code {dead.proc.poll()})")
                     print(f"\ncduuf up: {died[-1]}; see {logs / (dead.name + '.log')}", file=sys.stderr)
@@ -243,7 +494,8 @@ def main(argv: list[str]) -> int:
                 print(f"cduuf up: the ground station did not {'stop' if gcs_stopped else 'become ready'} in time; "
                       f"see {logs / 'gcs.log'}", file=sys.stderr)
                 break
-            events = sel.select(timeout=0.1)
+            wait = 0.1 if not schedule else max(0.0, min(0.1, schedule[0][0] - time.time()))
+            events = sel.select(timeout=wait)
             if events:
                 chunk = os.read(gcs.proc.stdout.fileno(), 65536)
                 if not chunk:
@@ -257,10 +509,19 @@ def main(argv: list[str]) -> int:
                     continue
                 kind = ev.get("event")
                 if kind == "ready" and usv is None and not gcs_stopped:
-                    usv_argv = py + ["usv", *sc_arg, "--fleet", args.fleet, "--epoch", repr(time.time()),
-                                     "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"]
+                    epoch = time.time()
+                    usv_argv = py + ["usv", *sc_arg, "--fleet", args.fleet, "--epoch", repr(epoch),
+                                     "--truth", str(out / TRUTH_USV), "--zenoh-connect", usv_zen]
+                    if faults is not None:  # through the proxy only: no listener, no gossip to find a way around it
+                        usv_argv += ["--zenoh-cfg", "listen/endpoints:[]", "--zenoh-cfg", "scouting/gossip/enabled:false"]
+                        _tell(faults, {"epoch_unix_s": epoch})
+                        if profile is not None and profile.clock == "mission":
+                            schedule = _schedule(profile, epoch)
+                    else:
+                        usv_argv += ["--zenoh-listen", "tcp/127.0.0.1:0"]
                     usv = Child("usv", usv_argv, logs / "usv.log", cpus=emulator_cpus)
                     children.append(usv)
+                    procs["usv"] = usv
                     print(f"cduuf up: ground station ready (backend {ev.get('backend')}); USV emulators started (pid {usv.pid})",
                           file=sys.stderr)
                 elif kind == "progress" and not args.quiet:
@@ -294,6 +555,8 @@ def main(argv: list[str]) -> int:
         status = 130 if stop_requested else (0 if code == 0 and summary_text is not None and not died else 1)
     except _Stop:
         status = 130
+    except _StartFailed:
+        status = 1
     except OSError as exc:
         print(f"cduuf up: {exc}", file=sys.stderr)
         status = 1
@@ -307,12 +570,30 @@ def main(argv: list[str]) -> int:
             c.send_signal(signal.SIGKILL)
         for s, h in prev.items():
             signal.signal(s, h)
+    final = None
+    truth_line = None
+    if summary_text is not None:
+        try:
+            truth_line, final = judge_on_truth(out, scenario, epoch, profile, fault_events)
+        except (OSError, ValueError) as exc:  # an unreadable run folder: the run cannot be judged
+            truth_line, final = f"truth: cannot judge the run ({exc})", None
+        if status != 130:
+            # the ground station's exit code says what it believed (1: a failed verdict on what it
+            # measured); the run's verdict is its rules on the emulators' truth
+            status = 0 if final is not None and final.ok and code in (0, 1) and not died else 1
     if summary_text is not None:
         print(f"scenario {scenario.name}  link {args.link}  rate {args.rate_hz:g} Hz  (cduuf up: separate processes over loopback)")
         print(summary_text)
+        if truth_line:
+            print(truth_line)
+        if final is not None:
+            print(f"verdict on the emulators' truth: {final.line}")
         print(f"run folder: {out}")
         if status not in (0, 130):
-            reasons = [*died, *([verdict_line] if verdict_line and not verdict_line.startswith("mission succeeded") else [])]
+            reasons = [*died, *([final.line] if final is not None and not final.ok else
+                                ([verdict_line] if final is None and verdict_line and not verdict_line.startswith("mission succeeded") else []))]
+            if code not in (0, 1) and not died:
+                reasons.append(f"the ground station exited with code {code}")
             print(f"cduuf up: FAILED: {'; '.join(reasons) or f'the ground station exited with code {code}'}", file=sys.stderr)
     elif status != 130:
         try:
@@ -321,5 +602,7 @@ def main(argv: list[str]) -> int:
             tail = []
         for ln in tail:
             print(f"  gcs: {ln}", file=sys.stderr)
+        if died:
+            print(f"cduuf up: FAILED: {'; '.join(died)}", file=sys.stderr)
         print(f"cduuf up: no summary; see the logs in {logs}", file=sys.stderr)
     return status

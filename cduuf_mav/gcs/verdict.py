@@ -32,11 +32,13 @@ class Verdict:
 
 
 def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]], end_reason: str,
-                    d_min_m: float, lost_uavs: Sequence[int] = (), min_distance_m: float | None = None) -> Verdict:
+                    d_min_m: float, lost_uavs: Sequence[int] = (), min_distance_m: float | None = None,
+                    distance_basis: str | None = None) -> Verdict:
     """The verdict of a run. ``touchdowns``: UAV id -> (USV id, mission time s); ``end_reason``:
     the loop's (``all down``, ``time limit``, ``stopped``); ``min_distance_m``: the smallest
     inter-UAV distance (m) if measured elsewhere (e.g. on the emulators' truth), else the
-    trajectory's."""
+    trajectory's; ``distance_basis``: where it was measured, named in the reason
+    (``two UAVs 0.912 m apart on the emulators' truth``)."""
     reasons: list[str] = []
     lost = sorted(set(lost_uavs) - set(touchdowns))  # lost for a while and re-taken, then down: not a failure
     missing = [u for u in traj.uav_ids if u not in touchdowns and u not in lost]
@@ -61,7 +63,8 @@ def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]
                 reasons.append(f"UAV {u} down on incompatible USV {v} at t = {t:.2f} s")
     d = min_distance_m if min_distance_m is not None else _min_distance(traj)
     if d < d_min_m:
-        reasons.append(f"two UAVs {d:.3f} m apart (D_min = {d_min_m:g} m)")
+        on = f" on {distance_basis}" if distance_basis else ""
+        reasons.append(f"two UAVs {d:.3f} m apart{on} (D_min = {d_min_m:g} m)")
     return Verdict(not reasons, tuple(reasons))
 
 
