@@ -3,6 +3,9 @@ literal model; the backends update in place and report licence refusals."""
 
 from __future__ import annotations
 
+import itertools
+from collections import Counter
+
 import numpy as np
 import pytest
 
@@ -65,43 +68,157 @@ def _same_or_tied(backend, prob, sol_ref, sol, rel=REL):
 
 
 GUROBI_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 5), (5, 5), (5, 6), (6, 7)]
+BB_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4)]  # where SCIP's own branch and bound takes well under 1 s
 
 
 @pytest.mark.parametrize("profile", ["default", "literal"])
 def test_cvxpy_agrees_with_gurobi_on_random_instances(profile):
+    """Three statements of (17) agree on 54 random instances: the gurobi backend as it runs
+    (the certified shortcut where it proves the answer, its MIQP otherwise: ``ref``), the gurobi
+    backend's own branch-and-bound model (certificate off: path "miqp" every time) and cvxpy's
+    statement on Gurobi. cvxpy on another MIQP solver: test_cvxpy_on_scip_agrees_with_gurobi."""
     # generous time limit: this checks agreement, not speed (the machine may be loaded)
-    cfg = default_config(time_limit_s=30.0) if profile == "default" else literal_config(time_limit_s=30.0)
+    mk = default_config if profile == "default" else literal_config
+    cfg = mk(time_limit_s=30.0)
     cases = instances(cfg, GUROBI_SIZES, per_size=6, seed=1 if profile == "default" else 2)
-    assert len(cases) >= 50
+    assert len(cases) == 6 * len(GUROBI_SIZES)
+    paths = Counter(ref.extra["path"] for _, ref in cases)
+    assert paths == {"certified": len(cases)}, paths  # every reference is the shortcut's: compared with B&B below
     cv = make_backend(cfg, "cvxpy")
+    bb = make_backend(mk(time_limit_s=30.0, certify_assignment=False), "gurobi")
     for prob, ref in cases:
+        own = bb.solve(prob)
+        assert own.ok and own.extra["path"] == "miqp", own.message
+        assert own.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
+        assert prob.max_violation(own.u, own.delta, own.alpha) < 1e-5
+        assert _same_or_tied(bb, prob, ref, own)
         sol = cv.solve(prob)
-        assert sol.ok, sol.message
+        assert sol.ok and cv.solver_used == "GUROBI", sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.objective(sol.u, sol.delta, sol.alpha) == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
         assert _same_or_tied(cv, prob, ref, sol)
+    assert bb.counts["miqp"] == len(cases)
+
+
+@pytest.mark.parametrize("profile", ["default", "literal"])
+def test_cvxpy_on_scip_agrees_with_gurobi(profile):
+    """cvxpy's statement of (17) on SCIP (the one other MIQP-capable solver cvxpy has here:
+    HIGHS, SCIPY, CLARABEL, OSQP and SCS refuse integer variables with a quadratic objective)
+    agrees with the gurobi backend, within SCIP's stopping gap. Small fleets only: cvxpy's
+    conic form takes SCIP 0.1-2 s on these, up to 30 s (its time limit) at 5 x 5."""
+    pytest.importorskip("pyscipopt")
+    mk = default_config if profile == "default" else literal_config
+    cfg = mk(time_limit_s=30.0)
+    cases = instances(cfg, BB_SIZES, per_size=1, seed=11 if profile == "default" else 12)
+    cv = make_backend(cfg, "cvxpy")
+    cv.solvers = ["SCIP"]
+    for prob, ref in cases:
+        sol = cv.solve(prob)
+        assert sol.ok and cv.solver_used == "SCIP", sol.message
+        assert sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
+        assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
+        assert _same_or_tied(make_backend(cfg, "gurobi"), prob, ref, sol, rel=REL_SCIP)
+
+
+def test_cvxpy_on_scip_reports_a_limit_as_timeout():
+    """cvxpy maps SCIP's time and node limits to "optimal_inaccurate"; the backend must report
+    them as a timeout, not as an optimum (before the fix: "optimal", at the best point found).
+    A node limit of 1 stands in for the time limit, deterministically."""
+    pytest.importorskip("pyscipopt")
+    cfg = default_config(time_limit_s=30.0)
+    (prob, ref), = instances(cfg, [(3, 4)], per_size=1, seed=1)
+    cv = make_backend(cfg, "cvxpy")
+    cv.solvers = ["SCIP"]
+    options = cv._options
+
+    def one_node(solver):
+        out = options(solver)
+        out["scip_params"]["limits/nodes"] = 1
+        return out
+
+    cv._options = one_node
+    with pytest.warns(UserWarning, match="inaccurate"):
+        sol = cv.solve(prob)
+    assert sol.status == "timeout" and sol.message == "cvxpy/SCIP: nodelimit", (sol.status, sol.message)
+    cv._options = options  # without the limit the same instance solves
+    sol = cv.solve(prob)
+    assert sol.ok and sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
 
 
 def test_scip_agrees_with_gurobi_on_random_instances():
-    """SCIP proves most small instances optimal in well under a second; a few may take longer
-    than the 10 s limit here (counted: at most 10 % of the pool), every solved one must agree."""
+    """The scip backend as it runs: on these 60 instances its certified shortcut answers every
+    one (its QPs by the dual method; its own branch and bound is tested on its own in
+    test_scip_branch_and_bound_equals_brute_force), none times out, and every answer agrees."""
     cfg = default_config(time_limit_s=10.0)
-    cases = instances(cfg, [(2, 2), (2, 3), (3, 3), (3, 4)], per_size=15, seed=3)
+    cases = instances(cfg, BB_SIZES, per_size=15, seed=3)
     sc = make_backend(cfg, "scip")
-    solved = timeouts = 0
     for prob, ref in cases:
         sol = sc.solve(prob)
-        if sol.status == "timeout":
-            timeouts += 1
-            continue
         assert sol.ok, sol.message
-        solved += 1
         assert sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
         assert _same_or_tied(sc, prob, ref, sol, rel=REL_SCIP)
-    assert solved >= 50 and timeouts <= len(cases) // 10, (solved, timeouts)
-    assert sc.builds <= 4  # one model per fleet shape, updated in place in between
+    assert sc.counts == {"certified": len(cases), "enumerated": 0, "miqp": 0, "fixed": 0}
+    assert sc.builds == len(BB_SIZES)  # one model per fleet shape, updated in place in between
+
+
+def exhaustive_optimum(qp_backend, prob):
+    """(17) by brute force: the QP of every assignment that (17e), (17f), availability and
+    ``forbid`` admit (``qp_backend``'s fixed-assignment solve), the best kept; None when none is
+    feasible. Independent of the lower bounds, the certificate and any branch and bound."""
+    rows = np.flatnonzero(prob.controlled)
+    best = None
+    for perm in itertools.permutations(range(prob.n_s), rows.size):
+        assign = -np.ones(prob.n_a, dtype=int)
+        assign[rows] = perm
+        if not prob.admits_assignment(assign):
+            continue
+        sol = qp_backend.solve(prob, fixed_assignment=assign)
+        if sol.ok and (best is None or sol.objective < best.objective):
+            best = sol
+    return best
+
+
+
+@pytest.mark.parametrize("profile", ["default", "literal"])
+def test_scip_branch_and_bound_equals_brute_force(profile):
+    """SCIP's own branch and bound, which the certificate and the enumeration otherwise pre-empt
+    on every instance of the agreement test: with ``certify_assignment`` off neither runs (every
+    solve is path "miqp"). On random 2 x 2 .. 3 x 4 instances, the ones with no compatible
+    feasible assignment included (hard compatibility, default profile), its status equals brute
+    force's and gurobi's branch and bound's, and its value is brute force's optimum within
+    SCIP's stopping gap (relative 1e-5: never below the optimum by more than the tolerances,
+    never above by more than the gap). One backend per profile: each fleet shape's first solve
+    is cold (no previous assignment), the later ones warm from the previous assignment's QP.
+    Before the fix SCIP returned an incompatible assignment as "optimal" on every instance that
+    hard compatibility makes infeasible, and on the literal profile (unscaled (17d), CBF right
+    sides ~1e9) it stopped 0.1-5 % above the optimum as "optimal" or ran past 30 s."""
+    mk = default_config if profile == "default" else literal_config
+    cfg = mk(time_limit_s=30.0, certify_assignment=False)
+    ref, gb, sc = make_backend(cfg, "gurobi"), make_backend(cfg, "gurobi"), make_backend(cfg, "scip")
+    rng = np.random.default_rng(21 if profile == "default" else 22)
+    infeasible = 0
+    for n_a, n_s in BB_SIZES:
+        ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
+        for k in range(3):
+            prob = ctl.problem(random_snapshot(rng, n_a, n_s, spread=8.0 if k == 1 else 30.0))  # 8 m: CBF rows bind
+            best = exhaustive_optimum(ref, prob)
+            sol, g = sc.solve(prob), gb.solve(prob)
+            assert sol.extra["path"] == "miqp" and g.extra["path"] == "miqp"
+            if best is None:
+                infeasible += 1
+                assert sol.status == "infeasible" and g.status == "infeasible", (sol.status, sol.assignment() if sol.ok else None)
+                continue
+            assert sol.ok and g.ok, (sol.message, g.message)
+            gap = (sol.objective - best.objective) / (1.0 + abs(best.objective))
+            assert -1e-7 <= gap <= 1e-5, (n_a, n_s, k, sol.objective, best.objective)
+            assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-6
+            assert _same_or_tied(ref, prob, best, sol, rel=1e-5)
+            assert g.objective == pytest.approx(best.objective, rel=REL, abs=1e-7)
+            assert _same_or_tied(ref, prob, best, g)
+    assert sc.counts == {"certified": 0, "enumerated": 0, "miqp": 3 * len(BB_SIZES), "fixed": 0}
+    assert infeasible == (5 if profile == "default" else 0)  # the literal profile has no hard compatibility
 
 
 def test_scip_on_the_paper_fleet_size():
@@ -159,15 +276,46 @@ def test_fixed_assignment_is_the_convex_qp_of_that_assignment():
     assert free.objective == pytest.approx(ref.objective, rel=1e-9)
 
 
+def gurobi_refuses_qp_of(n_vars: int) -> bool:
+    """Does this gurobipy licence refuse a QP of ``n_vars`` variables (the size-limited pip
+    licence refuses more than 200 once the objective is quadratic: error 10010)? Asked of a bare
+    model, not through a backend, so that a test can tell "the licence allows this size" from
+    "the backend never built its model". Skips the test when gurobipy is missing."""
+    gp = pytest.importorskip("gurobipy")
+    with gp.Env(empty=True) as env:
+        env.setParam("OutputFlag", 0)
+        env.start()
+        with gp.Model(env=env) as m:
+            x = m.addVars(n_vars, lb=-1.0, ub=1.0)
+            m.setObjective(gp.quicksum(x[k] * x[k] for k in range(n_vars)))
+            try:
+                m.optimize()
+            except gp.GurobiError as exc:
+                if exc.errno == 10010:  # SIZE_LIMIT_EXCEEDED
+                    return True
+                raise
+    return False
+
+
 def test_gurobi_licence_refusal_is_reported():
-    cfg = default_config()
-    g = make_backend(cfg, "gurobi")
+    """A 10 x 10 fleet's MIQP has 240 variables. Under a size-limited licence (the probe above
+    says which) the first solve raises BackendUnavailable naming the licence; under a full one it
+    solves to the optimum. certify_assignment off: with it the certified shortcut (its QPs by the
+    dual method, no gurobi model) answers this instance and the MIQP is never built."""
+    cfg = default_config(certify_assignment=False)
     ctl = Controller(cfg, PAPER_FEATURES, 10, 10)
-    prob = ctl.problem(random_snapshot(np.random.default_rng(8), 10, 10))
-    assert prob.n_variables() > 200
-    try:
+    prob = ctl.problem(random_snapshot(np.random.default_rng(9), 10, 10))
+    assert prob.n_variables() == 3 * 10 + 2 * 10 * 10 + 10  # u, delta, alpha, s
+    ref = make_backend(default_config(), "gurobi").solve(prob)  # proven optimal without a gurobi model
+    assert ref.ok and ref.extra["path"] == "certified"
+    g = make_backend(cfg, "gurobi")
+    if gurobi_refuses_qp_of(prob.n_variables()):
+        with pytest.raises(BackendUnavailable, match="licence refuses the model: Model too large for size-limited"):
+            g.solve(prob)
+        assert g.counts == {"certified": 0, "miqp": 1, "fixed": 0}  # refused by branch and bound's model
+        assert not gurobi_refuses_qp_of(200)  # and the limit is the pip licence's 200 (not some other refusal)
+    else:  # a full licence: branch and bound solves it to the certified optimum
         sol = g.solve(prob)
-    except BackendUnavailable as exc:
-        assert "licence" in str(exc)
-    else:  # a full licence: then it must simply solve
-        assert sol.status in ("optimal", "infeasible", "timeout")
+        assert sol.ok and sol.extra["path"] == "miqp", sol.message
+        assert sol.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
+        assert _same_or_tied(g, prob, ref, sol)

@@ -73,11 +73,15 @@ class CvxpyBackend:
             self.G = cp.Parameter((n_p, 3), name="g")
             self.cbf_rhs = cp.Parameter(n_p, name="cbf_rhs")
             cons.append(cp.sum(cp.multiply(self.G, dmat @ u), axis=1) <= self.cbf_rhs)
-        for j in range(n_s):  # (17d)
+        # (17d); scaled by 1/kappa (the same feasible set) also without ``scale_17d`` when SCIP
+        # solves it: unscaled (coefficients kappa delta_max ~ 1e9), SCIP returned a worse
+        # assignment as optimal with zero gap (2e-4 above the optimum on a literal 3 x 3)
+        scaled = prob.scale_17d or self.solvers[0] == "SCIP"
+        for j in range(n_s):
             for m in range(n_s):
                 if m == j:
                     continue
-                if prob.scale_17d:
+                if scaled:
                     cons.append(delta[:, m] / kap >= delta[:, j] - dm * (1 - alpha[j, :]))
                 else:
                     cons.append(delta[:, m] >= kap * (delta[:, j] - dm * (1 - alpha[j, :])))
@@ -93,7 +97,7 @@ class CvxpyBackend:
         self.fix = cp.Parameter((n_s, n_a), name="fixed_alpha")
         self.fixed = cp.Problem(cp.Minimize(objective), cons + [alpha == self.fix])
         self.vars = (u, delta, alpha)
-        self._shape = self._shape_key(prob)
+        self._shape = self._shape_key(prob) + (self.solvers[0],)
 
     @staticmethod
     def _shape_key(prob: TickProblem) -> tuple:
@@ -113,7 +117,7 @@ class CvxpyBackend:
 
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution:
         """Solve (17), or the fixed-assignment QP when ``fixed_assignment`` is given."""
-        if self._shape != self._shape_key(prob):
+        if self._shape != self._shape_key(prob) + (self.solvers[0],):  # rebuilt too when GUROBI gave way to SCIP
             self._build(prob)
         for i in range(prob.n_a):
             self.B[i].value = prob.clf_b[i]
@@ -146,13 +150,19 @@ class CvxpyBackend:
                 if solver == "GUROBI" and len(self.solvers) > 1:
                     log.warning("cvxpy: GUROBI refused the model (%s); using SCIP from now on", exc)
                     self.solvers.remove("GUROBI")
-                    continue
+                    return self.solve(prob, fixed_assignment)  # restated for SCIP (scaled (17d))
                 return Solution(status="error", message=last)
             except Exception as exc:  # noqa: BLE001
                 return Solution(status="error", message=f"cvxpy/{solver}: {exc}")
             self.solver_used = solver
             t = float(problem.solver_stats.solve_time or 0.0) if problem.solver_stats else 0.0
             st = problem.status
+            stats = problem.solver_stats.extra_stats if problem.solver_stats else None
+            scip_status = stats.get("scip_status") if isinstance(stats, dict) else None
+            if st == cp.OPTIMAL_INACCURATE and scip_status not in (None, "optimal", "gaplimit"):
+                # cvxpy maps SCIP's time and node limits to "optimal_inaccurate": the best point
+                # found, not proven optimal (seen 2x above the optimum at the time limit)
+                return Solution(status="timeout", solver_time_s=t, message=f"cvxpy/{solver}: {scip_status}")
             if st in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.vars[0].value is not None:
                 u, d, al = (np.asarray(v.value, dtype=float) for v in self.vars)
                 return Solution(status="optimal", u=u, delta=np.maximum(d, 0.0), alpha=np.round(al),

@@ -19,8 +19,8 @@ Rows:
         absent, and no s variables, when w_match = 0)
   (17e) sum_j alpha[j, i] = 1 for a controlled UAV (0 for an uncontrolled one)
   (17f) sum_i alpha[j, i] <= 1; alpha[j, :] = 0 for an unavailable USV
-  hard compatibility (refinement): alpha[j, i] = 0 where ``forbid[j, i]`` (gurobi and cvxpy
-        honour it; a backend that does not is caught by ``max_violation``)
+  hard compatibility (refinement): alpha[j, i] = 0 where ``forbid[j, i]`` (every backend
+        honours it, as alpha's upper bounds; ``max_violation`` checks it too)
 """
 
 from __future__ import annotations

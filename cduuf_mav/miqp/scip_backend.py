@@ -18,10 +18,15 @@ units (c = 1, sqrt(l), sqrt(w_match)) and the objective is linear in t and alpha
 changes objective coefficients only. s_i is bounded by dmax / kappa (exact: (17d) bounds the
 matched slack by that). Per tick, when a previous assignment exists, its convex QP is solved
 first (a quarter of the time limit, presolve off: on some ticks presolve alone ran past the
-limit) and SCIP keeps that point across ``freeTransform()`` as the incumbent; the MIQP is then
-solved with presolve on and heuristics and separators off (with the incumbent they only cost
-time). Without a previous assignment the MIQP is solved with presolve off, heuristics and
-separators on.
+limit) and SCIP keeps that point across ``freeTransform()`` as the incumbent. The MIQP is
+always solved with presolve on and heuristics and separators off, with or without that
+incumbent: with presolve off (as it was without a previous assignment) SCIP stopped at wrong
+"optimal" values, 0.1-5 % above the optimum with its dual bound equal to them, on about one
+random instance in 40 of the default profile and more of the literal one, and was 3-25x slower
+(tests/test_miqp_backends.py::test_scip_branch_and_bound_equals_brute_force). The rows are
+stored in equivalent well-scaled forms: (17d) scaled by 1/kappa and (17c)'s right side capped
+where it cannot bind, whatever ``scale_17d`` and ``cbf_rhs_clip`` say, and hard compatibility
+by alpha's upper bounds.
 Feasibility and integrality tolerances are the configuration's (tight by default, so SCIP and
 gurobi agree; at SCIP's defaults its answers can break the big-M rows (17d) by up to 1e-2,
 docs/controller.md)."""
@@ -119,10 +124,11 @@ class ScipBackend:
                 for mm in range(n_s):
                     if mm == j:
                         continue
-                    if prob.scale_17d:
-                        m.addCons(self.d[i][j] - self.d[i][mm] / kap + dm * self.al[j][i] <= dm)
-                    else:
-                        m.addCons(kap * self.d[i][j] - self.d[i][mm] + kap * dm * self.al[j][i] <= kap * dm)
+                    # (17d) always scaled by 1/kappa (the same feasible set; what ``scale_17d``
+                    # does): unscaled, its coefficient kappa delta_max ~ 1e9 made SCIP's branch
+                    # and bound on the literal profile run past 30 s on 3 x 4 fleets, or stop
+                    # at a wrong "optimal" value
+                    m.addCons(self.d[i][j] - self.d[i][mm] / kap + dm * self.al[j][i] <= dm)
                 if prob.has_cap:
                     m.addCons(self.d[i][j] + dm * self.al[j][i] <= prob.matched_slack_cap + dm)
                 if self.s:
@@ -154,16 +160,32 @@ class ScipBackend:
                 for a in range(3):
                     m.chgCoefLinear(c, self.u[i][a], float(prob.clf_b[i, j, a]))
                 m.chgRhs(c, float(prob.clf_rhs[i, j]))
+        if self.cbf:
+            # (17c)'s right side capped at the row's maximum over the u box plus 1 (the row cannot
+            # bind above it: the same feasible set, what ``cbf_rhs_clip`` does): right sides
+            # ~1e9 (eps h^3, the literal profile) made SCIP's branch and bound, then without
+            # presolve, stop at a wrong "optimal" value, 0.1 % above the optimum
+            n_p = len(self.cbf)
+            g = prob.cbf_g[:n_p]
+            ii, kk = self.cbf_pairs[:, 0], self.cbf_pairs[:, 1]
+            top = (np.maximum(g * lb[ii], g * ub[ii]) + np.maximum(-g * lb[kk], -g * ub[kk])).sum(axis=1)
+            rhs = np.minimum(prob.cbf_rhs[:n_p], top + 1.0)
         for p, c in enumerate(self.cbf):
             i, k = self.cbf_pairs[p]
             for a in range(3):
                 m.chgCoefLinear(c, self.u[i][a], float(prob.cbf_g[p, a]))
                 m.chgCoefLinear(c, self.u[k][a], float(-prob.cbf_g[p, a]))
-            m.chgRhs(c, float(prob.cbf_rhs[p]))
+            m.chgRhs(c, float(rhs[p]))
         for i, c in enumerate(self.assign_rows):
             val = 1.0 if prob.controlled[i] else 0.0
             m.chgLhs(c, val)
             m.chgRhs(c, val)
+        # alpha's upper bound: 0 for an unavailable USV and for a forbidden pair (hard
+        # compatibility; without it branch and bound returned incompatible assignments as optimal
+        # on ticks where no compatible assignment is feasible)
+        hi = np.repeat(np.asarray(prob.available, dtype=bool)[:, None], n_a, axis=1)
+        if prob.forbid is not None:
+            hi &= ~np.asarray(prob.forbid, dtype=bool)
         for j in range(n_s):
             for i in range(n_a):
                 if fixed is not None:
@@ -172,7 +194,7 @@ class ScipBackend:
                     m.chgVarUb(self.al[j][i], v)
                 else:
                     m.chgVarLb(self.al[j][i], 0.0)
-                    m.chgVarUb(self.al[j][i], 1.0 if prob.available[j] else 0.0)
+                    m.chgVarUb(self.al[j][i], 1.0 if hi[j, i] else 0.0)
         key = np.asarray(prob.m, dtype=np.int8).tobytes() + np.array([prob.c_assign, prob.l_slack, prob.w_match], dtype=np.float64).tobytes()
         if key != self._m_key:
             obj = scip.quicksum(t for row in self.tu for t in row)
@@ -183,9 +205,11 @@ class ScipBackend:
             self._m_key = key
 
     def _settings(self, mode: str) -> None:
+        """``"miqp"``: presolve on, heuristics and separators off (the MIQP, always); ``"qp"``:
+        presolve off, heuristics and separators at their defaults (the incumbent's QP)."""
         P = scip.SCIP_PARAMSETTING
         m = self.model
-        if mode == "warm":
+        if mode == "miqp":
             m.setPresolve(P.DEFAULT)
             m.setHeuristics(P.OFF)
             m.setSeparating(P.OFF)
@@ -246,17 +270,15 @@ class ScipBackend:
         """SCIP's branch and bound on (17), warm-started from the previous assignment's QP."""
         t_inc = 0.0
         try:
-            warm = False
             if self._prev is not None:
                 # incumbent: the convex QP of the previous tick's assignment, on a quarter of the
                 # time limit; SCIP keeps its solution across freeTransform()
-                self._settings("cold")
+                self._settings("qp")
                 self._update(prob, self._prev)
                 self.model.setParam("limits/time", 0.25 * self.cfg.time_limit_s)
                 self.model.optimize()
                 t_inc = float(self.model.getSolvingTime())
-                warm = self.model.getNSols() > 0
-            self._settings("warm" if warm else "cold")
+            self._settings("miqp")  # presolve on, also without an incumbent (see the module docstring)
             self._update(prob, None)
             self.model.setParam("limits/time", max(self.cfg.time_limit_s - t_inc, 0.05 * self.cfg.time_limit_s))
             self.model.optimize()
