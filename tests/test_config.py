@@ -69,7 +69,25 @@ def test_defaults_command_round_trips(tmp_path, capsys):
 
 
 def test_scenario_controller_tables_are_valid():
+    """Every packaged scenario's [controller] table loads into its profile with exactly its keys
+    changed, to its values (paper-sinusoid-nocbf: the CBF rows off, nothing else)."""
+    import json
+
+    import msgspec
+
     from cduuf_mav.scenario import load_scenario, packaged_scenarios
 
-    for name in packaged_scenarios():
-        load_config(overrides=load_scenario(name).controller)
+    def plain(cfg: ControllerConfig) -> dict:
+        return json.loads(json.dumps(msgspec.to_builtins(cfg)))
+
+    names = packaged_scenarios()
+    assert {"paper-circles", "paper-sinusoid", "paper-sinusoid-nocbf"} <= set(names)
+    for name in names:
+        table = load_scenario(name).controller
+        base = plain(load_config(overrides={"profile": table.get("profile", "default")}))
+        got = plain(load_config(overrides=table))
+        changed = {k: v for k, v in got.items() if v != base[k]}
+        assert changed == json.loads(json.dumps({k: v for k, v in table.items() if k != "profile" and v != base[k]})), name
+        assert set(table) <= set(got), name  # no unknown key slipped through
+    nocbf = load_config(overrides=load_scenario("paper-sinusoid-nocbf").controller)
+    assert nocbf.cbf_enabled is False and nocbf == default_config(cbf_enabled=False)

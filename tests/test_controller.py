@@ -127,10 +127,15 @@ def test_drop_rule_forgets_the_assignment(sin):
 
 
 def test_time_limit_gives_timeout_not_exception(sin):
-    ctl = _ctl(sin, default_config(time_limit_s=1e-6))
+    """A 1 us limit on branch and bound (certificate off, so the tick goes there: the 5 x 6 MIQP
+    cannot be solved in that time; gurobi stops before its root LP) gives a timeout tick with the
+    fallback command, not an exception."""
+    ctl = _ctl(sin, default_config(time_limit_s=1e-6, certify_assignment=False))
     q, p = sin.uav_initial_states(0)
     r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
-    assert r.diagnostics.status in ("timeout", "optimal")  # a tiny model may finish at once
+    d = r.diagnostics
+    assert d.status == "timeout" and d.fallback and d.message.startswith("gurobi: time limit"), d.message
+    assert d.counters["timeout"] == d.counters["fallbacks"] == 1
     assert np.all(np.abs(r.accel_enu_mps2) <= 10.0)
 
 
@@ -299,7 +304,11 @@ def test_literal_profile_shows_the_papers_plateau(sin):
     to 0.87 m (an envelope: the error swings with the USV's sinusoid; at 23-25 s it is near it)."""
     final, mind, statuses, _ = _fly(sin, literal_config(), seed=0, duration=25.0)
     assert statuses == {"optimal"} and mind > 1.0
-    assert 0.5 < final[4] < 1.2
+    # the envelope, measured 0.860 m for seed 0 (docs/reproduce.md; 0.872-0.875 m for seeds 1-4),
+    # just below its analytic bound sqrt(2 delta_max / (kappa lambda k1)) = 0.894 m (docs/paper.md)
+    assert final[4] == pytest.approx(0.860, abs=0.005)
+    assert final[4] < np.sqrt(2 * 1e4 / (1e5 * 0.5 * 0.5))
+    assert np.argmax(final) == 4  # UAV-5 is the one trailing
 
 
 def test_surface_barrier_bound():
