@@ -247,6 +247,10 @@ class MavlinkNode:
             return
         i = 0
         skipped = False
+        # bytes before frame_end belong to a frame already rejected (bad CRC, undecodable): the
+        # resynchronisation skips them without counting them again as garbage (one reject per
+        # hostile frame; they were counted twice, bad_crc and garbage)
+        frame_end = 0
         while i < n:
             b = data[i]
             if b == 0xFD:
@@ -260,7 +264,7 @@ class MavlinkNode:
                     return
                 flen = 8 + data[i + 1]
             else:
-                if not skipped:
+                if not skipped and i >= frame_end:
                     skipped = True
                     self._reject("garbage", now)
                 i += 1
@@ -273,10 +277,12 @@ class MavlinkNode:
                 msg = self.decoder.decode(bytearray(frame))
             except ml.MAVError as exc:
                 self._reject("unknown_msg" if "unknown MAVLink message" in str(exc) else "bad_crc", now)
+                frame_end = i + flen
                 i += 1  # resynchronise on the next magic byte
                 continue
             except Exception:  # noqa: BLE001 - decoder failure on hostile input
                 self._reject("bad_crc", now)
+                frame_end = i + flen
                 i += 1
                 continue
             i += flen

@@ -296,6 +296,8 @@ def test_fuzz_10000_malformed_no_good_sample_lost(zpair) -> None:
     view = FleetView(sub_s, fleet, usv_ids=[1, 2, 3], stale_after_s=1e6, log_interval_s=60.0)
     accepted: list[tuple[int, int]] = []
     view.add_listener(lambda k, raw, t, st, r: accepted.append((st.usv_id, st.seq)) if st is not None else None)
+    # the same samples ingested in process, in publishing order: what the view must count
+    ref = FleetView(None, fleet, usv_ids=[1, 2, 3], stale_after_s=1e6, log_interval_s=60.0)
     pubs = {
         uid: pub_s.declare_publisher(
             us.usv_state_key(fleet, uid),
@@ -317,9 +319,11 @@ def test_fuzz_10000_malformed_no_good_sample_lost(zpair) -> None:
                 seq += 1
                 good_t[uid] += 0.01
                 pubs[uid].put(us.encode(_state(uid, t=good_t[uid], seq=seq)))
+                assert ref.ingest(us.usv_state_key(fleet, uid), us.encode(_state(uid, t=good_t[uid], seq=seq))) is None
                 sent_good.append((uid, seq))
             key, raw = _malformed(rng, fleet, good_t)
             pub_s.put(key, raw, congestion_control=zenoh.CongestionControl.BLOCK)
+            assert ref.ingest(key, raw) is not None
         total = n_bad + len(sent_good)
         assert _wait(lambda: view.counters()["received"] >= total, 30.0), view.counters()
         c = view.counters()
@@ -327,8 +331,11 @@ def test_fuzz_10000_malformed_no_good_sample_lost(zpair) -> None:
         assert c["accepted"] == len(sent_good), c
         assert c["rejected"] == n_bad, c
         assert sum(v for k, v in c.items() if k.startswith("rejected_")) == n_bad
+        # reason by reason as in process (seed 4: json 2139, schema 2231, invalid 3497, key 691,
+        # features 754, out_of_order 688): Zenoh delivered, in order, exactly what was published
+        assert c == ref.counters(), (c, ref.counters())
         for reason in ("json", "schema", "invalid", "key", "features", "out_of_order"):
-            assert c[f"rejected_{reason}"] > 0, reason
+            assert c[f"rejected_{reason}"] > 0, reason  # every rule exercised
         assert accepted == sent_good  # every good sample, in order
         s = view.snapshot()
         assert s.available.all()

@@ -87,7 +87,7 @@ def test_vehicle_survives_10000_hostile_datagrams(caplog):
         assert c.command(176, 129, 6) == 0
         c.heartbeat_mode(FlightMode.OFFBOARD.custom_mode)
         datagrams = hostile_datagrams(random.Random(42), 1)
-        assert len(datagrams) >= 10_000
+        assert len(datagrams) == 10_600
         sent: dict[str, int] = {}
         for kind, _ in datagrams:
             sent[kind] = sent.get(kind, 0) + 1
@@ -117,10 +117,11 @@ def test_vehicle_survives_10000_hostile_datagrams(caplog):
         th.join(5.0)
         samples += c.pump(0.5)
         assert check_double_integrator(samples, a_ned, first.time_boot_ms + 200) >= 30
-        # every category was counted at least as often as it was sent
-        for kind, n in sent.items():
-            assert node.counters[kind] >= n, (kind, node.counters[kind], n)
-        assert node.rejects >= 10_000 - sent["other_target"]
+        # every datagram counted once, under its own kind (the legitimate client's traffic is
+        # all valid and for this vehicle; the pacing above keeps the kernel from dropping any);
+        # the same count in process: tests/test_mavlink_input.py
+        assert {kind: node.counters[kind] for kind in sent} == sent
+        assert node.rejects == len(datagrams) - sent["other_target"] == 10_100
         assert node.vehicle.mode is FlightMode.OFFBOARD and node.vehicle.armed
         assert node.vehicle.params.get("CDUUF_ACC_MAX") == 10.0 and node.vehicle.params.get("COM_OF_LOSS_T") == 1.0
         v = node.vehicle
