@@ -149,19 +149,25 @@ def test_stream_model_keeps_order_and_stalls_as_tcp_backs_off():
     for k in range(400):
         t = 0.01 * k
         r = m.decide(t, 100)
-        want = max(t + max(0.0, 0.010 + jitter_s(imp, rng.random())), last)
-        n = 0
-        while n < 4 and rng.random() < 0.3:
-            want += 0.2 * 2**n
-            n += 1
+        want = t + max(0.0, 0.010 + jitter_s(imp, rng.random()))
+        if want <= last:  # queued behind held data: goes out with it, no loss draw
+            want = last
+        else:
+            n = 0
+            while n < 4 and rng.random() < 0.3:
+                want += 0.2 * 2**n
+                n += 1
         assert r == pytest.approx(want, abs=1e-9) and r >= last and r >= t
         last = r
-    assert m.counters.stalls > 50 and m.counters.chunks == 400 and m.counters.bytes == 40_000
+    c = m.counters
+    assert c.stalls > 5 and c.coalesced > 100 and c.chunks == 400 and c.bytes == 40_000
+    assert last < 4.0 + 0.2 * 2**4  # coalescing: the stream does not fall behind without end
     # a blackout holds the stream until the first backed-off retransmission after it
     b = StreamModel(Impairment(rto_ms=200, blackouts=((1.0, 2.0),)), 1, Blackouts([(1.0, 2.0)], offset_s=0.0))
     assert b.decide(0.5, 10) == 0.5
     assert b.decide(1.1, 10) == pytest.approx(1.1 + 0.2 + 0.4 + 0.8)  # 1.3, 1.7 still dark; 2.5
-    assert b.decide(1.2, 10) == pytest.approx(2.5 + 0.2)  # held behind it, then its own retransmission
+    assert b.decide(1.2, 10) == pytest.approx(2.5)  # written while held: goes out with it
+    assert b.decide(2.6, 10) == 2.6
     assert b.decide(3.0, 10) == 3.0
 
 

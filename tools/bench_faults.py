@@ -147,9 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         netns = f"cduuf-bench-faults-{os.getpid()}"
         subprocess.run(["ip", "netns", "add", netns], check=True)
         subprocess.run(["ip", "netns", "exec", netns, "ip", "link", "set", "lo", "up"], check=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
-                           cwd=REPO).stdout.strip()
+    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO)
+    commit = git.stdout.strip() if git.returncode == 0 else f"unknown ({REPO} is not a git checkout)"
+    dirty = git.returncode == 0 and subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                                   capture_output=True, text=True, cwd=REPO).stdout.strip()
     print(f"bench_faults: commit {commit}{' (+ uncommitted changes)' if dirty else ''}; {len(names)} conditions x "
           f"{args.runs} runs; {'network namespace ' + netns if netns else 'loopback ports'} from {args.port_base}; "
           f"run folders in {root}", file=sys.stderr)

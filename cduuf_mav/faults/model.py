@@ -19,12 +19,17 @@ netem does); ``fifo = true`` releases each at ``max(release, previous release)``
 
 **Streams** (:class:`StreamModel`): TCP cannot lose or reorder bytes, so a chunk (one ``recv``)
 is never dropped: it is released at ``max(arrival + max(0, delay + jitter), previous release)``
-(order kept), and each transmission of it is lost with probability ``loss``: the first loss
-holds the stream for ``rto_ms``, the next for twice that, ... (TCP's exponential backoff of the
-retransmission timeout, at most ``max_backoffs`` doublings; the chunk goes through after the
-last). A chunk that arrives, or would be released, in a blackout is released at the first
-retransmission instant outside every blackout (``rto`` after its release, then ``2 rto`` later,
-``4 rto`` later, ...), as TCP's backed-off retransmissions would find the link back.
+(order kept). A chunk that would be released after the previous one is a transmission of its
+own, lost with probability ``loss``: the first loss holds the stream for ``rto_ms``, the next
+for twice that, ... (TCP's exponential backoff of the retransmission timeout, at most
+``max_backoffs`` doublings; the chunk goes through after the last). A chunk that arrives while
+the stream is held (its release would be at or before the previous one's) waits in the send
+buffer and goes out with the held data when it is through, as TCP coalesces a backlog: it takes
+no loss draw of its own (otherwise every chunk queued behind a stall would add a stall, and a
+stream of many small writes would fall further behind without end). A transmission that starts,
+or would arrive, in a blackout arrives at the first retransmission instant outside every
+blackout (``rto`` after its release, then ``2 rto`` later, ``4 rto`` later, ...), as TCP's
+backed-off retransmissions would find the link back; what is written meanwhile goes with it.
 """
 
 from __future__ import annotations
@@ -167,7 +172,8 @@ class StreamCounters:
     ``forwarded_bytes``: written to the receiver; ``stalls``: transmissions lost (each a
     retransmission timeout); ``stall_s``: the time those added; ``blackout_holds``: chunks held
     by a blackout, ``blackout_s`` the time that added; ``delayed``: chunks released later than
-    they arrived; ``connections``: accepted."""
+    they arrived; ``coalesced``: chunks that went out with held data (no loss draw of their own);
+    ``connections``: accepted."""
 
     chunks: int = 0
     bytes: int = 0
@@ -177,13 +183,15 @@ class StreamCounters:
     blackout_holds: int = 0
     blackout_s: float = 0.0
     delayed: int = 0
+    coalesced: int = 0
     connections: int = 0
     delay_ms_sum: float = 0.0
     delay_ms_max: float = 0.0
 
     def as_dict(self) -> dict[str, float | int | None]:
         return {"chunks": self.chunks, "bytes": self.bytes, "forwarded_bytes": self.forwarded_bytes,
-                "stalls": self.stalls, "stall_s": round(self.stall_s, 3), "blackout_holds": self.blackout_holds,
+                "stalls": self.stalls, "stall_s": round(self.stall_s, 3), "coalesced": self.coalesced,
+                "blackout_holds": self.blackout_holds,
                 "blackout_s": round(self.blackout_s, 3), "delayed": self.delayed, "connections": self.connections,
                 "delay_ms_mean": round(self.delay_ms_sum / self.chunks, 3) if self.chunks else None,
                 "delay_ms_max": round(self.delay_ms_max, 3)}
@@ -212,15 +220,20 @@ class StreamModel:
         assert self.blackouts is not None
         c.chunks += 1
         c.bytes += nbytes
-        r = max(t + max(0.0, imp.delay_ms / 1000.0 + jitter_s(imp, self.rng.random())), self._last_release)
+        r = t + max(0.0, imp.delay_ms / 1000.0 + jitter_s(imp, self.rng.random()))
         rto = imp.rto_ms / 1000.0
-        k = 0
-        while k < imp.max_backoffs and self.rng.random() < imp.loss:
-            r += rto * 2.0**k
-            c.stall_s += rto * 2.0**k
-            c.stalls += 1
-            k += 1
-        if self.blackouts.contains(t) or self.blackouts.contains(r):
+        coalesced = r <= self._last_release
+        if coalesced:  # behind held data: goes out with it (already past any blackout), no draw of its own
+            r = self._last_release
+            c.coalesced += 1
+        else:
+            k = 0
+            while k < imp.max_backoffs and self.rng.random() < imp.loss:
+                r += rto * 2.0**k
+                c.stall_s += rto * 2.0**k
+                c.stalls += 1
+                k += 1
+        if not coalesced and (self.blackouts.contains(t) or self.blackouts.contains(r)):
             r0, step = r, rto
             if r < t:
                 r = t
