@@ -346,8 +346,8 @@ class MavlinkNode:
                     else ml.MAV_MISSION_UNSUPPORTED
                 link.send(link.mav.mission_ack_encode(src, msg.get_srcComponent(), result, msg.mission_type), addr)
         elif mid == ml.MAVLINK_MSG_ID_TIMESYNC:
-            if msg.tc1 == 0:
-                link.send(link.mav.timesync_encode(int(now * 1e9), msg.ts1), addr)
+            if msg.tc1 == 0:  # a request: answer with our boot clock in ns, as PX4 does
+                link.send(link.mav.timesync_encode(max(1, int((now - self.t_boot) * 1e9)), msg.ts1), addr)
         # everything else decoded fine but is not for us to act on (e.g. SYSTEM_TIME)
 
     # ---- offboard -------------------------------------------------------------------------

@@ -157,8 +157,11 @@ def _check_lost_margin(out: Path, victim: int, d_min: float, cap: float, tol_m: 
     assert (lost_m[:, others] == 0).all() and (lost_m[:first, v] == 0).all()
     m = lost_m[first:, v]
     assert m[0] > 0 and (np.diff(m) >= -1e-12).all() and m[-1] == pytest.approx(cap)
-    sampling = margin - lost_m  # 0.5 sqrt(3) xi (T + a)^2 with a in [0, T]: 1.4-5.5 cm at 25 Hz, xi = 10
-    assert (sampling > 0.013).all() and (sampling < 0.056).all(), (sampling.min(), sampling.max())
+    # 0.5 sqrt(3) xi (T + a)^2, a = age + lead in [0, 0.12 s] (StaleRules.sampling_max_age_s):
+    # 1.4-22.2 cm at 25 Hz, xi = 10 (the lost UAV: a = T, 5.5 cm)
+    sampling = margin - lost_m
+    hi = 0.5 * np.sqrt(3) * 10.0 * (0.04 + 0.12) ** 2
+    assert (sampling > 0.013).all() and (sampling <= hi + 1e-9).all(), (sampling.min(), sampling.max())
     q = traj.uav_position_enu_m
     d_est = np.linalg.norm(q[first:, others] - q[first:, v][:, None, :], axis=2).min(axis=1)
     worst = int(np.argmin(d_est - m))

@@ -233,3 +233,48 @@ def test_telemetry_phase_wraps_on_the_arrival_interval():
     # nothing known, or telemetry slower than the ticks: unchanged
     assert telemetry_phase_s(0.017, [float("nan")], 0.04) == 0.017
     assert telemetry_phase_s(0.017, [0.05], 0.04) == 0.017
+
+
+def test_propagate_commands_integrates_the_setpoints_in_force():
+    """Piecewise-constant accelerations, each from when it reached the vehicle: the exact double
+    integrator (a = 2 m/s^2 east for 0.1 s, then -1 north), the command in force at t0 being the
+    newest one that took effect before it, ``before`` when none did."""
+    from cduuf_mav.gcs.snapshot import propagate_commands
+
+    cmds = [(9.0, np.array([5.0, 0, 0])), (10.05, np.array([2.0, 0, 0])), (10.15, np.array([0.0, -1.0, 0]))]
+    p, v = propagate_commands(np.zeros(3), np.array([1.0, 0, 0]), 10.0, 10.25, cmds, before=np.zeros(3))
+    # 10.00-10.05 at 5 (the 9.0 one), 10.05-10.15 at 2, 10.15-10.25 at -1 north
+    v1 = 1.0 + 5 * 0.05
+    p1 = 1.0 * 0.05 + 0.5 * 5 * 0.05**2
+    v2 = v1 + 2 * 0.1
+    p2 = p1 + v1 * 0.1 + 0.5 * 2 * 0.01
+    np.testing.assert_allclose(p, [p2 + v2 * 0.1, -0.5 * 0.01, 0.0], atol=1e-12)
+    np.testing.assert_allclose(v, [v2, -0.1, 0.0], atol=1e-12)
+    p, v = propagate_commands(np.zeros(3), np.zeros(3), 10.0, 10.02, [], before=np.array([0.0, 0.0, 3.0]))
+    np.testing.assert_allclose(p, [0, 0, 0.5 * 3 * 0.02**2]) and np.testing.assert_allclose(v, [0, 0, 0.06])
+
+
+def test_the_snapshot_is_predicted_to_actuation_with_a_margin_over_age_plus_lead():
+    """With a lead L every vehicle is predicted to now + L, a controlled UAV through the setpoints
+    it was sent, and the sampling margin covers age + L (beyond the period, up to
+    ``sampling_max_age_s``)."""
+    fv = _view()
+    fv.ingest(*_usv(1, NOW - 0.1, 4.9, (0.0, 0.0, 0.0), vel=(2.0, 0.0, 0.0)))
+    cmds = [(NOW - 0.04, np.array([0.0, 0.0, -5.0])), (NOW + 0.03, np.array([4.0, 0.0, 0.0]))]
+    ins = [UavInput(_sample(1, NOW - 0.1, (0, 0, 20), (1, 0, 0)), True, np.array([4.0, 0.0, 0.0]), 10.0, True, cmds),
+           UavInput(_sample(2, NOW, (5, 5, 20)), True, np.zeros(3), 10.0)]
+    lead = 0.05
+    snap, ages = build_snapshot(5.0, NOW, (1, 2), ins, np.array([[0.3, 70.0], [0.3, 70.0]]), np.array([10.0, 10.0]),
+                                fv.snapshot(NOW), StaleRules(), 0.04, 1.0, lead)
+    np.testing.assert_allclose(ages, [0.1, 0.0], atol=1e-6)
+    from cduuf_mav.gcs.snapshot import propagate_commands
+
+    want_p, want_v = propagate_commands(np.array([0.0, 0, 20]), np.array([1.0, 0, 0]), NOW - 0.1, NOW + lead, cmds,
+                                        np.array([4.0, 0.0, 0.0]))
+    np.testing.assert_allclose(snap.uav_position_enu_m[0], want_p, atol=1e-9)
+    np.testing.assert_allclose(snap.uav_velocity_enu_mps[0], want_v, atol=1e-9)
+    np.testing.assert_allclose(snap.uav_position_enu_m[1], [5, 5, 20])  # at rest, no command: unchanged
+    np.testing.assert_allclose(snap.usv_position_enu_m[0], [2.0 * (0.1 + lead), 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(snap.uav_margin_m, sampling_margin_m(10.0, np.array([0.12, 0.05]), 0.04, 1.0, 0.5), rtol=1e-5)
+    # a = 0.15 s > T: not clipped to T, but to StaleRules.sampling_max_age_s = 0.12 s
+    assert snap.uav_margin_m[0] == pytest.approx(0.5 * np.sqrt(3) * 10 * 0.16**2, rel=1e-5)

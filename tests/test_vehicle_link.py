@@ -97,7 +97,32 @@ def test_pymavlink_link_flies_the_emulator(sitl):
     _fly(link)
     assert link.frames_in > 50 and link.frames_out > 20
     assert math.isfinite(link.clock_offset_s)  # wall clock minus the boot clock, estimated
+    assert math.isfinite(link.round_trip_s) and link.round_trip_s >= 0.0  # the emulator answers TIMESYNC
     check_udp_port_free("127.0.0.1", 22200)  # released by close()
+
+
+def test_timesync_offset_is_the_shortest_round_trips():
+    """TIMESYNC: offset = our time at the exchange's midpoint minus the vehicle's boot clock, from
+    the exchange with the shortest round trip; replies to nothing we sent, a zero tc1 or a
+    negative round trip are ignored; until one came back the telemetry's estimate stands."""
+    link = PymavlinkLink(1, 22262)
+    try:
+        link._offset_s = 999.0  # the stream's estimate
+        assert link.clock_offset_s == 999.0 and math.isnan(link.round_trip_s)
+        for ts1, sent, back, tc1 in ((1, 100.0, 100.2, 50.05), (2, 101.0, 101.04, 51.0), (3, 102.0, 102.5, 52.1)):
+            link._sync_sent[ts1] = sent
+            link._timesync_reply(int(tc1 * 1e9), ts1, back)
+        assert link.round_trip_s == pytest.approx(0.04)
+        assert link.clock_offset_s == pytest.approx(101.02 - 51.0)  # the 40 ms exchange's
+        n = len(link._sync)
+        link._timesync_reply(int(1e9), 77, 103.0)  # not ours
+        link._sync_sent[4] = 104.0
+        link._timesync_reply(0, 4, 104.01)  # tc1 = 0 is a request, not an answer
+        link._sync_sent[5] = 105.0
+        link._timesync_reply(int(1e9), 5, 104.9)  # came back before it left
+        assert len(link._sync) == n
+    finally:
+        link.close()
 
 
 @pytest.mark.interop

@@ -64,15 +64,22 @@ class StaleRules:
     lost_margin_speed_mps: float = 0.3
     lost_margin_accel_mps2: float = 2.0
     lost_margin_cap_m: float = 1.0
+    sampling_max_age_s: float = 0.12
+    """The sampling margin covers a sample's age plus the prediction lead up to this (s; 3 periods
+    at 25 Hz): the full acceleration box over that time. Past it a controlled UAV is predicted
+    through the setpoints it was sent, with no further margin, until it counts as lost."""
 
 
 def sampling_margin_m(accel_limit_mps2: np.ndarray | float, age_s: np.ndarray | float, period_s: float,
-                      scale: float = 1.0) -> np.ndarray:
+                      scale: float = 1.0, max_age_s: float | None = None) -> np.ndarray:
     """Sampling margin (m, >= 0) per UAV: scale * 0.5 * sqrt(3) * xi * (T + a)^2, the displacement
-    its acceleration (per-axis box |u| <= xi) can add within a period T plus its sample's age a
-    (s, clipped to [0, T]: an older sample is a lost UAV's, covered by its own margin)."""
+    its acceleration (per-axis box |u| <= xi) can add within a period T plus the time a (s) from
+    its newest sample's measurement to when this tick's setpoint acts (the sample's age plus the
+    lead), clipped to [0, ``max_age_s``] (default T; beyond the lost threshold a UAV is a lost
+    one, covered by its own margin)."""
     a = np.asarray(age_s, dtype=float)
-    a = np.clip(np.where(np.isfinite(a), a, period_s), 0.0, period_s)  # (nan_to_num is 10x slower)
+    cap = period_s if max_age_s is None else max_age_s
+    a = np.clip(np.where(np.isfinite(a), a, period_s), 0.0, cap)  # (nan_to_num is 10x slower)
     tau = period_s + a
     return float(scale) * 0.5 * math.sqrt(3.0) * np.asarray(accel_limit_mps2, dtype=float) * tau * tau
 
@@ -95,6 +102,34 @@ class UavInput:
     last_accel_enu_mps2: np.ndarray
     accel_limit_mps2: float
     in_offboard: bool = True
+    commands: Sequence[tuple[float, np.ndarray]] = ()
+    """The setpoints sent recently, oldest first: (wall-clock s at which each took effect at the
+    vehicle, i.e. sent + uplink delay; its ENU acceleration). Given, a controlled UAV is
+    propagated through them (the acceleration in force at each instant); empty: with
+    ``last_accel_enu_mps2`` throughout."""
+
+
+def propagate_commands(pos: np.ndarray, vel: np.ndarray, t0: float, t1: float,
+                       commands: Sequence[tuple[float, np.ndarray]], before: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Double-integrator state at ``t1`` from (``pos`` m, ``vel`` m/s) at ``t0`` (s, one clock)
+    under piecewise-constant accelerations: ``commands`` (t_effect, a ENU) oldest first, each in
+    force from its t_effect to the next one's; ``before`` (ENU m/s^2) before the first. Exact."""
+    p = np.array(pos, dtype=float)
+    v = np.array(vel, dtype=float)
+    a = np.asarray(before, dtype=float)
+    t = t0
+    for te, acc in commands:
+        if te <= t:
+            a = np.asarray(acc, dtype=float)
+            continue
+        if te >= t1:
+            break
+        dt = te - t
+        p += v * dt + 0.5 * a * dt * dt
+        v += a * dt
+        t, a = te, np.asarray(acc, dtype=float)
+    dt = max(0.0, t1 - t)
+    return p + v * dt + 0.5 * a * dt * dt, v + a * dt
 
 
 def braking_state(pos: np.ndarray, vel: np.ndarray, limit_mps2: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -111,10 +146,11 @@ def braking_state(pos: np.ndarray, vel: np.ndarray, limit_mps2: float, dt_s: flo
 
 
 def uav_rows(
-    inputs: Sequence[UavInput], now_unix_s: float, rules: StaleRules
+    inputs: Sequence[UavInput], now_unix_s: float, rules: StaleRules, lead_s: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(positions (n,3) m, velocities (n,3) m/s, controlled (n,) bool, age (n,) s, lost (n,) bool)
-    at ``now``. Vectorised over the UAVs; only a lost UAV takes the per-UAV braking model."""
+    at ``now + lead_s`` (ages counted at ``now``). Vectorised over the UAVs; a lost UAV takes the
+    per-UAV braking model, a controlled one with a command history the exact propagation through it."""
     n = len(inputs)
     smp = [u.sample for u in inputs]
     pos0 = np.array([s.position_enu_m for s in smp], dtype=float).reshape(n, 3)
@@ -126,16 +162,23 @@ def uav_rows(
     controlled = ~lost & offboard
     acc = np.array([u.last_accel_enu_mps2 for u in inputs], dtype=float).reshape(n, 3)
     acc[~offboard] = 0.0
-    dt = np.clip(age, 0.0, rules.max_propagation_s)[:, None]
+    dt = np.clip(age + lead_s, 0.0, rules.max_propagation_s + lead_s)[:, None]
     pos = pos0 + vel0 * dt + 0.5 * acc * dt * dt
     vel = vel0 + acc * dt
+    for k in np.flatnonzero(controlled):
+        u = inputs[int(k)]
+        if u.commands:
+            t0 = float(smp[int(k)].t_meas_unix_s)
+            t0 = max(t0, now_unix_s - rules.max_propagation_s)  # a future stamp (clock error): from now
+            t0 = min(t0, now_unix_s)
+            pos[k], vel[k] = propagate_commands(pos0[k], vel0[k], t0, now_unix_s + lead_s, u.commands, acc[k])
     below = pos[:, 2] < 0.0  # the sea surface: the autopilot clamps there too
     if below.any():
         pos[below, 2] = 0.0
         vel[below, 2] = np.maximum(vel[below, 2], 0.0)
     for k in np.flatnonzero(lost):
         u = inputs[int(k)]
-        pos[k], vel[k] = braking_state(pos0[k], vel0[k], u.accel_limit_mps2, float(age[k]))
+        pos[k], vel[k] = braking_state(pos0[k], vel0[k], u.accel_limit_mps2, float(age[k]) + lead_s)
     return pos, vel, controlled, age, lost
 
 
@@ -150,21 +193,24 @@ def build_snapshot(
     rules: StaleRules = StaleRules(),
     period_s: float = 0.0,
     sampling_margin_scale: float = 0.0,
+    lead_s: float = 0.0,
 ) -> tuple[FleetSnapshot, np.ndarray]:
     """The tick's FleetSnapshot at mission time ``t_s`` (wall clock ``now_unix_s``), and the UAV
     sample ages (s). ``fleet`` is a :class:`cduuf_mav.fleet_view.FleetViewSnapshot` taken at
     ``now_unix_s`` (rows = USV ids, features in the controller's feature order). ``period_s``:
     the tick period T (s; 0: no look-ahead, no sampling margin); ``sampling_margin_scale``: the
     factor of :func:`sampling_margin_m` (0: none). ``uav_margin_m`` = the lost margin at a + T
-    (lost UAVs) + the sampling margin (every UAV)."""
-    q, p, controlled, age, lost = uav_rows(uavs, now_unix_s, rules)
-    margin = lost_margins_m(age, lost, rules, period_s)
+    (lost UAVs) + the sampling margin (every UAV). ``lead_s``: every vehicle is predicted to
+    ``now + lead_s``, when this tick's setpoints will act (the tick's own time to the sends plus
+    the uplink delay), and the sampling margin covers the sample's age plus the lead."""
+    q, p, controlled, age, lost = uav_rows(uavs, now_unix_s, rules, lead_s)
+    margin = lost_margins_m(age + lead_s, lost, rules, period_s)
     if sampling_margin_scale > 0 and period_s > 0:
-        margin = margin + sampling_margin_m(uav_accel_limit_mps2, np.where(lost, period_s, age), period_s,
-                                            sampling_margin_scale)
+        margin = margin + sampling_margin_m(uav_accel_limit_mps2, np.where(lost, period_s, age + lead_s), period_s,
+                                            sampling_margin_scale, max_age_s=min(rules.sampling_max_age_s, rules.uav_lost_after_s))
     f = fleet
     usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)
-    dt = np.clip(usv_age, 0.0, rules.max_propagation_s)[:, None]
+    dt = np.clip(usv_age + lead_s, 0.0, rules.max_propagation_s + lead_s)[:, None]
     acc = np.where(f.accel_known[:, None], f.accel_enu_mps2, 0.0)
     eta = f.position_enu_m + f.velocity_enu_mps * dt + 0.5 * acc * dt * dt
     nu = f.velocity_enu_mps + acc * dt

@@ -65,6 +65,8 @@ early in the slot (the prewarm ends just before the slot opens)."""
 TRIGGER_ALIGN_TOLERANCE_S = 0.001
 """Telemetry-triggered ticks: no phase shift while the bursts' median phase is within this of
 the target (s)."""
+COMMAND_HISTORY = 16
+"""Setpoints kept per UAV for the prediction to actuation (0.64 s at 25 Hz: past the lost threshold)."""
 PREWARM_HISTORY = 16
 """Prewarms whose longest duration sets the next prewarm's start (``GcsSettings.prewarm_gap_s``)."""
 
@@ -129,6 +131,12 @@ class GcsSettings:
     --trigger-spin on``)."""
     require_vehicle_features: bool = False
     recording_dir: Path | None = None
+    predict_to_actuation: bool = True
+    """Predict every vehicle to when this tick's setpoints will act (the tick's recent time to
+    its sends plus the uplink delay, half the TIMESYNC round trip), UAVs through the setpoints
+    recently sent (each from when it reached the vehicle), and widen the sampling margin over
+    the sample's age plus that lead (docs/gcs.md, *Latency*). False: states at the tick's start,
+    the last setpoint assumed throughout."""
     keepalive: bool = True
     """pymavlink links: run the setpoint keep-alive process (``cduuf_mav.gcs.keepalive``), which
     brakes every UAV to a stop and holds it there when this process goes silent (frozen, stalled
@@ -272,6 +280,13 @@ def explicit_fleet(n_uav: int, n_usv: int, features: Sequence[tuple[str, str]], 
                     usvs=[UsvDecl(path=StationaryPath(), features=dict(zero)) for _ in range(n_usv)])
 
 
+def _uplink_s(ln: VehicleLink) -> float:
+    """One-way delay to the vehicle (s): half the link's shortest recent TIMESYNC round trip, 0
+    when unknown."""
+    rtt = getattr(ln, "round_trip_s", math.nan)
+    return 0.5 * rtt if rtt == rtt and rtt < 1.0 else 0.0
+
+
 def _min_pair_distance(q: np.ndarray) -> float:
     n = len(q)
     if n < 2:
@@ -317,6 +332,7 @@ class GroundStation:
         self.param_sources: dict[int, dict[str, tuple[float, str]]] = {}
         self.stop_event = threading.Event()
         self.keepalive: Any = None  # cduuf_mav.gcs.keepalive.KeepAlive while it runs
+        self._lead_s = 0.0  # s, the last tick's prediction lead
         self._closed = False
 
     # ---- events -------------------------------------------------------------------------------
@@ -557,6 +573,10 @@ class GroundStation:
         opens = deadline = 0.0
         spin = self.slot_spin
         retake_asked: dict[int, float] = {}  # UAV index -> perf_counter of the last offboard request
+        history: list[deque[tuple[float, np.ndarray]]] = [deque(maxlen=COMMAND_HISTORY) for _ in self.links]
+        send_spans: deque[float] = deque([0.002], maxlen=15)  # s, tick start -> last send, recent ticks
+        predict = s.predict_to_actuation
+        self._lead_s = 0.0
         retakes: dict[int, int] = {}
 
         def burst_in() -> bool:
@@ -610,16 +630,23 @@ class GroundStation:
             # ---- snapshot ----
             inputs = []
             newest = -math.inf
+            if predict:  # the setpoints act after our own work and the uplink delay
+                uplink = [_uplink_s(ln) for ln in links]
+                lead = float(np.median(send_spans)) + float(np.median(uplink))
+            else:
+                uplink, lead = [0.0] * len(links), 0.0
+            self._lead_s = lead
             for i, ln in enumerate(links):
                 smp = ln.latest_sample()
                 if smp is None:
                     raise GcsError(f"UAV {ln.uav_id}: no state sample ever received")
                 if smp.t_recv_mono_s > newest:
                     newest = smp.t_recv_mono_s
-                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], limits[i], ln.status().offboard))
+                cmds = [(t + uplink[i], a) for t, a in history[i]] if predict else ()
+                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], limits[i], ln.status().offboard, cmds))
             fv = self.fleet_view.snapshot(now_unix)
-            snap, ages = build_snapshot(t_mission, now_unix, self.uav_ids, inputs, self.uav_features,
-                                        limits, fv, s.stale, period, margin_scale)
+            snap, ages = build_snapshot(t_mission + lead, now_unix, self.uav_ids, inputs, self.uav_features,
+                                        limits, fv, s.stale, period, margin_scale, lead)
             t1 = time.perf_counter()
             # ---- solve ----
             try:
@@ -634,11 +661,16 @@ class GroundStation:
             acc[~snap.uav_controlled] = 0.0
             rows = acc.tolist()
             t3 = t2
+            sent_at = [math.nan] * len(links)
             for i, ln in enumerate(links):
                 if snap.uav_controlled[i]:
-                    t3 = ln.send_accel_enu(tuple(rows[i]))
+                    t3 = sent_at[i] = ln.send_accel_enu(tuple(rows[i]))
             last_accel = acc
             c3 = time.thread_time()
+            send_spans.append(t3 - t0)
+            for i, ts in enumerate(sent_at):
+                if ts == ts:
+                    history[i].append((now_unix + (ts - t0), acc[i]))
             if self.keepalive is not None:  # after the sends: what to brake from if we go silent
                 self.keepalive.feed(snap.uav_controlled, snap.uav_velocity_enu_mps, acc, limits)
             if gc_was_enabled:
@@ -661,8 +693,8 @@ class GroundStation:
                                    {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
                                    t3 - t0)
             recorder.record_tick(snap, result)
-            vehicle_rows.append((t_mission, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy(),
-                                 lost_margins_m(ages, self._lost_mask(inputs, ages), s.stale, period)))
+            vehicle_rows.append((snap.t_s, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy(),
+                                 lost_margins_m(ages + self._lead_s, self._lost_mask(inputs, ages), s.stale, period)))
             if self.recorder is not None:
                 self.recorder.decision(snap, result, now_unix)
             min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
@@ -750,7 +782,7 @@ class GroundStation:
                 inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], self.uav_limits[i], ln.status().offboard))
             fv = self.fleet_view.snapshot(now_unix)
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
-                                     self.settings.stale, period, margin_scale)
+                                     self.settings.stale, period, margin_scale, self._lead_s)
             self.controller.prewarm(snap)
             from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint
 

@@ -36,6 +36,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -62,11 +63,16 @@ if TYPE_CHECKING:
 ACCEL_TYPE_MASK = 3135
 """SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, velocity, yaw, yaw rate (MAVSDK's)."""
 PX4_MAIN_OFFBOARD = 6
+TIMESYNC_PERIOD_S = 1.0
+"""A TIMESYNC request this often (5 Hz until three exchanges came back)."""
+TIMESYNC_WINDOW = 8
+"""The clock offset is the one of the shortest round trip among this many recent exchanges."""
+TIMESYNC_MAX_RTT_S = 1.0
 HOLD_AFTER_SILENCE_S = 0.3
 """The keep-alive repeats the caller's last acceleration for this long, then falls back to hold."""
 _HANDLED_IDS = frozenset({
     ml.MAVLINK_MSG_ID_HEARTBEAT, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    ml.MAVLINK_MSG_ID_PARAM_VALUE, ml.MAVLINK_MSG_ID_COMMAND_ACK,
+    ml.MAVLINK_MSG_ID_PARAM_VALUE, ml.MAVLINK_MSG_ID_COMMAND_ACK, ml.MAVLINK_MSG_ID_TIMESYNC,
 })
 
 
@@ -246,7 +252,10 @@ class PymavlinkLink(VehicleLink):
         self._status = VehicleStatus()
         self._params: dict[str, float] = {}
         self._acks: dict[int, int] = {}
-        self._offset_s = math.inf
+        self._offset_s = math.inf  # wall minus boot clock from the stream: the smallest seen (delay included)
+        self._sync: deque[tuple[float, float]] = deque(maxlen=TIMESYNC_WINDOW)  # (round trip s, offset s)
+        self._sync_sent: dict[int, float] = {}  # ts1 (ns) of requests in flight -> their send time (unix s)
+        self._next_sync = 0.0
         self._kernel_stamps = False
         self._last_boot_ms = -1
         self._setpoint: np.ndarray | tuple[float, ...] | None = None  # caller's last accel (ENU); None = hold
@@ -374,11 +383,15 @@ class PymavlinkLink(VehicleLink):
         """A LOCAL_POSITION_NED of our vehicle: the boot clock mapped to the wall clock, ENU sample."""
         if boot_ms < self._last_boot_ms:
             self._offset_s = math.inf  # autopilot rebooted
+            self._sync.clear()
         self._last_boot_ms = boot_ms
         self._offset_s = min(self._offset_s, t_unix - boot_ms / 1000.0)
+        offset = self._sync_offset_s
+        if offset is None:
+            offset = self._offset_s
         x, y, z = ned_to_enu_scalar(ned[0], ned[1], ned[2])
         vx, vy, vz = ned_to_enu_scalar(ned[3], ned[4], ned[5])
-        self._offer_sample(UavSample(self.uav_id, boot_ms / 1000.0 + self._offset_s, t_mono, np.array((x, y, z)),
+        self._offer_sample(UavSample(self.uav_id, boot_ms / 1000.0 + offset, t_mono, np.array((x, y, z)),
                                      np.array((vx, vy, vz))))
         self._touch(t_mono)
 
@@ -421,6 +434,8 @@ class PymavlinkLink(VehicleLink):
             with self._cond:
                 self._params[pid.rstrip("\x00")] = float(msg.param_value)
                 self._cond.notify_all()
+        elif mid == ml.MAVLINK_MSG_ID_TIMESYNC:
+            self._timesync_reply(int(msg.tc1), int(msg.ts1), t_unix)
         elif mid == ml.MAVLINK_MSG_ID_COMMAND_ACK:
             with self._cond:
                 self._acks[int(msg.command)] = int(msg.result)
@@ -436,8 +451,38 @@ class PymavlinkLink(VehicleLink):
 
     @property
     def clock_offset_s(self) -> float:
-        """Wall clock minus the autopilot's boot clock (s), as estimated so far."""
-        return self._offset_s
+        """Wall clock minus the autopilot's boot clock (s), as estimated so far: from TIMESYNC
+        once an exchange came back (half the round trip taken as the one-way delay), else the
+        smallest arrival-minus-stamp of the telemetry (which hides any constant delay)."""
+        offset = self._sync_offset_s
+        return self._offset_s if offset is None else offset
+
+    @property
+    def _sync_offset_s(self) -> float | None:
+        sync = self._sync
+        return min(sync)[1] if sync else None  # the exchange with the shortest round trip
+
+    @property
+    def round_trip_s(self) -> float:
+        """Shortest TIMESYNC round trip of the recent exchanges (s; nan before one came back)."""
+        return min(self._sync)[0] if self._sync else math.nan
+
+    def _send_timesync(self, now_unix: float) -> None:
+        ts1 = int(now_unix * 1e9)
+        if len(self._sync_sent) > 16:  # replies that never came
+            self._sync_sent.clear()
+        self._sync_sent[ts1] = now_unix
+        self._send(ml.MAVLink_timesync_message(0, ts1))
+
+    def _timesync_reply(self, tc1: int, ts1: int, t_unix: float) -> None:
+        """A TIMESYNC answer to one of ours: offset = our time at the midpoint minus theirs."""
+        sent = self._sync_sent.pop(ts1, None)
+        if tc1 <= 0 or sent is None:
+            return
+        rtt = t_unix - sent
+        if not 0.0 <= rtt < TIMESYNC_MAX_RTT_S:
+            return
+        self._sync.append((rtt, sent + 0.5 * rtt - tc1 * 1e-9))
 
     # ---- sending -------------------------------------------------------------------------------
     def _send(self, msg: ml.MAVLink_message) -> None:
@@ -482,6 +527,9 @@ class PymavlinkLink(VehicleLink):
         if now >= self._next_hb and self._writer is not None and self._writer.addr is not None:
             self._send(ml.MAVLink_heartbeat_message(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, ml.MAV_STATE_ACTIVE, 3))
             self._next_hb = now + 1.0
+        if now >= self._next_sync and self._writer is not None and self._writer.addr is not None:
+            self._send_timesync(time.time())
+            self._next_sync = now + (TIMESYNC_PERIOD_S if len(self._sync) >= 3 else 0.2)
         if not self._streaming or now - self._last_send_mono_s < DEFAULT_STREAM_PERIOD_S:
             return
         sp = self._setpoint
