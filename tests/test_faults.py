@@ -285,7 +285,12 @@ def test_tcp_proxy_keeps_every_byte_in_order_under_stalls_and_jitter():
     srv.listen(1)
     loop = ProxyLoop(trace=True)
     imp = Impairment(loss=0.3, delay_ms=5, jitter_ms=5, rto_ms=10, max_backoffs=3)
-    px = loop.add_tcp_proxy("zenoh", (HOST, 0), (HOST, 25120), imp, imp, 77)
+    seed = 2
+    for d in ("to_gcs#0", "from_gcs#0"):  # seed 2: each direction's first chunk (never coalesced) is lost once
+        r = random.Random(stream_seed(seed, "zenoh", d))
+        r.random()  # its jitter
+        assert r.random() < 0.3
+    px = loop.add_tcp_proxy("zenoh", (HOST, 0), (HOST, 25120), imp, imp, seed)
     loop.start()
     rng = random.Random(1)
     up = bytes(rng.getrandbits(8) for _ in range(150_000))
@@ -325,11 +330,14 @@ def test_tcp_proxy_keeps_every_byte_in_order_under_stalls_and_jitter():
             t.join(90)
         assert got.get("up") == up and got.get("down") == down
         cnt = px.counters()
-        assert cnt["to_gcs"]["stalls"] > 0 and cnt["to_gcs"]["bytes"] == len(up) == cnt["to_gcs"]["forwarded_bytes"]
-        assert cnt["from_gcs"]["forwarded_bytes"] == len(down)
-        rows = [r for r in loop.trace or () if r.direction == "to_gcs"]
-        assert all(b.t_release >= a.t_release for a, b in zip(rows, rows[1:]))  # order kept
-        assert all(r.t_sent >= r.t_release >= r.t_arrival for r in rows)
+        for d, data in (("to_gcs", up), ("from_gcs", down)):
+            assert cnt[d]["stalls"] >= 1 and cnt[d]["bytes"] == len(data) == cnt[d]["forwarded_bytes"]
+            rows = [r for r in loop.trace or () if r.direction == d]
+            assert all(b.t_release >= a.t_release for a, b in zip(rows, rows[1:]))  # order kept
+            assert all(r.t_sent >= r.t_release >= r.t_arrival for r in rows)
+            # the proxy applied the model exactly: the same arrivals through a fresh model give the same releases
+            m = StreamModel(imp, stream_seed(seed, "zenoh", d + "#0"))
+            assert [m.decide(r.t_arrival, r.nbytes) for r in rows] == [r.t_release for r in rows]
         c.close()
         s.close()
     finally:
@@ -375,13 +383,15 @@ def test_the_uav_emulator_writes_its_integrator_state(tmp_path):
                                    position_enu_m=(5.0 * i, 0.0, 20.0)))
         host.record_truth(str(tmp_path / "t.csv"), 50.0)
         host.start()
-        time.sleep(0.6)
+        assert _wait(lambda: host.truth is not None and host.truth.rows >= 20, 30.0)
     finally:
         host.stop()
     tr = read_truth(tmp_path / "t.csv")
-    assert tr.ids == (1, 2) and len(tr) >= 10
-    dt = np.diff(tr.t_src_s)
-    assert np.all(dt > 0) and np.median(dt) == pytest.approx(0.02, abs=1e-6)  # on the vehicle clock
+    assert tr.ids == (1, 2) and len(tr) >= 20
+    # one row at (or, on a late loop, after) each 20 ms due time of the vehicle clock, never two
+    slots = np.floor(tr.t_src_s / 0.02 + 1e-9)
+    assert np.all(np.diff(slots) >= 1)
+    assert np.allclose(tr.t_unix_s - tr.t_src_s, tr.t_unix_s[0] - tr.t_src_s[0], atol=1e-5)  # one clock mapping
     assert np.allclose(tr.position_enu_m[-1, 1], (5.0, 0.0, 20.0), atol=0.05)  # holding at its start
 
 
