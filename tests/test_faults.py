@@ -418,8 +418,20 @@ def test_process_faults_stop_continue_and_kill(tmp_path):
         assert c.proc.wait(5) == -signal.SIGKILL
         ev = _fire("act", ProcessFault("usv", "kill", 2.0), procs, [c], tmp_path, None, [])
         assert ev["note"] == "not running: skipped"
+        # restart: killed, then the same command again after for_s
+        c2 = Child("usv", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "y.log")
+        children = [c, c2]
+        procs["usv"] = c2
+        sched = []
+        ev = _fire("act", ProcessFault("usv", "restart", 3.0, 0.2), procs, children, tmp_path, None, sched)
+        assert ev["action"] == "SIGKILL" and ev["restart_after_s"] == 0.2 and c2.injected and sched[0][2] == "again"
+        ev = _fire("again", sched[0][3], procs, children, tmp_path, None, [])
+        new = procs["usv"]
+        assert new is not None and new is not c2 and new.alive() and new.argv == c2.argv and ev["pid"] == new.pid
+        assert (tmp_path / f"{new.name}.log").exists() and len(children) == 3
     finally:
-        c.stop(1.0)
+        for x in locals().get("children", [c]):
+            x.stop(1.0)
 
 
 def test_up_refuses_a_bad_profile_before_starting_anything(tmp_path):
