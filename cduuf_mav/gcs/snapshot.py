@@ -102,7 +102,7 @@ class UavInput:
     last_accel_enu_mps2: np.ndarray
     accel_limit_mps2: float
     in_offboard: bool = True
-    commands: Sequence[tuple[float, np.ndarray]] = ()
+    commands: Sequence[tuple[float, Sequence[float]]] = ()
     """The setpoints sent recently, oldest first: (wall-clock s at which each took effect at the
     vehicle, i.e. sent + uplink delay; its ENU acceleration). Given, a controlled UAV is
     propagated through them (the acceleration in force at each instant); empty: with
@@ -110,26 +110,33 @@ class UavInput:
 
 
 def propagate_commands(pos: np.ndarray, vel: np.ndarray, t0: float, t1: float,
-                       commands: Sequence[tuple[float, np.ndarray]], before: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       commands: Sequence[tuple[float, Sequence[float]]], before: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     """Double-integrator state at ``t1`` from (``pos`` m, ``vel`` m/s) at ``t0`` (s, one clock)
     under piecewise-constant accelerations: ``commands`` (t_effect, a ENU) oldest first, each in
-    force from its t_effect to the next one's; ``before`` (ENU m/s^2) before the first. Exact."""
-    p = np.array(pos, dtype=float)
-    v = np.array(vel, dtype=float)
-    a = np.asarray(before, dtype=float)
+    force from its t_effect to the next one's; ``before`` (ENU m/s^2) before the first. Exact.
+    Scalar arithmetic (a handful of segments: cheaper than numpy's per-call cost)."""
+    px, py, pz = (float(x) for x in pos)
+    vx, vy, vz = (float(x) for x in vel)
+    ax, ay, az = (float(x) for x in before)
     t = t0
     for te, acc in commands:
-        if te <= t:
-            a = np.asarray(acc, dtype=float)
-            continue
-        if te >= t1:
-            break
-        dt = te - t
-        p += v * dt + 0.5 * a * dt * dt
-        v += a * dt
-        t, a = te, np.asarray(acc, dtype=float)
-    dt = max(0.0, t1 - t)
-    return p + v * dt + 0.5 * a * dt * dt, v + a * dt
+        if te > t:
+            if te >= t1:
+                break
+            dt = te - t
+            h = 0.5 * dt * dt
+            px += vx * dt + ax * h
+            py += vy * dt + ay * h
+            pz += vz * dt + az * h
+            vx += ax * dt
+            vy += ay * dt
+            vz += az * dt
+            t = te
+        ax, ay, az = float(acc[0]), float(acc[1]), float(acc[2])
+    dt = t1 - t if t1 > t else 0.0
+    h = 0.5 * dt * dt
+    return (np.array((px + vx * dt + ax * h, py + vy * dt + ay * h, pz + vz * dt + az * h)),
+            np.array((vx + ax * dt, vy + ay * dt, vz + az * dt)))
 
 
 def braking_state(pos: np.ndarray, vel: np.ndarray, limit_mps2: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -573,7 +573,7 @@ class GroundStation:
         opens = deadline = 0.0
         spin = self.slot_spin
         retake_asked: dict[int, float] = {}  # UAV index -> perf_counter of the last offboard request
-        history: list[deque[tuple[float, np.ndarray]]] = [deque(maxlen=COMMAND_HISTORY) for _ in self.links]
+        history: list[deque[tuple[float, list[float]]]] = [deque(maxlen=COMMAND_HISTORY) for _ in self.links]
         send_spans: deque[float] = deque([0.002], maxlen=15)  # s, tick start -> last send, recent ticks
         predict = s.predict_to_actuation
         self._lead_s = 0.0
@@ -670,7 +670,7 @@ class GroundStation:
             send_spans.append(t3 - t0)
             for i, ts in enumerate(sent_at):
                 if ts == ts:
-                    history[i].append((now_unix + (ts - t0), acc[i]))
+                    history[i].append((now_unix + (ts - t0), rows[i]))
             if self.keepalive is not None:  # after the sends: what to brake from if we go silent
                 self.keepalive.feed(snap.uav_controlled, snap.uav_velocity_enu_mps, acc, limits)
             if gc_was_enabled:
