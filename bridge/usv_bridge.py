@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from cduuf_mav.frames import Datum, geodetic_to_enu, ned_to_enu_scalar
 from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode, usv_state_key
+from cduuf_mav.zenoh_config import STATE_QOS
 
 if TYPE_CHECKING:
     import zenoh
@@ -131,7 +132,8 @@ class UsvBridge:
         if session is not None:
             import zenoh
 
-            self._pub = session.declare_publisher(self.key, encoding=zenoh.Encoding(ENCODING))
+            # best effort, drop, express: a lost fix is replaced by the next (docs/zenoh.md)
+            self._pub = session.declare_publisher(self.key, encoding=zenoh.Encoding(ENCODING), **STATE_QOS.kwargs())
 
     # ---- what is still missing -----------------------------------------------------------
     @property

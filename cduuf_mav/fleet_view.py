@@ -11,7 +11,17 @@ only once the held one is stale, so a restarted publisher is picked up again).
 
 Ages: ``age_s`` = now - the sample's measurement time (``stamp_unix_s``, wall clock) by default;
 with ``age_basis="receipt"`` it is the time since the sample arrived here (for hosts whose
-clocks are not synchronised). A USV is stale when its age exceeds ``stale_after_s``.
+clocks are not synchronised).
+
+Staleness follows each USV's own rate (docs/zenoh.md, *Staleness and the error bound*): the view
+smooths the interval between a USV's accepted samples' arrivals (EWMA, weight ``INTERVAL_ALPHA``
+= 0.1, as the UAV links do; an interval longer than the USV's stale limit is an outage and is
+not learned), and a USV is **stale** when its age exceeds ``max(stale_after_s, stale_k x
+interval)`` (``stale_after_s`` alone before two samples). Being stale does not by itself take a
+USV out: it stays **available** while the bound on the error of its state propagated from the
+newest sample, ``e(a) = 0.5 accel_max_mps2 a^2`` for a sample of age a, is within
+``error_bound_m`` (and it was heard and does not say ``unavailable``), i.e. for ages up to
+``horizon_s = sqrt(2 error_bound_m / accel_max_mps2)``.
 :meth:`FleetView.snapshot` is thread-safe and cheap; the ground station calls it every tick.
 """
 
@@ -40,6 +50,17 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+INTERVAL_ALPHA = 0.1
+"""Weight of a new arrival interval in the smoothed interval (as ``VehicleLink.arrival_interval_s``)."""
+FIRST_INTERVAL_MAX_S = 10.0
+"""Before an interval is known, a first interval up to this long is learned (a 0.1 Hz publisher)."""
+STALE_K = 5.0
+"""Default k: stale after 5 smoothed intervals (docs/zenoh.md)."""
+USV_ACCEL_MAX_MPS2 = 1.0
+"""Default a_max of the error bound: the paper scenarios' paths peak at 0.625 m/s^2 (docs/zenoh.md)."""
+USV_ERROR_BOUND_M = 0.5
+"""Default bound on e(a): a USV is available while its propagated state is within 0.5 m (1.0 s)."""
+
 REJECT_REASONS = ("json", "schema", "invalid", "key", "features", "unknown_id", "out_of_order", "internal")
 SampleListener = Callable[[str, bytes, float, "UsvState | None", "str | None"], None]
 """``listener(key, payload, receipt_unix_s, state_or_None, reject_reason_or_None)``, called for
@@ -52,9 +73,12 @@ class FleetViewSnapshot:
 
     Rows of USVs never heard from are zeros with ``available`` False and ``age_s`` inf.
     ``accel_enu_mps2`` is zero where the USV does not publish it (``accel_known`` False).
-    ``features`` is (n, n_f) in ``feature_names`` order. ``available`` = heard, not stale and
-    status not ``unavailable``. ``t_s`` is each state's mission-clock measurement time (nan if
-    never heard).
+    ``features`` is (n, n_f) in ``feature_names`` order. ``available`` = heard, status not
+    ``unavailable`` and ``error_m`` <= ``error_bound_m``. ``stale``: age over the USV's
+    ``stale_after_s`` = max(floor, k x ``interval_s``) (never heard: stale). ``interval_s``: the
+    smoothed arrival interval (nan before two samples). ``error_m``: 0.5 a_max age^2 (inf if never
+    heard). ``horizon_s``: the age up to which ``error_m`` <= ``error_bound_m``. ``t_s`` is each
+    state's mission-clock measurement time (nan if never heard).
     """
 
     now_unix_s: float
@@ -71,6 +95,11 @@ class FleetViewSnapshot:
     t_s: np.ndarray
     status: tuple[str, ...]
     counters: dict[str, int] = field(default_factory=dict)
+    interval_s: np.ndarray | None = None
+    stale_after_s: np.ndarray | None = None
+    error_m: np.ndarray | None = None
+    error_bound_m: float = math.inf
+    horizon_s: float = math.inf
 
     @property
     def n_usv(self) -> int:
@@ -87,6 +116,7 @@ class _Held:
     state: UsvState
     receipt_unix_s: float
     receipt_mono_s: float
+    interval_s: float = math.nan
 
 
 class _RateLimitedLog:
@@ -115,9 +145,12 @@ class FleetView:
     ``session``: an open ``zenoh.Session`` (None: no subscription; feed :meth:`ingest`).
     ``usv_ids``: the USV ids expected (rows of the snapshot; samples of other ids are rejected
     as ``unknown_id``); None accepts any id and lists those heard, sorted. ``feature_names``:
-    features each state must carry (columns of ``features``). ``stale_after_s``: age after
-    which a USV is stale (s). ``log_interval_s``: at most one reject log line per reason per
-    interval. Keep the view (it holds the subscriber) and :meth:`close` it when done.
+    features each state must carry (columns of ``features``). ``stale_after_s``: the floor of the
+    stale limit (s); ``stale_k``: a USV is stale once its age exceeds max(``stale_after_s``,
+    ``stale_k`` x its smoothed arrival interval). ``accel_max_mps2`` and ``error_bound_m``: a USV
+    is available while 0.5 ``accel_max_mps2`` age^2 <= ``error_bound_m`` (module docstring).
+    ``log_interval_s``: at most one reject log line per reason per interval. Keep the view (it
+    holds the subscriber) and :meth:`close` it when done.
     """
 
     def __init__(
@@ -128,12 +161,18 @@ class FleetView:
         usv_ids: Sequence[int] | None = None,
         feature_names: Sequence[str] = ("size_m", "energy_wh"),
         stale_after_s: float = 1.0,
+        stale_k: float = STALE_K,
+        accel_max_mps2: float = USV_ACCEL_MAX_MPS2,
+        error_bound_m: float = USV_ERROR_BOUND_M,
         age_basis: Literal["stamp", "receipt"] = "stamp",
         log_interval_s: float = 5.0,
         clock: Callable[[], float] = time.time,
     ) -> None:
         if not stale_after_s > 0:
             raise ValueError(f"stale_after_s must be > 0, got {stale_after_s}")
+        for name, v in (("stale_k", stale_k), ("accel_max_mps2", accel_max_mps2), ("error_bound_m", error_bound_m)):
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
         if age_basis not in ("stamp", "receipt"):
             raise ValueError(f"age_basis must be 'stamp' or 'receipt', got {age_basis!r}")
         self.fleet = fleet
@@ -142,6 +181,10 @@ class FleetView:
         self._expected = None if self.usv_ids is None else frozenset(self.usv_ids)
         self.feature_names = tuple(feature_names)
         self.stale_after_s = float(stale_after_s)
+        self.stale_k = float(stale_k)
+        self.accel_max_mps2 = float(accel_max_mps2)
+        self.error_bound_m = float(error_bound_m)
+        self.horizon_s = math.sqrt(2.0 * self.error_bound_m / self.accel_max_mps2)
         self.age_basis = age_basis
         self._clock = clock
         self._lock = threading.Lock()
@@ -210,7 +253,10 @@ class FleetView:
             if held is not None and state.t_s <= held.state.t_s:
                 if not self._is_stale(held, self._clock()):
                     return "out_of_order", f"usv {uid} t_s {state.t_s} <= held {held.state.t_s}"
-            self._held[uid] = _Held(state, t_rx, time.monotonic())
+            interval = math.nan
+            if held is not None:
+                interval = self._learn_interval(held, t_rx - held.receipt_unix_s)
+            self._held[uid] = _Held(state, t_rx, time.monotonic(), interval)
             self._counters["accepted"] += 1
         return None, ""
 
@@ -226,8 +272,29 @@ class FleetView:
             return max(0.0, now_unix_s - held.state.stamp_unix_s)
         return max(0.0, now_unix_s - held.receipt_unix_s)
 
+    def _learn_interval(self, held: _Held, dt: float) -> float:
+        """The smoothed arrival interval after an arrival ``dt`` after the held one's: learned
+        when 0 < dt <= the held sample's stale limit (before any interval, dt <=
+        FIRST_INTERVAL_MAX_S); a longer one was an outage and leaves the interval as it was."""
+        prev = held.interval_s
+        if not dt > 0:
+            return prev
+        if prev != prev:  # nan: no interval yet
+            return dt if dt <= FIRST_INTERVAL_MAX_S else prev
+        if dt > self.stale_limit_s(prev):
+            return prev
+        return prev + INTERVAL_ALPHA * (dt - prev)
+
+    def stale_limit_s(self, interval_s: float) -> float:
+        """The stale limit for a smoothed interval: max(floor, k x interval) (floor if nan)."""
+        return self.stale_after_s if interval_s != interval_s else max(self.stale_after_s, self.stale_k * interval_s)
+
+    def error_m(self, age_s: float) -> float:
+        """The bound on the propagated state's position error at sample age ``age_s``: 0.5 a_max a^2."""
+        return 0.5 * self.accel_max_mps2 * age_s * age_s
+
     def _is_stale(self, held: _Held, now_unix_s: float) -> bool:
-        return self._age(held, now_unix_s) > self.stale_after_s
+        return self._age(held, now_unix_s) > self.stale_limit_s(held.interval_s)
 
     def latest(self, usv_id: int) -> tuple[UsvState, float] | None:
         """The latest valid state of ``usv_id`` and its age (s), or None if never heard."""
@@ -250,18 +317,19 @@ class FleetView:
         n, nf = len(ids), len(self.feature_names)
         names = self.feature_names
         zero3, nan_f = (0.0, 0.0, 0.0), (math.nan,) * nf
-        cols: tuple[list[Any], ...] = ([], [], [], [], [], [], [], [])
-        pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status = cols
+        cols: tuple[list[Any], ...] = ([], [], [], [], [], [], [], [], [])
+        pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status, ival_l = cols
         for uid in ids:  # plain lists, one array per field after the loop
             h = held.get(uid)
             row: tuple[Any, ...]
             if h is None:
-                row = (zero3, zero3, zero3, nan_f, False, math.inf, math.nan, "unheard")
+                row = (zero3, zero3, zero3, nan_f, False, math.inf, math.nan, "unheard", math.nan)
             else:
                 st = h.state
                 known = st.accel_enu_mps2 is not None
                 row = (st.position_enu_m, st.velocity_enu_mps, st.accel_enu_mps2 if known else zero3,
-                       tuple(st.features[name] for name in names), known, self._age(h, now), st.t_s, st.status)
+                       tuple(st.features[name] for name in names), known, self._age(h, now), st.t_s, st.status,
+                       h.interval_s)
             for out, value in zip(cols, row):
                 out.append(value)
         pos = np.array(pos_l, dtype=float).reshape(n, 3)
@@ -270,8 +338,12 @@ class FleetView:
         acc_known = np.array(known_l, dtype=bool)
         feats = np.array(feat_l, dtype=float).reshape(n, nf)
         age, t_s = np.array(age_l, dtype=float), np.array(t_l, dtype=float)
-        stale = age > self.stale_after_s  # never heard: age inf, stale
-        available = ~stale & np.array([st != "unavailable" and st != "unheard" for st in status], dtype=bool)
+        interval = np.array(ival_l, dtype=float)
+        limit = np.where(np.isnan(interval), self.stale_after_s, np.maximum(self.stale_after_s, self.stale_k * interval))
+        stale = age > limit  # never heard: age inf, stale
+        error = 0.5 * self.accel_max_mps2 * age * age  # never heard: inf
+        available = (error <= self.error_bound_m) & np.array(
+            [st != "unavailable" and st != "unheard" for st in status], dtype=bool)
         return FleetViewSnapshot(
             now_unix_s=now,
             usv_ids=tuple(ids),
@@ -287,6 +359,11 @@ class FleetView:
             t_s=t_s,
             status=tuple(status),
             counters=counters,
+            interval_s=interval,
+            stale_after_s=limit,
+            error_m=error,
+            error_bound_m=self.error_bound_m,
+            horizon_s=self.horizon_s,
         )
 
     # ---- lifetime ------------------------------------------------------------------------

@@ -124,8 +124,13 @@ class GcsDiagnostics(_Msg, frozen=True, tag=GCS_DIAGNOSTICS_SCHEMA):
     ``wall_time_s`` is the whole tick's wall time and ``solver_time_s`` the solver's (s);
     ``fallback`` says this tick sent the safe fallback command; ``fallback_total`` and
     ``fallback_counts`` (by tick status) count fallbacks since start; ``stale_usvs`` lists USV
-    ids left out of this tick (stale or silent), ``lost_uavs`` UAV ids whose link is lost;
-    ``rejected_samples`` is the fleet view's reject counters by reason.
+    ids left out of this tick (never heard, ``unavailable``, or the error bound of their
+    propagated state exceeded), ``lost_uavs`` UAV ids whose link is lost;
+    ``rejected_samples`` is the fleet view's reject counters by reason. Optional (added without
+    a version change; readers ignore what they do not know): ``overdue_usvs``, USV ids whose
+    newest sample is older than their rate-following stale limit (still used while within the
+    bound); ``usv_error_m``, per heard USV (decimal id) the bound 0.5 a_max a^2 (m) on the error
+    of its propagated state; ``usv_error_bound_m``, the bound a USV is used within.
     """
 
     t_s: TimeS
@@ -143,6 +148,9 @@ class GcsDiagnostics(_Msg, frozen=True, tag=GCS_DIAGNOSTICS_SCHEMA):
     lost_uavs: list[VehicleId] = []
     rejected_samples: dict[str, int] = {}
     message: Annotated[str, msgspec.Meta(max_length=1024)] = ""
+    overdue_usvs: list[VehicleId] = []
+    usv_error_m: dict[str, Annotated[float, msgspec.Meta(ge=0.0, le=1.0e9)]] = {}
+    usv_error_bound_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e9)] | None = None
 
 
 Message = UsvState | GcsAssignment | GcsDiagnostics

@@ -20,7 +20,7 @@ import argparse
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, TypedDict
 
 if TYPE_CHECKING:
     import zenoh
@@ -30,10 +30,64 @@ RENDEZVOUS_ENDPOINT = "tcp/127.0.0.1:7447"
 """The well-known loopback endpoint of the one-machine default."""
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 CONNECT_RETRY_JSON5 = "{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}"
+TRANSPORT_SETTINGS: tuple[tuple[str, str], ...] = (
+    # A TCP and a UDP link to the same peer form one session (reliable messages, declarations
+    # included, over TCP; best-effort ones, the USV state, over UDP): Zenoh's default is 1 link.
+    ("transport/unicast/max_links", "4"),
+    # Zenoh's handshake has no retransmission over UDP: a lost handshake datagram costs the
+    # whole open timeout (default 10 s) before the next attempt; 2 s still covers TCP's 1 s SYN
+    # retransmission (tools/bench_zenoh_loss.py, docs/zenoh.md).
+    ("transport/unicast/open_timeout", "2000"),
+    # Express samples take one batch each and the Data queue holds 2 by default: a burst of
+    # more than 2 (an emulator's six USVs) waits wait_before_drop (1 ms) for the TX task and is
+    # dropped, without any network loss, when that task is late on a loaded CPU. 16 is the maximum.
+    ("transport/link/tx/queue/size/data", "16"),
+)
+"""Zenoh settings every cduuf session gets (before ``--zenoh-cfg``, which can override them)."""
 
 
 class ZenohConfigError(ValueError):
     """Zenoh options that cannot be turned into a configuration; the message says which."""
+
+
+class QosKwargs(TypedDict):
+    """The keyword arguments of ``declare_publisher`` that :meth:`PublisherQos.kwargs` gives."""
+
+    reliability: zenoh.Reliability
+    congestion_control: zenoh.CongestionControl
+    express: bool
+
+
+@dataclass(frozen=True)
+class PublisherQos:
+    """The QoS a publisher is declared with (``session.declare_publisher(key, **qos.kwargs())``).
+
+    ``reliable``: Zenoh reliability RELIABLE (else BEST_EFFORT). On a session with a reliable
+    (TCP) and a best-effort (UDP) link, Zenoh sends each message over the link of its
+    reliability; on one link it uses that link whatever the flag. ``block``: congestion control
+    BLOCK (else DROP: a full transmission queue drops the sample instead of blocking ``put``).
+    ``express``: sent at once, not batched with other messages (one sample per datagram over UDP).
+    """
+
+    reliable: bool = False
+    block: bool = False
+    express: bool = True
+
+    def kwargs(self) -> QosKwargs:
+        """``reliability``, ``congestion_control`` and ``express`` for ``declare_publisher``."""
+        import zenoh
+
+        return {
+            "reliability": zenoh.Reliability.RELIABLE if self.reliable else zenoh.Reliability.BEST_EFFORT,
+            "congestion_control": zenoh.CongestionControl.BLOCK if self.block else zenoh.CongestionControl.DROP,
+            "express": bool(self.express),
+        }
+
+
+STATE_QOS = PublisherQos(reliable=False, block=False, express=True)
+"""Periodic state (USV samples): newest wins, so best effort, drop under congestion, express.
+A lost sample is replaced by the next one; retransmitting it would only delay that one
+(docs/zenoh.md, *Transport and QoS*)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +124,20 @@ class ZenohOptions:
             listen=(ep, EPHEMERAL_LOOPBACK),
             overrides=(("listen/exit_on_failure", "false"),),
         )
+
+
+LOOPBACK_TRANSPORTS = ("tcp+udp", "udp", "tcp")
+"""``cduuf up --zenoh-transport``: the ground station's loopback locators (docs/zenoh.md)."""
+
+
+def loopback_endpoints(transport: str, port: int) -> tuple[str, ...]:
+    """The loopback locators of ``transport`` on ``port``: ``tcp+udp`` -> ``tcp/127.0.0.1:PORT``
+    and ``udp/127.0.0.1:PORT`` (one session over both links: reliable traffic, declarations
+    included, over TCP; the best-effort USV state over UDP), ``udp`` -> the UDP one only,
+    ``tcp`` -> the TCP one only. Raises ZenohConfigError on another name."""
+    if transport not in LOOPBACK_TRANSPORTS:
+        raise ZenohConfigError(f"bad Zenoh transport {transport!r}: use one of {', '.join(LOOPBACK_TRANSPORTS)}")
+    return tuple(f"{proto}/127.0.0.1:{int(port)}" for proto in transport.split("+"))
 
 
 def _check_endpoint(ep: str) -> str:
@@ -117,6 +185,7 @@ def build_config(opts: ZenohOptions | None = None) -> zenoh.Config:
     # Retry failed connects within a second (Zenoh's default backs off to 4 s), so a process
     # started before the one it connects to is linked about a second after that one appears.
     settings.append(("connect/retry", CONNECT_RETRY_JSON5))
+    settings.extend(TRANSPORT_SETTINGS)
     settings.extend(opts.overrides)
     for key, value in settings:
         try:

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 from cduuf_mav.scenario import Scenario
 from cduuf_mav.truth import TruthWriter
 from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode_unchecked, usv_state_key
+from cduuf_mav.zenoh_config import STATE_QOS, PublisherQos
 
 if TYPE_CHECKING:
     import zenoh
@@ -31,7 +32,9 @@ class UsvEmulator:
     """The USVs of ``scenario`` (or the subset ``usv_ids``, 1-based) publishing on ``session``.
 
     ``session`` may be None to use :meth:`states` only (no Zenoh). ``rate_hz``: samples per
-    second per USV. ``epoch_unix_s``: Unix time of mission time 0 (default: now).
+    second per USV. ``epoch_unix_s``: Unix time of mission time 0 (default: now). ``qos``: the
+    publishers' QoS (default :data:`~cduuf_mav.zenoh_config.STATE_QOS`: best effort, drop, express;
+    None: Zenoh's defaults, reliable, drop, batched).
     """
 
     def __init__(
@@ -45,6 +48,7 @@ class UsvEmulator:
         usv_ids: Sequence[int] | None = None,
         source: str = "emulator",
         clock: Callable[[], float] = time.time,
+        qos: PublisherQos | None = STATE_QOS,
     ) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 10_000):
             raise ValueError(f"rate_hz must be in (0, 10000], got {rate_hz}")
@@ -77,7 +81,11 @@ class UsvEmulator:
 
             enc = zenoh.Encoding(ENCODING)
             for i in ids:
-                self._pubs[i] = session.declare_publisher(usv_state_key(fleet, i), encoding=enc)
+                key = usv_state_key(fleet, i)
+                if qos is None:
+                    self._pubs[i] = session.declare_publisher(key, encoding=enc)
+                else:
+                    self._pubs[i] = session.declare_publisher(key, encoding=enc, **qos.kwargs())
 
     # ---- scripting -----------------------------------------------------------------------
     def set_features(self, usv_id: int, features: Mapping[str, float]) -> None:

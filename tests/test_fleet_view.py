@@ -238,8 +238,11 @@ def test_silent_usv_goes_stale_and_comes_back(zpair) -> None:
         assert _wait(lambda: view.snapshot().available.all(), 5.0)
         emu.set_silent(2, True)
         assert _wait(lambda: view.snapshot().stale.tolist() == [False, True, False, False, False], 3.0)
+        s = view.snapshot()  # stale: older than max(0.3 s, 5 x 0.05 s); available while e(age) <= 0.5 m
+        assert s.age_s[1] > 0.3 and bool(s.available[1]) == (s.error_m[1] <= s.error_bound_m)
+        assert _wait(lambda: not view.snapshot().available[1], 3.0)  # past the 1.0 s horizon
         s = view.snapshot()
-        assert s.available[1] == False and s.age_s[1] > 0.3  # noqa: E712
+        assert s.age_s[1] > s.horizon_s == 1.0 and s.available.tolist() == [True, False, True, True, True]
         emu.set_silent(2, None)
         assert _wait(lambda: view.snapshot().available.all(), 3.0)
         assert view.counters()["rejected"] == 0

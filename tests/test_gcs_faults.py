@@ -7,6 +7,7 @@ one mid-mission (the new one re-takes them). Ports 22500-22699."""
 from __future__ import annotations
 
 import json
+import math
 import queue
 import re
 import threading
@@ -17,6 +18,7 @@ import numpy as np
 import pytest
 
 from cduuf_mav.features import compatibility
+from cduuf_mav.fleet_view import USV_ACCEL_MAX_MPS2, USV_ERROR_BOUND_M
 from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.usv_schema import GcsAssignment, GcsDiagnostics, decode, gcs_assignment_key, gcs_diagnostics_key
@@ -204,7 +206,10 @@ def test_silent_usv_its_uav_is_reassigned(tmp_path):
     before = a[(t > t_silent - 1.5) & (t < t_silent)]
     carried = sorted({i + 1 for i in np.nonzero((before == silent).any(axis=0))[0]})
     assert carried, "no UAV was on the USV before it went silent: the test would prove nothing"
-    late = t > t_silent + 1.0  # stale after 0.5 s without samples
+    # out once its error bound 0.5 a_max a^2 passes the bound: a = sqrt(2 bound / a_max) = 1.0 s
+    # after its last sample (the view's defaults), with the same 0.5 s of slack as before
+    horizon = math.sqrt(2.0 * USV_ERROR_BOUND_M / USV_ACCEL_MAX_MPS2)
+    late = t > t_silent + horizon + 0.5
     assert not (a[late] == silent).any(), "a UAV stayed assigned to the silent USV"
     s = json.loads((out / "summary.json").read_text())
     tds = {int(u): v for u, v in s["gcs"]["touchdowns"].items()}

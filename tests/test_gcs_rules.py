@@ -61,15 +61,27 @@ def test_fresh_samples_are_propagated_to_the_tick_time():
     np.testing.assert_allclose(snap.usv_accel_enu_mps2[1], [0.0, 0.0, 0.0])
 
 
-def test_stale_or_unheard_usv_leaves_the_candidate_set():
+def test_usv_available_while_its_error_bound_holds_then_out():
+    """Defaults a_max = 1 m/s^2, bound 0.5 m: horizon sqrt(2 * 0.5 / 1) = 1.0 s. A sample 0.8 s
+    old is stale (floor 0.5 s, one sample: no interval yet) but still used, propagated the whole
+    0.8 s; one 1.25 s old leaves the candidate set, its row propagated to the horizon only."""
     fv = _view(stale_after_s=0.5)
-    fv.ingest(*_usv(1, NOW - 0.8, 4.2, (0.0, 0.0, 0.0)))  # older than 0.5 s
+    fv.ingest(*_usv(1, NOW - 0.8, 4.2, (0.0, 0.0, 0.0)))
     ins = [UavInput(_sample(k, NOW, (k, 0, 20)), True, np.zeros(3), 10.0) for k in (1, 2)]
     snap, _ = _build(ins, fv)
-    assert snap.usv_available.tolist() == [False, False]  # 1 stale, 2 never heard
+    f = fv.snapshot(NOW)
+    assert f.stale.tolist() == [True, True] and f.horizon_s == 1.0
+    assert f.age_s[0] == pytest.approx(0.8, abs=1e-6)  # (NOW - 0.8 is rounded to 2^-22 s)
+    assert f.error_m[0] == pytest.approx(0.5 * 1.0 * f.age_s[0] ** 2, rel=1e-12)
+    assert snap.usv_available.tolist() == [True, False]  # 1 within its bound, 2 never heard
+    assert snap.usv_position_enu_m[0, 0] == pytest.approx(f.age_s[0], rel=1e-12)  # 1 m/s for the whole age
     assert np.isfinite(snap.usv_features).all()  # never-heard features are 0, not NaN
-    # propagation is capped, so a stale state does not run away
-    assert abs(snap.usv_position_enu_m[0, 0]) <= StaleRules().max_propagation_s * 1.0 + 1e-9
+    fv2 = _view(stale_after_s=0.5)
+    fv2.ingest(*_usv(1, NOW - 1.25, 3.75, (0.0, 0.0, 0.0)))
+    snap, _ = _build(ins, fv2)
+    assert snap.usv_available.tolist() == [False, False]  # e(1.25) = 0.78 m > 0.5 m
+    # propagation stops at the horizon, so a silent USV's row does not run away
+    assert snap.usv_position_enu_m[0, 0] == pytest.approx(1.0, abs=1e-9)
 
 
 def test_lost_uav_is_an_obstacle_braking_to_a_stop():

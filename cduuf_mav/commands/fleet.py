@@ -27,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cduuf fleet", description="Watch the USV fleet view on cduuf/<fleet>/usv/*/state.")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name (default: %(default)s)")
     p.add_argument("--period", type=float, default=1.0, metavar="S", help="print every S seconds (default: %(default)s)")
-    p.add_argument("--stale-after", type=float, default=1.0, metavar="S", help="a USV is stale after S seconds (default: %(default)s)")
+    p.add_argument("--stale-after", type=float, default=1.0, metavar="S", help="floor of the stale limit: a USV is stale after max(S, 5 x its arrival interval) (default: %(default)s)")
     p.add_argument("--features", default="size_m,energy_wh", metavar="A,B", help="feature columns (default: %(default)s)")
     p.add_argument("--age-basis", choices=("stamp", "receipt"), default="stamp", help="age from the sample's stamp or from its arrival")
     p.add_argument("--count", type=int, default=0, metavar="N", help="print N times, then exit (default: until stopped)")

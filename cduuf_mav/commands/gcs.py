@@ -100,7 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S", help="wait for every UAV this long (default 20 s)")
     g.add_argument("--usv-wait", type=_positive, default=20.0, metavar="S", help="wait for every USV this long (default 20 s)")
     r = ap.add_argument_group("rules (docs/gcs.md)")
-    r.add_argument("--usv-stale", type=_positive, default=0.5, metavar="S", help="a USV sample older than this is stale (default 0.5 s)")
+    r.add_argument("--usv-stale", type=_positive, default=0.5, metavar="S",
+                   help="floor of a USV's stale limit: stale when its newest sample is older than max(this, "
+                        "--usv-stale-k x its smoothed arrival interval) (default 0.5 s; docs/zenoh.md)")
+    r.add_argument("--usv-stale-k", type=_positive, default=5.0, metavar="K",
+                   help="a USV is stale after K of its smoothed arrival intervals (default 5)")
+    r.add_argument("--usv-accel-max", type=_positive, default=1.0, metavar="MPS2",
+                   help="a_max of a USV's error bound 0.5 a_max a^2 at sample age a (default 1 m/s^2)")
+    r.add_argument("--usv-error-bound", type=_positive, default=0.5, metavar="M",
+                   help="a USV is used while its error bound is within this (default 0.5 m: 1.0 s of silence)")
     r.add_argument("--uav-lost", type=_positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
     r.add_argument("--lost-margin-cap", type=float, default=1.0, metavar="M",
                    help="a lost UAV's growing separation margin stops at this (default 1 m; 0 disables)")
@@ -203,6 +211,7 @@ def main(argv: list[str]) -> int:
     settings = GcsSettings(
         link=args.link, rate_hz=args.rate_hz, host=args.host, api_port_base=args.api_port_base, fleet=args.fleet,
         zenoh=zopts, time_limit_s=args.time_limit, linger_s=args.linger, usv_stale_s=args.usv_stale,
+        usv_stale_k=args.usv_stale_k, usv_accel_max_mps2=args.usv_accel_max, usv_error_bound_m=args.usv_error_bound,
         stale=StaleRules(uav_lost_after_s=args.uav_lost, lost_margin_cap_m=args.lost_margin_cap),
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,

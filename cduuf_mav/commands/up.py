@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self
+from cduuf_mav.zenoh_config import LOOPBACK_TRANSPORTS, loopback_endpoints
 
 GRACE_S = 3.0
 """SIGTERM to SIGKILL grace period for a child process group (s)."""
@@ -59,7 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--api-local-base", type=_port, default=14580, help="emulator-side UDP port of UAV 1 (default 14580)")
     p.add_argument("--qgc-port", type=_port, default=None,
                    help="also stream each UAV's GCS link to this port (e.g. 14550 for QGroundControl; default off)")
-    p.add_argument("--zenoh-port", type=_port, default=7447, help="loopback TCP port the ground station's Zenoh listens on (default 7447)")
+    p.add_argument("--zenoh-port", type=_port, default=7447,
+                   help="loopback port the ground station's Zenoh listens on, TCP and/or UDP (--zenoh-transport; default 7447)")
+    # --- Zenoh transport (issue 12 part 3, docs/zenoh.md *Transport and QoS*) ---
+    p.add_argument("--zenoh-transport", choices=LOOPBACK_TRANSPORTS, default="tcp+udp",
+                   help="locators on --zenoh-port: tcp+udp (default: the USV state best effort over UDP, so it never "
+                        "waits behind a TCP retransmission; declarations over TCP), udp (UDP only), tcp (TCP only)")
+    # --- end Zenoh transport ---
     ap.add_argument("--touchdown-error", type=float, default=None, metavar="M",
                     help="passed to cduuf gcs: touchdown landing error under (default: cduuf gcs's)")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S", help="ground station must be ready within this (default 60 s)")
@@ -374,7 +381,10 @@ def main(argv: list[str]) -> int:
             _check_free(socket.SOCK_DGRAM, args.api_local_base + i, f"UAV {i + 1} emulator port")
             if profile is not None:
                 _check_free(socket.SOCK_DGRAM, fault_base + i, f"UAV {i + 1} fault-proxy port")
-        _check_free(socket.SOCK_STREAM, args.zenoh_port, "Zenoh")
+        for proto in args.zenoh_transport.split("+"):  # --zenoh-transport
+            _check_free(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM, args.zenoh_port, f"Zenoh ({proto})")
+        if profile is not None and "tcp" not in args.zenoh_transport:
+            raise ValueError("--faults proxies the USVs' Zenoh link over TCP: use --zenoh-transport tcp+udp or tcp")
     except (ScenarioError, ValueError) as exc:
         print(f"cduuf up: {exc}", file=sys.stderr)
         return 2
@@ -388,7 +398,8 @@ def main(argv: list[str]) -> int:
     for name in (TRUTH_UAV, TRUTH_USV, FAULTS_JSON):  # the writers append: not onto a previous run's
         (out / name).unlink(missing_ok=True)
     py = [sys.executable, "-m", "cduuf_mav.cli"]
-    zen = f"tcp/127.0.0.1:{args.zenoh_port}"
+    zen_eps = loopback_endpoints(args.zenoh_transport, args.zenoh_port)  # --zenoh-transport
+    zen = zen_eps[0]
     sc_arg = ["--scenario", args.scenario]
     seed = [] if args.seed is None else ["--seed", str(args.seed)]
     sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-remote-base", str(fault_base if profile else args.api_port_base),
@@ -402,7 +413,7 @@ def main(argv: list[str]) -> int:
         faults_argv += ["--seed", str(profile.seed)]
     gcs_argv = py + ["gcs", *sc_arg, "--out", str(out), "--events", "json", "--link", args.link,
                      "--rate-hz", str(args.rate_hz), "--api-port-base", str(args.api_port_base), "--fleet", args.fleet,
-                     "--zenoh-listen", zen, "--zenoh-connect", zen]
+                     *[x for ep in zen_eps for x in ("--zenoh-listen", ep, "--zenoh-connect", ep)]]
     for opt, val in (("--config", args.config), ("--time-limit", args.time_limit), ("--touchdown-error", args.touchdown_error)):
         if val is not None:
             gcs_argv += [opt, str(val)]
@@ -519,6 +530,7 @@ def main(argv: list[str]) -> int:
                             schedule = _schedule(profile, epoch)
                     else:
                         usv_argv += ["--zenoh-listen", "tcp/127.0.0.1:0"]
+                        usv_argv += [x for ep in zen_eps[1:] for x in ("--zenoh-connect", ep)]  # --zenoh-transport
                     usv = Child("usv", usv_argv, logs / "usv.log", cpus=emulator_cpus)
                     children.append(usv)
                     procs["usv"] = usv

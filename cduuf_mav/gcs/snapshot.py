@@ -4,13 +4,17 @@ the stale rules applied. Pure (no I/O, no clocks): the loop passes ``now_unix_s`
 
 Rules (documented in docs/gcs.md):
 
-- Alignment: every sample is propagated from its measurement time to the tick's time ``now``
-  (at most ``max_propagation_s``): USVs with their published acceleration (zero when unknown),
-  controlled UAVs with the acceleration last commanded to them.
-- Stale USV: the fleet view marks a USV stale when its newest sample is older than its
-  ``stale_after_s``, or it was never heard, or it says ``unavailable``; it then leaves the
-  candidate set for the tick (``usv_available`` False; its last state stays in the arrays, and a
-  never-heard USV gets zeros with features 0).
+- Alignment: every sample is propagated from its measurement time to the tick's time ``now``:
+  USVs with their published acceleration (zero when unknown) for up to the fleet view's
+  ``horizon_s``, controlled UAVs with the acceleration last commanded to them (at most
+  ``max_propagation_s``).
+- Unavailable USV: the fleet view keeps a USV available while the bound on its propagated
+  state's error, e(a) = 0.5 a_max a^2 for a newest sample of age a, is within its error bound
+  (``horizon_s`` = sqrt(2 bound / a_max), 1.0 s by default), whatever its rate-based ``stale``
+  flag says (docs/zenoh.md, *Staleness and the error bound*); a USV past that, never heard, or
+  saying ``unavailable`` leaves the candidate set for the tick (``usv_available`` False; its last
+  state, propagated to the horizon, stays in the arrays, and a never-heard USV gets zeros with
+  features 0).
 - A UAV heard but not in offboard (e.g. its own failsafe took over) is an obstacle at its measured
   state (``uav_controlled`` False): it does not follow our setpoints.
 - Lost UAV: a UAV whose link is not alive (no heartbeat / sample within the link timeout) or
@@ -57,7 +61,8 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class StaleRules:
     """Thresholds (s). ``uav_lost_after_s``: sample age beyond which a UAV is lost;
-    ``max_propagation_s``: cap on the propagation of a fresh sample to the tick time."""
+    ``max_propagation_s``: cap on the propagation of a UAV's fresh sample to the tick time (a
+    USV's is capped by the fleet view's ``horizon_s``, the age up to which it is available)."""
 
     uav_lost_after_s: float = 0.5
     max_propagation_s: float = 0.25
@@ -217,7 +222,8 @@ def build_snapshot(
                                             sampling_margin_scale, max_age_s=min(rules.sampling_max_age_s, rules.uav_lost_after_s))
     f = fleet
     usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)
-    dt = np.clip(usv_age + lead_s, 0.0, rules.max_propagation_s + lead_s)[:, None]
+    usv_cap = f.horizon_s if math.isfinite(f.horizon_s) else rules.max_propagation_s  # a view's, or a hand-made one's
+    dt = np.clip(usv_age + lead_s, 0.0, usv_cap + lead_s)[:, None]
     acc = np.where(f.accel_known[:, None], f.accel_enu_mps2, 0.0)
     eta = f.position_enu_m + f.velocity_enu_mps * dt + 0.5 * acc * dt * dt
     nu = f.velocity_enu_mps + acc * dt

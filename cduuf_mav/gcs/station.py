@@ -93,6 +93,11 @@ class GcsSettings:
     time_limit_s: float | None = None
     linger_s: float = 1.0
     usv_stale_s: float = 0.5
+    """Floor of a USV's stale limit, max(floor, ``usv_stale_k`` x its smoothed arrival interval)."""
+    usv_stale_k: float = 5.0
+    usv_accel_max_mps2: float = 1.0
+    usv_error_bound_m: float = 0.5
+    """A USV is used while 0.5 ``usv_accel_max_mps2`` a^2 <= this, a its newest sample's age (docs/zenoh.md)."""
     stale: StaleRules = field(default_factory=StaleRules)
     touchdown: TouchdownRules = field(default_factory=TouchdownRules)
     connect_timeout_s: float = 20.0
@@ -357,7 +362,8 @@ class GroundStation:
             raise GcsError(str(exc)) from exc
         self.fleet_view = FleetView(
             self.session, s.fleet, usv_ids=self.usv_ids, feature_names=self.scenario.feature_names,
-            stale_after_s=s.usv_stale_s,
+            stale_after_s=s.usv_stale_s, stale_k=s.usv_stale_k, accel_max_mps2=s.usv_accel_max_mps2,
+            error_bound_m=s.usv_error_bound_m,
         )
         hook = None
         if self.recorder is not None:
@@ -691,7 +697,7 @@ class GroundStation:
             stale = [j for j, a in zip(fv.usv_ids, fv.available) if not a]
             self.publisher.publish(k, t_mission, now_unix, self.uav_ids, result, fallback_counts, stale, lost,
                                    {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
-                                   t3 - t0)
+                                   t3 - t0, fleet=fv)
             recorder.record_tick(snap, result)
             vehicle_rows.append((snap.t_s, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy(),
                                  lost_margins_m(ages + self._lead_s, self._lost_mask(inputs, ages), s.stale, period)))
@@ -892,6 +898,8 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "retakes": {str(u): n for u, n in sorted(outcome.retakes.items())},
             "fallback_counts": outcome.fallback_counts,
             "param_sources": {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in outcome.param_sources.items()},
+            "usv_rule": {"stale_floor_s": settings.usv_stale_s, "stale_k": settings.usv_stale_k,
+                         "accel_max_mps2": settings.usv_accel_max_mps2, "error_bound_m": settings.usv_error_bound_m},
             "lost_margin_rule": {"speed_mps": settings.stale.lost_margin_speed_mps,
                                  "accel_mps2": settings.stale.lost_margin_accel_mps2,
                                  "cap_m": settings.stale.lost_margin_cap_m},
