@@ -57,6 +57,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--epoch", type=float, default=None, metavar="UNIX_S", help="Unix time of mission time 0 (default: now)")
     p.add_argument("--stream-hz", type=float, default=10.0, help="position message rate asked of the vehicle (default: %(default)s)")
     p.add_argument("--no-request-streams", action="store_true", help="do not send SET_MESSAGE_INTERVAL requests")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing with the fleet's key (mode 0600; docs/security.md): everything sent to the boat "
+                        "signed, unsigned or wrongly signed frames from it ignored (PX4's exceptions aside); default off")
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p)
     return p
@@ -85,6 +88,11 @@ def main(argv: list[str]) -> int:
         if not 0 < args.stream_hz <= 1000 or not args.max_rate_hz > 0:
             raise ValueError("--stream-hz must be in (0, 1000] and --max-rate-hz > 0")
         opts = options_from_args(args)
+        key = None
+        if args.signing_key is not None:
+            from cduuf_mav.signing import load_key
+
+            key = load_key(args.signing_key)  # SigningKeyError (a ValueError) says what is wrong
     except (ValueError, ZenohConfigError) as exc:
         print(f"cduuf bridge: {exc}", file=sys.stderr)
         return 2
@@ -99,6 +107,10 @@ def main(argv: list[str]) -> int:
         hint = " (serial links need pyserial: pip install pyserial)" if "serial" in str(exc) else ""
         print(f"cduuf bridge: cannot open {args.mavlink!r}: {exc}{hint}", file=sys.stderr)
         return 2
+    if key is not None:
+        from cduuf_mav.signing import LINK_ID_BRIDGE, install_signing
+
+        install_signing(conn.mav, key, link_id=LINK_ID_BRIDGE, verify_incoming=True)
     try:
         session = open_session(opts)
     except ZenohConfigError as exc:
@@ -139,5 +151,10 @@ def main(argv: list[str]) -> int:
         if bridge is not None:
             bridge.close()
         session.close()
+        if key is not None:
+            sg = conn.mav.signing
+            print(f"cduuf bridge: signing (key id {key.key_id}): {sg.goodsig_count} frames correctly signed, "
+                  f"{sg.badsig_count} badly signed, {sg.reject_count} refused unsigned, {sg.unsigned_count} accepted "
+                  f"unsigned (RADIO_STATUS, ADSB_VEHICLE, COLLISION)", file=sys.stderr)
         conn.close()
     return 0

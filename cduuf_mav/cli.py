@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("cduuf_mav.commands.up", "start the whole stack on loopback and fly a scenario end to end"),
     "faults": ("cduuf_mav.commands.faults", "fault-injection proxies (MAVLink UDP, Zenoh TCP) for cduuf up --faults"),
     "replay": ("cduuf_mav.commands.replay", "replay a recording through the controller"),
+    "keys": ("cduuf_mav.commands.keys", "make or check the fleet's MAVLink 2 signing key"),
 }
 
 

@@ -5,12 +5,18 @@ Instance i (0-based, from ``--instance``) has system id 1+i and PX4 SITL's ports
 ``--gcs-local-base``+i (18570) to ``--gcs-port`` (14550; 0 disables it). With a ``--scenario`` the
 UAVs take its landing features, acceleration limits and (seeded) start states; a UAV starting
 above the surface is armed and holding position.
+
+``--signing-key FILE``: MAVLink 2 signing as PX4 with signing on (docs/security.md);
+``--gcs-sysid`` / ``--gcs-compid`` / ``--gcs-address``: obey only that ground station.
+``--stats FILE``: every UAV's input counters (rejects by kind, security) as JSON at exit.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import signal
 import sys
 
@@ -91,6 +97,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--truth", default=None, metavar="FILE",
                     help="write every UAV's true position to FILE (CSV, cduuf_mav/truth.py; flushed every second)")
     ap.add_argument("--truth-rate-hz", type=float, default=50.0, metavar="HZ", help="truth rows per second of vehicle time (default 50)")
+    sg = ap.add_argument_group("security (docs/security.md)")
+    sg.add_argument("--signing-key", default=None, metavar="FILE",
+                    help="MAVLink 2 signing with the fleet's key (mode 0600): every frame sent is signed, only correctly "
+                         "signed frames are read (PX4's exceptions: RADIO_STATUS, ADSB_VEHICLE, COLLISION); default off")
+    sg.add_argument("--gcs-sysid", type=int, default=None, metavar="N",
+                    help="obey commands, setpoints and parameter/mission writes only from system id N (default: any, as PX4)")
+    sg.add_argument("--gcs-compid", type=int, default=None, metavar="N", help="... and only from component id N (default: any)")
+    sg.add_argument("--gcs-address", default="any", metavar="any|remote|HOST",
+                    help="... and only from: any address (default, PX4), the address each link sends to (remote: the "
+                         "ground station's own port, PX4 SITL's convention), or HOST (any port of it)")
+    ap.add_argument("--stats", default=None, metavar="FILE",
+                    help="at exit, write every UAV's input counters (rejects by kind, security) to FILE as JSON")
     ap.add_argument("--log-level", default="INFO")
     return ap
 
@@ -130,6 +148,16 @@ def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
             gcs_port = 0
         else:
             raise ValueError(f"--gcs-port {gcs_port} collides with an API remote port")
+    for opt, val in (("--gcs-sysid", args.gcs_sysid), ("--gcs-compid", args.gcs_compid)):
+        if val is not None and not 0 <= val <= 255:
+            raise ValueError(f"{opt} must be in 0..255, got {val}")
+    if not args.gcs_address:
+        raise ValueError("--gcs-address: any, remote or a host")
+    key = None
+    if args.signing_key is not None:
+        from cduuf_mav.signing import load_key
+
+        key = load_key(args.signing_key)  # SigningKeyError is a ValueError with a clear message
     params = dict(args.param)
     out = []
     for i in range(args.instance, args.instance + count):
@@ -148,7 +176,8 @@ def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
             api_remote_base=args.api_remote_base, api_local_base=args.api_local_base,
             gcs_local_base=args.gcs_local_base, gcs_port=gcs_port, bind_host=args.bind,
             remote_host=args.remote_host, api_rates_hz=dict(args.rate), gcs_rates_hz=dict(args.gcs_rate),
-            params=params, datum=datum,
+            params=params, datum=datum, signing_key=key, gcs_sysid=args.gcs_sysid, gcs_compid=args.gcs_compid,
+            gcs_address=args.gcs_address,
             disturbance=Disturbance(wind_acc_mps2=args.wind, gust_sigma_mps2=args.gust, noise_pos_m=args.noise_pos,
                                     noise_vel_mps=args.noise_vel, seed=args.disturbance_seed + i)))
     return out
@@ -179,6 +208,12 @@ def main(argv: list[str]) -> int:
             print(f"cduuf sitl: --truth: {exc}", file=sys.stderr)
             host.stop()
             return 2
+    if configs[0].signing_key is not None or configs[0].security().binds:
+        c0 = configs[0]
+        log.info("security: signing %s; obeying %s", f"on (key id {c0.signing_key.key_id})" if c0.signing_key else "off",
+                 "any ground station" if not c0.security().binds else
+                 f"only sysid {c0.gcs_sysid if c0.gcs_sysid is not None else 'any'} compid "
+                 f"{c0.gcs_compid if c0.gcs_compid is not None else 'any'} from {c0.gcs_address} addresses")
     for cfg in configs:
         lk = cfg.links()
         log.info("UAV instance %d sysid %d: api %s:%d -> %s:%d%s", cfg.instance, 1 + cfg.instance,
@@ -194,5 +229,19 @@ def main(argv: list[str]) -> int:
         for n in host.nodes:
             if n.rejects:
                 log.info("sysid %d rejected %d inputs: %s", n.sysid, n.rejects, n.counters)
+        if args.stats is not None:
+            write_stats(args.stats, host)
         host.stop()
     return 0
+
+
+def write_stats(path: str, host: Host) -> None:
+    """``{"uavs": {sysid: {"counters": {...}, "security": {...}}}}`` to ``path`` (atomically)."""
+    doc = {"uavs": {str(n.sysid): {"counters": dict(n.counters), "security": n.security_counters} for n in host.nodes}}
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(doc, fh, indent=1)
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.warning("--stats %s: %s", path, exc)

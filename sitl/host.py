@@ -30,7 +30,7 @@ from typing import Any
 from cduuf_mav.paths import UsvPath
 from cduuf_mav.truth import TruthWriter
 from sitl.boat import Boat
-from sitl.mavlink_node import LinkSpec, MavlinkNode
+from sitl.mavlink_node import LinkSpec, MavlinkNode, NodeSecurity
 from sitl.params import ParamStore
 from sitl.telemetry import API_RATES_HZ, BOAT_RATES_HZ, GCS_RATES_HZ, rates_with
 from sitl.vehicle import Disturbance, Vehicle
@@ -72,6 +72,17 @@ class UavConfig:
     params: Mapping[str, float] | None = None
     disturbance: Disturbance = field(default_factory=Disturbance)
     datum: tuple[float, float, float] = DEFAULT_DATUM
+    signing_key: Any = None
+    """A ``cduuf_mav.signing.SigningKey``: MAVLink 2 signing on (PX4's behaviour with signing
+    enabled); None: off. Its repr shows only the key id."""
+    gcs_sysid: int | None = None
+    """Obey commands and setpoints only from this system id (None: any, as PX4)."""
+    gcs_compid: int | None = None
+    gcs_address: str = "any"
+    """``any`` (PX4), ``remote`` (only from the address each link sends to) or a host."""
+
+    def security(self) -> NodeSecurity:
+        return NodeSecurity(self.signing_key, self.gcs_sysid, self.gcs_compid, self.gcs_address)
 
     def links(self) -> list[LinkSpec]:
         i = self.instance
@@ -125,20 +136,24 @@ class Host:
         vehicle = Vehicle(params, list(cfg.position_enu_m), list(cfg.velocity_enu_mps), cfg.disturbance,
                           datum_alt_m=cfg.datum[2])
         noise = _noise_fn(vehicle) if (cfg.disturbance.noise_pos_m > 0 or cfg.disturbance.noise_vel_mps > 0) else None
-        node = MavlinkNode(vehicle, sysid, cfg.links(), cfg.datum, self.clock, cfg.instance, noise=noise)
+        node = MavlinkNode(vehicle, sysid, cfg.links(), cfg.datum, self.clock, cfg.instance, noise=noise,
+                           security=cfg.security())
         return self._register(node)
 
     def add_boat(self, path: UsvPath, sysid: int, local_port: int, remote_port: int,
                  datum: tuple[float, float, float] = DEFAULT_DATUM, features: Mapping[str, float] | None = None,
                  autopilot: str = "ardupilot", bind_host: str = "127.0.0.1", remote_host: str = "127.0.0.1",
-                 rates_hz: Mapping[str, float] | None = None, energy_wh: float = 200.0) -> MavlinkNode:
-        """Create and register a surface boat following ``path`` (time 0 = now)."""
+                 rates_hz: Mapping[str, float] | None = None, energy_wh: float = 200.0,
+                 signing_key: Any = None) -> MavlinkNode:
+        """Create and register a surface boat following ``path`` (time 0 = now); ``signing_key``:
+        MAVLink 2 signing as a PX4 vehicle with signing on."""
         if autopilot not in ("ardupilot", "px4"):
             raise ValueError("autopilot must be 'ardupilot' or 'px4'")
         params = ParamStore(sysid, features or {}, None)
         boat = Boat(path, params, energy_wh=energy_wh, t0_s=self.clock() - self.t0)
         spec = LinkSpec("boat", (bind_host, local_port), (remote_host, remote_port), rates_with(BOAT_RATES_HZ, rates_hz))
-        node = MavlinkNode(boat, sysid, [spec], datum, self.clock, 0, profile="boat", boat_autopilot=autopilot)
+        node = MavlinkNode(boat, sysid, [spec], datum, self.clock, 0, profile="boat", boat_autopilot=autopilot,
+                           security=NodeSecurity(signing_key))
         return self._register(node)
 
     # ---- running ----------------------------------------------------------------------------
@@ -318,7 +333,7 @@ def start_uavs(configs: Sequence[UavConfig], physics_hz: float = 100.0) -> Host:
 def start_boat(path: UsvPath, sysid: int, local_port: int, remote_port: int,
                datum: tuple[float, float, float] = DEFAULT_DATUM, features: Mapping[str, float] | None = None,
                autopilot: str = "ardupilot", remote_host: str = "127.0.0.1", bind_host: str = "127.0.0.1",
-               rates_hz: Mapping[str, float] | None = None) -> Host:
+               rates_hz: Mapping[str, float] | None = None, signing_key: Any = None) -> Host:
     """Start an emulated surface boat in a background thread: MAV_TYPE_SURFACE_BOAT with an
     ArduPilot-Rover (``autopilot="ardupilot"``, AUTO mode 10) or PX4 heartbeat, moving along
     ``path`` (``path.state(t)``, t = 0 at start, ENU about ``datum``), sending HEARTBEAT,
@@ -327,7 +342,8 @@ def start_boat(path: UsvPath, sysid: int, local_port: int, remote_port: int,
     Returns the running ``Host``; call ``.stop()`` when done."""
     host = Host(physics_hz=50.0)
     try:
-        host.add_boat(path, sysid, local_port, remote_port, datum, features, autopilot, bind_host, remote_host, rates_hz)
+        host.add_boat(path, sysid, local_port, remote_port, datum, features, autopilot, bind_host, remote_host, rates_hz,
+                      signing_key=signing_key)
     except Exception:
         host.stop()
         raise

@@ -12,6 +12,17 @@ Every datagram is framed and decoded on its own (no parser state carries over be
 datagrams, so a truncated one cannot corrupt the next). Rejects are counted by kind in
 ``counters``, logged at most every ``LOG_EVERY_S``, reported in SYS_STATUS.errors_comm, and
 announced in a STATUSTEXT (at most every 5 s) when they grow.
+
+Security (``NodeSecurity``; docs/security.md): with a signing key the node behaves as PX4 with
+MAVLink 2 signing on (``MAV_SIGN_CFG`` "always"): every frame it sends is signed, and a frame
+received is read only if correctly signed and newer than the last of its stream (the
+specification's timestamp rules, ``cduuf_mav.signing.Verifier``), except RADIO_STATUS,
+ADSB_VEHICLE and COLLISION, which PX4 accepts unsigned; the others are dropped and counted
+(``unsigned``, ``bad_signature``, ``replayed``, ``old_stream``, ``future``). Binding (our
+addition; PX4 answers any ground station): commands, setpoints, parameter writes and mission
+writes are obeyed only from the configured ground station's system id / component id and, with
+``gcs_address`` ``remote``, only from the address the link sends to; others are dropped and
+counted as ``foreign_source``.
 """
 
 from __future__ import annotations
@@ -30,6 +41,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import LocalTangentPlane
+from cduuf_mav.signing import REJECT_KINDS as SIGNING_REJECTS
+from cduuf_mav.signing import SigningClock, SigningKey, Verifier, install_signing, process_clock
 from sitl.params import INT32, ParamError, ParamStore
 from sitl.px4_modes import FlightMode, mode_from_do_set_mode
 from sitl.telemetry import (  # the rates and UID_PREFIX are re-exported (__all__)
@@ -56,7 +69,33 @@ DUPLICATE_WINDOW_S = 2.5  # an accepted command repeated within this window is a
 MAX_PEERS = 4
 
 REJECT_KINDS = ("garbage", "truncated", "bad_crc", "unknown_msg", "bad_setpoint", "bad_command",
-                "bad_param", "unsupported_cmd")
+                "bad_param", "unsupported_cmd", *SIGNING_REJECTS, "foreign_source")
+SECURITY_KINDS = (*SIGNING_REJECTS, "foreign_source")
+"""The reject kinds of the signature checks and of the binding to the ground station."""
+GATED_IDS = frozenset({
+    ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, ml.MAVLINK_MSG_ID_COMMAND_LONG, ml.MAVLINK_MSG_ID_COMMAND_INT,
+    ml.MAVLINK_MSG_ID_PARAM_SET, ml.MAVLINK_MSG_ID_MISSION_COUNT, ml.MAVLINK_MSG_ID_MISSION_CLEAR_ALL,
+})
+"""What only the bound ground station may send (commands, setpoints, parameter and mission writes)."""
+GCS_ADDRESS_MODES = ("any", "remote")
+
+
+@dataclass
+class NodeSecurity:
+    """A node's signing and binding (see the module docstring). ``gcs_sysid`` / ``gcs_compid``:
+    the only source system / component obeyed (None: any); ``gcs_address``: ``any``, ``remote``
+    (only the address each link sends to: the PX4 SITL port convention) or a host (any port of
+    it). ``key``: MAVLink 2 signing (None: off)."""
+
+    key: SigningKey | None = None
+    gcs_sysid: int | None = None
+    gcs_compid: int | None = None
+    gcs_address: str = "any"
+    clock: SigningClock | None = None
+
+    @property
+    def binds(self) -> bool:
+        return self.gcs_sysid is not None or self.gcs_compid is not None or self.gcs_address != "any"
 
 
 def _f2i_bytes(v: float) -> int:
@@ -115,7 +154,8 @@ STATE_STREAMS = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"})
 class Link:
     """A bound UDP socket with its remote, its own MAVLink sequence and stream schedule."""
 
-    def __init__(self, spec: LinkSpec, sysid: int, compid: int, now: float) -> None:
+    def __init__(self, spec: LinkSpec, sysid: int, compid: int, now: float, signing_key: SigningKey | None = None,
+                 signing_clock: SigningClock | None = None, link_id: int = 0) -> None:
         self.spec = spec
         self.remote = spec.remote
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -130,6 +170,7 @@ class Link:
         except OSError:
             pass
         self.mav = ml.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        install_signing(self.mav, signing_key, signing_clock, link_id)  # PX4: link id = its MAVLink instance
         self.peers: dict[tuple[str, int], float] = {}  # extra GCS peers heard, -> last heartbeat t
         # [next_due_s, interval_s, message name]; interval 0 = off
         self.streams: dict[str, list[float]] = {}
@@ -179,7 +220,8 @@ class MavlinkNode:
     def __init__(self, vehicle: VehicleLike, sysid: int, links: list[LinkSpec], datum: tuple[float, float, float],
                  clock: Callable[[], float] = time.monotonic, instance: int = 0, profile: str = "uav",
                  boat_autopilot: str = "ardupilot",
-                 noise: Callable[[], tuple[list[float], list[float]]] | None = None) -> None:
+                 noise: Callable[[], tuple[list[float], list[float]]] | None = None,
+                 security: NodeSecurity | None = None) -> None:
         if not 1 <= sysid <= 254:
             raise ValueError(f"system id must be in 1..254, got {sysid}")
         self.vehicle = vehicle
@@ -193,10 +235,16 @@ class MavlinkNode:
         self.datum = datum
         self.ltp = LocalTangentPlane(datum)
         self.uid = UID_PREFIX | ((instance & 0xFFFF) << 16) | sysid
+        self.security = security or NodeSecurity()
+        sec = self.security
+        sclock = sec.clock or process_clock()
+        if sec.gcs_address not in GCS_ADDRESS_MODES and not sec.gcs_address:
+            raise ValueError(f"gcs_address must be one of {GCS_ADDRESS_MODES} or a host, got {sec.gcs_address!r}")
+        self.verifier = Verifier(sec.key, sclock) if sec.key is not None else None
         self.links: list[Link] = []
         try:
-            for spec in links:
-                self.links.append(Link(spec, sysid, self.compid, self.t_boot))
+            for k, spec in enumerate(links):
+                self.links.append(Link(spec, sysid, self.compid, self.t_boot, sec.key, sclock, k))
         except OSError:
             self.close()
             raise
@@ -212,6 +260,7 @@ class MavlinkNode:
         self.last_setpoint_rx_t = -math.inf
         self._text_window_t = -math.inf
         self._texts_in_window = 0
+        self._security_seen: dict[tuple[str, tuple[str, int]], int] = {}
 
     # ---- bookkeeping ----------------------------------------------------------------------
     @property
@@ -230,8 +279,15 @@ class MavlinkNode:
     def time_boot_ms(self, now: float) -> int:
         return int(round((now - self.t_boot) * 1000.0)) & 0xFFFFFFFF  # nearest ms: step times are sums of dt
 
-    def _reject(self, kind: str, now: float) -> None:
+    def _reject(self, kind: str, now: float, addr: tuple[str, int] | None = None) -> None:
         self.counters[kind] += 1
+        if addr is not None:  # a security reject: the first of each kind from each address is logged
+            seen = self._security_seen
+            key = (kind, addr)
+            if key not in seen and len(seen) < 64:
+                seen[key] = 1
+                log.warning("sysid %d: refused a frame from %s:%d (%s)%s", self.sysid, addr[0], addr[1], kind,
+                            "" if kind == "foreign_source" else "; signing is on")
         if now - self._last_log_t >= LOG_EVERY_S:
             self._last_log_t = now
             log.warning("sysid %d: rejected input so far: %s", self.sysid,
@@ -292,6 +348,12 @@ class MavlinkNode:
             if isinstance(msg, ml.MAVLink_bad_data):
                 self._reject("bad_crc", now)
                 continue
+            ver = self.verifier
+            if ver is not None:
+                why = ver.check(frame)
+                if why is not None:
+                    self._reject(why, now, addr)
+                    continue
             self.counters["rx_frames"] += 1
             try:
                 self._handle(link, msg, addr, now)
@@ -312,6 +374,8 @@ class MavlinkNode:
         src = msg.get_srcSystem()
         if src == self.sysid and msg.get_srcComponent() == self.compid:
             return  # our own echo
+        if mid in GATED_IDS and self.security.binds and not self._from_gcs(link, msg, addr, now):
+            return
         if mid == ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             if msg.target_system != self.sysid:  # PX4 wants the exact system id here
                 self.counters["other_target"] += 1
@@ -349,6 +413,33 @@ class MavlinkNode:
             if msg.tc1 == 0:  # a request: answer with our boot clock in ns, as PX4 does
                 link.send(link.mav.timesync_encode(max(1, int((now - self.t_boot) * 1e9)), msg.ts1), addr)
         # everything else decoded fine but is not for us to act on (e.g. SYSTEM_TIME)
+
+    def _from_gcs(self, link: Link, msg: Any, addr: tuple[str, int], now: float) -> bool:
+        """A command/setpoint/write from the ground station this node is bound to (``NodeSecurity``);
+        anything else is counted as ``foreign_source`` (after the target check: a message for
+        another vehicle is ``other_target`` as always)."""
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.sysid) or tc not in (0, self.compid):
+            return True  # not for us: the handler counts it as other_target
+        sec = self.security
+        ok = (sec.gcs_sysid is None or msg.get_srcSystem() == sec.gcs_sysid) and \
+             (sec.gcs_compid is None or msg.get_srcComponent() == sec.gcs_compid)
+        if ok and sec.gcs_address != "any":
+            ok = addr == link.remote if sec.gcs_address == "remote" else addr[0] == sec.gcs_address
+        if not ok:
+            self._reject("foreign_source", now, addr)
+        return ok
+
+    @property
+    def security_counters(self) -> dict[str, int]:
+        """The security rejects (``SECURITY_KINDS``) and, with signing, the frames accepted
+        signed (``signed_ok``) and unsigned by PX4's exceptions (``unsigned_allowed``)."""
+        out = {k: self.counters[k] for k in SECURITY_KINDS}
+        if self.verifier is not None:
+            out["signed_ok"] = self.verifier.counts["signed_ok"]
+            out["unsigned_allowed"] = self.verifier.counts["unsigned_allowed"]
+        return out
 
     # ---- offboard -------------------------------------------------------------------------
     def _on_setpoint(self, msg: Any, now: float) -> None:

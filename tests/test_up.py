@@ -33,8 +33,9 @@ WALL_LIMIT_S = 100.0
 
 def _up(tmp_path: Path, link: str, port: int, fleet: str) -> tuple[subprocess.CompletedProcess, Path, float]:
     out = tmp_path / "run"
+    extra = ("--no-signing",) if link == "mavsdk" else ()  # MAVSDK cannot sign (docs/security.md)
     res, wall, left = run_up(out, port, fleet, "--link", link, "--time-limit", str(MISSION_LIMIT_S), "--no-figures",
-                             timeout_s=WALL_LIMIT_S + 20)
+                             *extra, timeout_s=WALL_LIMIT_S + 20)
     assert not left, (f"orphan processes survived cduuf up (exit {res.returncode}): {describe(left)}\n"
                       f"stderr tail: {res.stderr[-1500:]}")
     return res, out, wall
@@ -102,6 +103,19 @@ def test_up_flies_paper_sinusoid_end_to_end(tmp_path, link, port):
     assert (rec / "manifest.json").exists() and (rec / "fleet.mcap").stat().st_size > 1000
     if link == "pymavlink":
         assert (rec / "mavlink.tlog").stat().st_size > 10_000
+        # signed by default, with a key of the run's own, kept out of the recording; nothing refused
+        sec = s["security"]
+        assert sec["signing"] and sec["requested"], sec
+        key_file = out / sec["signing"]["key_file"]
+        assert key_file.stat().st_mode & 0o777 == 0o600 and (out / "private").stat().st_mode & 0o777 == 0o700
+        key_hex = key_file.read_text().strip()
+        for f in rec.iterdir():
+            data = f.read_bytes()
+            assert bytes.fromhex(key_hex) not in data and key_hex.encode() not in data, f
+        assert not any(sec["emulators_refused"].values()) and not any(sec["gcs_refused"].values()), sec
+        assert all(c["signed_ok"] > 100 for c in sec["emulators"].values()), sec
+    else:
+        assert s["security"]["signing"] is None
     for name in ("sitl", "gcs", "usv"):
         assert (out / "logs" / f"{name}.log").exists()
 

@@ -37,6 +37,14 @@ off by default; needs root or CAP_SYS_NICE).
     python tools/bench_gcs.py                       # paper-sinusoid 5 x 6 at the default rate
     python tools/bench_gcs.py --rate-hz 50 --json   # machine-readable
     python tools/bench_gcs.py --replay-ticks        # plus the controller re-timed in-process on the same ticks
+    python tools/bench_gcs.py --signing both        # unsigned, then MAVLink 2 signed, in one run: the difference
+
+``--signing on`` flies with MAVLink 2 signing (a fresh key; the emulators sign and check as
+PX4 with signing on and obey only the ground station, as ``cduuf up`` runs them); ``both``
+runs unsigned first and signed second, prints each, then the difference of every figure, and
+the per-call costs of the hot path's encoder and decoder with and without signing
+(docs/security.md); ``--pairs N`` repeats the pair N times, the order alternating, and adds
+the median difference over the pairs.
 """
 
 from __future__ import annotations
@@ -86,7 +94,7 @@ def _stop(p: subprocess.Popen) -> None:
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
         prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0,
-        pin: bool = True, spin: bool | None = None) -> dict:
+        pin: bool = True, spin: bool | None = None, signing: bool = False) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -101,8 +109,15 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     emulator_cpus = cpus_except(loop_cpu)
     if emulator_cpus is None:
         loop_cpu = None
+    key = None
+    sec_args: list[str] = []
+    if signing:  # as cduuf up runs the stack: a key of the run's own, emulators bound to the ground station
+        from cduuf_mav.signing import new_key_file
+
+        key = new_key_file(logs / "signing.key")
+        sec_args = ["--signing-key", str(key.path), "--gcs-sysid", "245", "--gcs-compid", "190", "--gcs-address", "remote"]
     sitl = _child(["sitl", "--scenario", scenario_name, "--api-remote-base", str(port), "--api-local-base", str(port + 20),
-                   "--gcs-port", "0", "--log-level", "WARNING"], logs / "sitl.log", emulator_cpus)
+                   "--gcs-port", "0", "--log-level", "WARNING", *sec_args], logs / "sitl.log", emulator_cpus)
     usv = None
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
                            zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
@@ -111,7 +126,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
                            prewarm=prewarm, tick_trigger=tick_trigger,
                            prewarm_gap_s=GcsSettings.prewarm_gap_s if prewarm_gap_s is None else prewarm_gap_s,
                            realtime_priority=rt_priority, loop_cpu=loop_cpu,
-                           trigger_spin=spin)  # fly the whole time limit
+                           trigger_spin=spin, signing_key=key)  # fly the whole time limit
     recorder = None
     if record:
         from cduuf_mav.recording import Recorder
@@ -171,6 +186,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
+        "signing": signing, "security": {str(u): c for u, c in outcome.security.items()},
         "scenario": scenario_name, "recording": record, "prewarm_on": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "spin": station.slot_spin, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
@@ -204,6 +220,80 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
     return res
 
 
+def hot_path_costs(n: int = 20000) -> dict[str, float]:
+    """Per-call cost (us, median of 5 batches of ``n``) of the setpoint encoder and the
+    LOCAL_POSITION_NED decoder, unsigned and signed (signing: the encoder's hash, the verifier's
+    hash and timestamp rules before the decode)."""
+    import secrets
+    import timeit
+
+    from pymavlink.dialects.v20 import common as ml
+
+    from cduuf_mav.signing import SigningClock, SigningKey, Verifier, install_signing
+    from cduuf_mav.vehicle_link.pymavlink_link import (
+        decode_local_position_ned,
+        encode_accel_setpoint,
+        encode_accel_setpoint_signed,
+    )
+
+    key = SigningKey(secrets.token_bytes(32))
+    clock = SigningClock()
+    mav = ml.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg = ml.MAVLink_local_position_ned_message(123456, 1.5, -2.5, -20.0, 0.1, 0.2, -0.3)
+    plain = msg.pack(mav)
+    install_signing(mav, key, SigningClock(), 0)
+    signed = [msg.pack(mav) for _ in range(5 * n + 10)]
+    it = iter(signed)
+    ver = Verifier(key, clock)
+
+    def verify_decode() -> object:
+        fr = next(it)
+        return ver.check(fr) or decode_local_position_ned(fr, True)
+
+    cases = {
+        "encode setpoint, unsigned": lambda: encode_accel_setpoint(1, 245, 190, 1, 1, 1000, 0.5, -0.5, 1.0),
+        "encode setpoint, signed": lambda: encode_accel_setpoint_signed(1, 245, 190, 1, 1, 1000, 0.5, -0.5, 1.0, key, 1,
+                                                                      clock.next()),
+        "decode LOCAL_POSITION_NED, unsigned": lambda: decode_local_position_ned(plain),
+        "verify + decode LOCAL_POSITION_NED, signed": verify_decode,
+    }
+    out = {}
+    for name, fn in cases.items():
+        out[name] = float(np.median([timeit.timeit(fn, number=n) / n * 1e6 for _ in range(5)]))
+    return out
+
+
+FIGURES = [("everything but the solver", "gcs_processing_excl_solver"), ("  of which snapshot + send", "gcs_own"),
+           ("arrival -> send excl. solver", "arrival_to_send_excl_solver"), ("  snapshot", "snapshot"),
+           ("  send setpoints", "send"), ("  wait (arrival -> tick start)", "wait"), ("    solver", "solver")]
+
+
+def print_pairs(offs: list[dict], ons: list[dict]) -> None:
+    """Over the pairs: the median of each figure's signed-minus-unsigned difference."""
+    print(f"\nover {len(ons)} pairs: median (min .. max) of signed minus unsigned, ms")
+    for label, key in FIGURES:
+        for stat in ("median", "p95"):
+            d = [on[key][stat] - off[key][stat] for off, on in zip(offs, ons) if off.get(key) and on.get(key)]
+            if d:
+                print(f"{label:<34}{stat:>7}{float(np.median(d)):>+9.3f}  ({min(d):+.3f} .. {max(d):+.3f})")
+
+
+def print_comparison(off: dict, on: dict, what: str = "") -> None:
+    from cduuf_mav.signing import NOT_REFUSED
+
+    print(f"\nsigned minus unsigned (ms; {what or 'one after the other'}; load {off['load']:.1f} / {on['load']:.1f})")
+    print(f"{'ms':<34}{'unsigned med':>13}{'signed med':>11}{'diff':>8}{'unsigned p95':>14}{'signed p95':>11}{'diff':>8}")
+    for label, key in FIGURES:
+        a, b = off.get(key), on.get(key)
+        if a and b:
+            print(f"{label:<34}{a['median']:>13.3f}{b['median']:>11.3f}{b['median'] - a['median']:>+8.3f}"
+                  f"{a['p95']:>14.3f}{b['p95']:>11.3f}{b['p95'] - a['p95']:>+8.3f}")
+    refused = {u: {k: v for k, v in c.items() if v and k not in NOT_REFUSED}
+               for u, c in on.get("security", {}).items()}
+    print(f"signed run: frames accepted signed per UAV {[c.get('signed_ok', 0) for c in on.get('security', {}).values()]}, "
+          f"refused {refused if any(refused.values()) else 'none'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="paper-sinusoid", help="scenario (default paper-sinusoid: 5 UAVs x 6 USVs)")
@@ -230,16 +320,47 @@ def main(argv: list[str] | None = None) -> int:
                     help="no CPU layout (default, as cduuf up: the loop thread on the last CPU, the emulators on the others)")
     ap.add_argument("--trigger-spin", choices=("auto", "on", "off"), default="auto",
                     help="poll without sleeping in the trigger's slot (auto, as the ground station: when the loop is pinned)")
+    ap.add_argument("--signing", choices=("off", "on", "both"), default="off",
+                    help="MAVLink 2 signing: off (default), on, or both (unsigned then signed, and the difference)")
+    ap.add_argument("--pairs", type=int, default=1, metavar="N",
+                    help="with --signing both: N pairs of runs, the order alternating (default 1)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
-    res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align, args.switch_interval,
-              args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger, args.replay_gap, args.rt_priority,
-              pin=not args.no_pin, spin={"auto": None, "on": True, "off": False}[args.trigger_spin])
+    if args.pairs < 1:
+        ap.error("--pairs must be >= 1")
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.signing]
+    if args.signing == "both":  # alternate the order, so a load that drifts over the runs does not favour one
+        modes = [m for k in range(args.pairs) for m in ([False, True] if k % 2 == 0 else [True, False])]
+    results = []
+    for signing in modes:
+        res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align,
+                  args.switch_interval, args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger,
+                  args.replay_gap, args.rt_priority, pin=not args.no_pin,
+                  spin={"auto": None, "on": True, "off": False}[args.trigger_spin], signing=signing)
+        results.append(res)
+        if not args.json:
+            report(res)
+    costs = hot_path_costs() if args.signing != "off" else None
+    offs = [r for r in results if not r["signing"]]
+    ons = [r for r in results if r["signing"]]
     if args.json:
-        print(json.dumps(res, indent=2))
+        doc: dict[str, Any] = results[0] if len(results) == 1 else {"unsigned": offs, "signed": ons}
+        if costs is not None:
+            doc = {**doc, "hot_path_us": costs}
+        print(json.dumps(doc, indent=2))
         return 0
+    for k, (off, on) in enumerate(zip(offs, ons)):
+        print_comparison(off, on, f"pair {k + 1} of {len(ons)}, {'unsigned' if k % 2 == 0 else 'signed'} first")
+    if len(ons) > 1:
+        print_pairs(offs, ons)
+    if costs is not None:
+        print("hot path per call (us, median of 5 x 20000): " + "; ".join(f"{k} {v:.2f}" for k, v in costs.items()))
+    return 0
+
+
+def report(res: dict) -> None:
     warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm_on"] else "off"
-    print(f"{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
+    print(f"{'SIGNED ' if res['signing'] else ''}{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
           f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}"
@@ -267,7 +388,6 @@ def main(argv: list[str] | None = None) -> int:
         v = res.get(key)
         if v is not None:
             print(f"{label:<34}{v['median']:>9.3f}{v['p95']:>9.3f}{v['max']:>9.3f}")
-    return 0
 
 
 if __name__ == "__main__":

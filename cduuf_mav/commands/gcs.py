@@ -124,6 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the keep-alive leaves the UAVs to their own failsafe after this long without us (default 10 s)")
     k.add_argument("--retake-interval", type=float, default=0.5, metavar="S",
                    help="ask a UAV out of offboard (its failsafe's Hold or Land) for offboard again this often (default 0.5 s; 0: never)")
+    sg = ap.add_argument_group("security (docs/security.md)")
+    sg.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="MAVLink 2 signing with the fleet's key (cduuf keys new FILE; mode 0600): every frame to the "
+                         "vehicles signed, only correctly signed frames from them accepted (default: unsigned). "
+                         "pymavlink link only: MAVSDK cannot sign")
     ap.add_argument("--events", choices=("text", "json"), default="text",
                     help="text lines on stderr (default) or JSON lines on stdout")
     add_zenoh_arguments(ap)
@@ -166,6 +171,20 @@ class _Printer:
                 print(f"gcs: {kind} {json.dumps(rest, default=str)}", file=sys.stderr, flush=True)
 
 
+def security_line(security: dict[int, dict[str, int]], key: Any) -> str:
+    """One line: signing on or off, and the frames the vehicle links refused, by reason."""
+    from cduuf_mav.signing import NOT_REFUSED
+
+    total: dict[str, int] = {}
+    for c in security.values():
+        for k, v in c.items():
+            if k not in NOT_REFUSED:  # accepted, or start-up telemetry
+                total[k] = total.get(k, 0) + v
+    refused = ", ".join(f"{k} {v}" for k, v in sorted(total.items()) if v) or "none"
+    mode = "unsigned" if key is None else f"MAVLink 2 signing on (key id {key.key_id})"
+    return f"security: {mode}; frames refused by the vehicle links: {refused}"
+
+
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf gcs``; returns the exit status (2 on bad input, 1 on a failure
     or a failed mission (:mod:`cduuf_mav.gcs.verdict`), 130 when stopped)."""
@@ -184,9 +203,21 @@ def main(argv: list[str]) -> int:
     from cduuf_mav.gcs.verdict import mission_verdict
     from cduuf_mav.results import format_summary, summarize, write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
+    from cduuf_mav.signing import SigningKeyError, load_key
     from cduuf_mav.usv_schema import check_fleet
     from cduuf_mav.zenoh_config import ZenohConfigError, options_from_args
 
+    signing_key = None
+    try:
+        if args.signing_key is not None:
+            if args.link != "pymavlink":
+                from cduuf_mav.gcs.station import MAVSDK_NO_SIGNING
+
+                raise ValueError(f"--signing-key with --link {args.link}: {MAVSDK_NO_SIGNING}")
+            signing_key = load_key(args.signing_key)
+    except (SigningKeyError, ValueError) as exc:
+        print(f"cduuf gcs: {exc}", file=sys.stderr)
+        return 2
     try:
         if (args.scenario is None) == (args.uavs is None or args.usvs is None):
             raise ValueError("give either --scenario NAME, or --uavs N and --usvs M")
@@ -220,6 +251,7 @@ def main(argv: list[str]) -> int:
         realtime_priority=max(0, min(99, args.rt_priority)), loop_cpu=args.loop_cpu,
         keepalive=not args.no_keepalive, keepalive_give_up_s=args.keepalive_give_up,
         retake_interval_s=max(0.0, args.retake_interval),
+        signing_key=signing_key,
     )
     printer = _Printer(args.events)
     recorder = None
@@ -229,7 +261,8 @@ def main(argv: list[str]) -> int:
         try:
             recorder = Recorder(out / "recording", scenario.name, config, feature_rules=scenario.feature_rules,
                                 source="gcs", extra={"link": args.link, "rate_hz": args.rate_hz,
-                                                     "api_port_base": args.api_port_base, "fleet": args.fleet})
+                                                     "api_port_base": args.api_port_base, "fleet": args.fleet,
+                                                     "signing": None if signing_key is None else {"key_id": signing_key.key_id}})
         except RecordingError as exc:
             print(f"cduuf gcs: {exc}", file=sys.stderr)
             return 2
@@ -277,7 +310,7 @@ def main(argv: list[str]) -> int:
     paths = write_run(out, traj, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
                       title=f"{scenario.name} over {args.link}")
     write_vehicles_csv(Path(out) / "vehicles.csv", station.uav_ids, outcome.vehicle_rows)
-    text = format_summary(summary) + "\n" + verdict.line
+    text = format_summary(summary) + "\n" + verdict.line + "\n" + security_line(outcome.security, signing_key)
     tds = outcome.touchdowns
     td_line = "touchdowns: " + ("  ".join(f"UAV{u}->USV{tds[u].usv_id} at {tds[u].t_s:.2f} s" for u in sorted(tds)) or "none")
     if args.events == "json":

@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --live: where to send (default 127.0.0.1:14550)")
     ap.add_argument("--exclude-sysid", type=int, action="append", default=[], metavar="N",
                     help="with --live: do not send frames from system N (repeatable; e.g. 245, the recording GCS)")
+    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="with --live: sign every frame afresh with the fleet's key as it is sent (docs/security.md; "
+                         "default: as recorded, which a signing receiver refuses as replayed)")
     return ap
 
 
@@ -64,10 +67,12 @@ def _live(args: argparse.Namespace, stop: threading.Event) -> int:
     from cduuf_mav.recording.manifest import MANIFEST, TLOG, read_manifest
     from cduuf_mav.recording.tlog import read_tlog
     from cduuf_mav.replay.live import emit_live, parse_hostport
+    from cduuf_mav.signing import SigningKeyError, load_key
 
     try:
         host, port = parse_hostport(args.udp)
-    except ValueError as exc:
+        key = None if args.signing_key is None else load_key(args.signing_key)
+    except (ValueError, SigningKeyError) as exc:
         print(f"cduuf replay: {exc}", file=sys.stderr)
         return 2
     p = Path(args.recording)
@@ -83,10 +88,12 @@ def _live(args: argparse.Namespace, stop: threading.Event) -> int:
         print(f"cduuf replay: {'warning: ' if not damaged else ''}{tl.summary()}", file=sys.stderr)
     speed = 0.0 if args.as_fast_as_possible else (1.0 if args.speed is None else args.speed)
     print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
-          f"at {'max' if speed <= 0 else f'{speed:g}x'} pace", flush=True)
-    st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid))
+          f"at {'max' if speed <= 0 else f'{speed:g}x'} pace"
+          f"{'' if key is None else f', signed afresh (key id {key.key_id})'}", flush=True)
+    st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid), signing_key=key)
     print(f"sent {st.frames_sent} frames ({st.bytes_sent} bytes) in {st.wall_time_s:.1f} s"
-          f"{', interrupted' if st.interrupted else ''}; send errors {st.send_errors}, max lag {st.max_lag_s * 1e3:.1f} ms")
+          f"{', interrupted' if st.interrupted else ''}; send errors {st.send_errors}, max lag {st.max_lag_s * 1e3:.1f} ms"
+          + ("" if key is None else f"; signed {st.signed}, not signable (MAVLink 1 / unknown message) {st.unsignable}"))
     if st.interrupted:
         return 130
     return 3 if damaged else 0

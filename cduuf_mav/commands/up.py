@@ -18,6 +18,13 @@ run the minimum inter-UAV distance over the mission on that truth goes into summ
 (``truth``) and the verdict (``verdict``, ``basis: truth``; the ground station's own, on what it
 measured, is kept as ``verdict_gcs``) is the ground station's rules with that distance.
 
+Security (docs/security.md): every run is MAVLink 2 signed by default with a key made for it
+(``<run folder>/private/signing.key``, mode 0600, in a folder of mode 0700, never in the
+recording; ``--signing-key FILE`` uses yours, ``--no-signing`` flies unsigned), and the UAV
+emulators obey only the ground station (system 245, component 190, from its own ports). The
+MAVSDK link cannot sign: ``--link mavsdk`` needs ``--no-signing``. The emulators' refused
+frames (``sitl_stats.json``) and the ground station's go into summary.json (``security``).
+
 ``--faults FILE`` (docs/faults.md) puts the fault-injection proxies (``cduuf faults``) between
 the processes (every UAV's MAVLink link, the USVs' Zenoh connection) and applies the profile's
 process faults (stop, kill, restart at a mission time); their counters go to ``faults.json``.
@@ -74,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-pin", action="store_true",
                     help="do not give the ground station's control loop a CPU of its own (default on >= 2 CPUs: "
                          "the loop thread on the last CPU, the emulators on the others; docs/gcs.md)")
+    sg = ap.add_argument_group("security (docs/security.md)")
+    sg.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="sign with this key file (mode 0600; cduuf keys new FILE) instead of a new key made for the run")
+    sg.add_argument("--no-signing", action="store_true",
+                    help="fly unsigned (default: MAVLink 2 signing with a per-run key); needed for --link mavsdk, "
+                         "which cannot sign")
     f = ap.add_argument_group("fault injection (docs/faults.md)")
     f.add_argument("--faults", default=None, metavar="NAME|FILE",
                    help="fault profile (TOML file, or a packaged name such as loss20-delay50): proxies on every "
@@ -187,6 +200,64 @@ class _StartFailed(Exception):
 TRUTH_UAV = "truth_uav.csv"
 TRUTH_USV = "truth_usv.csv"
 FAULTS_JSON = "faults.json"
+SITL_STATS = "sitl_stats.json"
+PRIVATE_DIR = "private"
+KEY_FILE = "signing.key"
+GCS_SYSID, GCS_COMPID = 245, 190
+"""The ground station's MAVLink identity (``PymavlinkLink``'s source), which the emulators obey."""
+
+
+def make_run_key(out: Path) -> Any:
+    """A new signing key for this run: ``out/private/signing.key`` (folder 0700, file 0600;
+    a previous run's key in the same folder is replaced). Returns the SigningKey."""
+    from cduuf_mav.signing import new_key_file
+
+    priv = out / PRIVATE_DIR
+    priv.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(priv, 0o700)
+    return new_key_file(priv / KEY_FILE, force=True)
+
+
+def add_security(out: Path, key: Any, signing_requested: bool) -> str:
+    """summary.json's ``security``: signing, binding, the frames refused by the emulators
+    (``sitl_stats.json``) and by the ground station's links, by reason. Returns one line."""
+    from cduuf_mav.results import write_summary_json
+    from cduuf_mav.signing import NOT_REFUSED
+
+    summ = json.loads((out / "summary.json").read_text())
+    try:
+        emus = json.loads((out / SITL_STATS).read_text()).get("uavs", {})
+    except (OSError, ValueError):
+        emus = None
+    emu = {u: d.get("security", {}) for u, d in (emus or {}).items()}
+    gcs = (summ.get("gcs") or {}).get("security") or {}
+
+    def refused(per: dict[str, dict[str, int]]) -> dict[str, int]:
+        tot: dict[str, int] = {}
+        for c in per.values():
+            for k, v in c.items():
+                if k not in NOT_REFUSED:  # accepted, or start-up telemetry
+                    tot[k] = tot.get(k, 0) + int(v)
+        return {k: v for k, v in sorted(tot.items())}
+
+    emu_refused = refused(emu) if emus is not None else None
+    gcs_refused = refused(gcs)
+    sec: dict[str, Any] = {"signing": None if key is None else {"key_id": key.key_id, "key_file": f"{PRIVATE_DIR}/{KEY_FILE}"},
+           "requested": signing_requested,
+           "binding": {"gcs_sysid": GCS_SYSID, "gcs_compid": GCS_COMPID, "gcs_address": "remote"},
+           "emulators": emu if emus is not None else None, "emulators_refused": emu_refused,
+           "gcs": gcs, "gcs_refused": gcs_refused}
+    summ["security"] = sec
+    write_summary_json(out / "summary.json", summ)
+
+    def fmt(d: dict[str, int] | None) -> str:
+        if d is None:
+            return "unknown (no sitl_stats.json)"
+        return ", ".join(f"{k} {v}" for k, v in d.items() if v) or "none"
+
+    mode = "unsigned" if key is None else f"MAVLink 2 signing on (key id {key.key_id})"
+    return (f"security: {mode}; frames refused by the emulators: {fmt(emu_refused)}; "
+            f"by the ground station: {fmt(gcs_refused)}")
 
 
 def _read_ready(child: Child, timeout_s: float) -> dict[str, Any] | None:
@@ -385,6 +456,18 @@ def main(argv: list[str]) -> int:
             _check_free(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM, args.zenoh_port, f"Zenoh ({proto})")
         if profile is not None and "tcp" not in args.zenoh_transport:
             raise ValueError("--faults proxies the USVs' Zenoh link over TCP: use --zenoh-transport tcp+udp or tcp")
+        if args.link == "mavsdk" and not args.no_signing:
+            from cduuf_mav.gcs.station import MAVSDK_NO_SIGNING
+
+            raise ValueError(f"--link mavsdk: {MAVSDK_NO_SIGNING}. cduuf up signs by default: pass --no-signing "
+                             "to fly MAVSDK unsigned")
+        if args.no_signing and args.signing_key is not None:
+            raise ValueError("--signing-key and --no-signing contradict each other")
+        key = None
+        if args.signing_key is not None:
+            from cduuf_mav.signing import load_key
+
+            key = load_key(args.signing_key)  # SigningKeyError: a ValueError saying what is wrong
     except (ScenarioError, ValueError) as exc:
         print(f"cduuf up: {exc}", file=sys.stderr)
         return 2
@@ -392,10 +475,13 @@ def main(argv: list[str]) -> int:
     logs = out / "logs"
     try:
         logs.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"cduuf up: cannot create {out}: {exc.strerror}", file=sys.stderr)
+        if key is None and not args.no_signing:
+            key = make_run_key(out)
+    except (OSError, ValueError) as exc:
+        print(f"cduuf up: cannot create {out}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
         return 2
-    for name in (TRUTH_UAV, TRUTH_USV, FAULTS_JSON):  # the writers append: not onto a previous run's
+    key_path = None if key is None else str(key.path)
+    for name in (TRUTH_UAV, TRUTH_USV, FAULTS_JSON, SITL_STATS):  # the writers append: not onto a previous run's
         (out / name).unlink(missing_ok=True)
     py = [sys.executable, "-m", "cduuf_mav.cli"]
     zen_eps = loopback_endpoints(args.zenoh_transport, args.zenoh_port)  # --zenoh-transport
@@ -404,7 +490,8 @@ def main(argv: list[str]) -> int:
     seed = [] if args.seed is None else ["--seed", str(args.seed)]
     sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-remote-base", str(fault_base if profile else args.api_port_base),
                       "--api-local-base", str(args.api_local_base), "--gcs-port", str(args.qgc_port or 0),
-                      "--truth", str(out / TRUTH_UAV)]
+                      "--truth", str(out / TRUTH_UAV), "--stats", str(out / SITL_STATS),
+                      "--gcs-sysid", str(GCS_SYSID), "--gcs-compid", str(GCS_COMPID), "--gcs-address", "remote"]
     faults_argv = py + ["faults", "--profile", str(args.faults), "--uavs", str(n_uav), "--listen-base", str(fault_base),
                         "--gcs-base", str(args.api_port_base), "--emulator-base", str(args.api_local_base),
                         "--zenoh-upstream", str(args.zenoh_port), "--out", str(out / FAULTS_JSON),
@@ -414,6 +501,9 @@ def main(argv: list[str]) -> int:
     gcs_argv = py + ["gcs", *sc_arg, "--out", str(out), "--events", "json", "--link", args.link,
                      "--rate-hz", str(args.rate_hz), "--api-port-base", str(args.api_port_base), "--fleet", args.fleet,
                      *[x for ep in zen_eps for x in ("--zenoh-listen", ep, "--zenoh-connect", ep)]]
+    if key_path is not None:  # the path, never the key: command lines are readable by every local user
+        sitl_argv += ["--signing-key", key_path]
+        gcs_argv += ["--signing-key", key_path]
     for opt, val in (("--config", args.config), ("--time-limit", args.time_limit), ("--touchdown-error", args.touchdown_error)):
         if val is not None:
             gcs_argv += [opt, str(val)]
@@ -584,11 +674,16 @@ def main(argv: list[str]) -> int:
             signal.signal(s, h)
     final = None
     truth_line = None
+    security_text = None
     if summary_text is not None:
         try:
             truth_line, final = judge_on_truth(out, scenario, epoch, profile, fault_events)
         except (OSError, ValueError) as exc:  # an unreadable run folder: the run cannot be judged
             truth_line, final = f"truth: cannot judge the run ({exc})", None
+        try:
+            security_text = add_security(out, key, not args.no_signing)
+        except (OSError, ValueError) as exc:
+            security_text = f"security: cannot report ({exc})"
         if status != 130:
             # the ground station's exit code says what it believed (1: a failed verdict on what it
             # measured); the run's verdict is its rules on the emulators' truth
@@ -598,6 +693,8 @@ def main(argv: list[str]) -> int:
         print(summary_text)
         if truth_line:
             print(truth_line)
+        if security_text:
+            print(security_text)
         if final is not None:
             print(f"verdict on the emulators' truth: {final.line}")
         print(f"run folder: {out}")

@@ -24,6 +24,12 @@ source address and port), at ``rate_hz``:
 This is open loop (no telemetry is read here): the braking plan is the one the controller's own
 last-resort fallback uses, started from the state the ground station last knew. Feed messages
 are fixed-size structs over a Unix datagram socketpair; a malformed one is ignored.
+
+With MAVLink signing on (docs/security.md) its setpoints are signed with the ground station's
+key, on a link id of its own (``LINK_ID_KEEPALIVE``: a stream of its own at the vehicle, so its
+timestamps, from this process's clock, never have to interleave with the ground station's).
+The key reaches it as the first datagram on the feed socketpair, never on its command line
+(which every local user can read in /proc).
 """
 
 from __future__ import annotations
@@ -40,14 +46,18 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from cduuf_mav.signing import SigningKey
 
 DEFAULT_RATE_HZ = 50.0
 DEFAULT_GIVE_UP_S = 10.0
 _HEAD = struct.Struct("<4sdI")  # magic, CLOCK_MONOTONIC stamp (s), number of UAVs
 _UAV = struct.Struct("<B6dd")  # controlled, v ENU (m/s), a ENU (m/s^2), xi (m/s^2)
-_MAGIC_FEED, _MAGIC_BYE = b"KAF1", b"KAB1"
+_MAGIC_FEED, _MAGIC_BYE, _MAGIC_KEY = b"KAF1", b"KAB1", b"KAK1"
 
 
 @dataclass(frozen=True)
@@ -114,16 +124,23 @@ class BrakePlan:
         return out
 
 
-def _send_all(endpoints: Sequence[Endpoint], socks: dict[int, socket.socket], accel: np.ndarray, seq: int) -> int:
+def _send_all(endpoints: Sequence[Endpoint], socks: dict[int, socket.socket], accel: np.ndarray, seq: int,
+              key: SigningKey | None = None, link_id: int = 2) -> int:
     from cduuf_mav.frames import enu_to_ned_scalar  # imported before serving (main): no import delay here
-    from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint
+    from cduuf_mav.signing import process_clock
+    from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint, encode_accel_setpoint_signed
 
     boot_ms = int(time.monotonic() * 1000.0)
+    clock = process_clock()
     for ep, a in zip(endpoints, accel):
         if not np.isfinite(a).all():
             continue
         n, e, d = enu_to_ned_scalar(float(a[0]), float(a[1]), float(a[2]))
-        frame = encode_accel_setpoint(seq, ep.src[0], ep.src[1], ep.sysid, ep.compid, boot_ms, n, e, d)
+        if key is None:
+            frame = encode_accel_setpoint(seq, ep.src[0], ep.src[1], ep.sysid, ep.compid, boot_ms, n, e, d)
+        else:
+            frame = encode_accel_setpoint_signed(seq, ep.src[0], ep.src[1], ep.sysid, ep.compid, boot_ms, n, e, d,
+                                                 key, link_id, clock.next())
         seq = (seq + 1) & 0xFF
         try:
             socks[ep.fd].sendto(frame, ep.addr)
@@ -133,9 +150,10 @@ def _send_all(endpoints: Sequence[Endpoint], socks: dict[int, socket.socket], ac
 
 
 def serve(feed: socket.socket, endpoints: Sequence[Endpoint], silence_s: float, rate_hz: float = DEFAULT_RATE_HZ,
-          give_up_s: float = DEFAULT_GIVE_UP_S) -> dict[str, int]:
+          give_up_s: float = DEFAULT_GIVE_UP_S, key: SigningKey | None = None, link_id: int = 2) -> dict[str, int]:
     """The keep-alive loop (see the module docstring) until goodbye, or the feed closed and the
-    take-over given up. Returns counters: feeds, takeovers, setpoints sent, bad messages."""
+    take-over given up. Returns counters: feeds, takeovers, setpoints sent, bad messages.
+    ``key``: sign the setpoints with it, on ``link_id``."""
     socks = {fd: socket.socket(fileno=fd) for fd in {e.fd for e in endpoints}}
     counts = {"feeds": 0, "takeovers": 0, "setpoints": 0, "bad": 0}
     last: tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -185,7 +203,7 @@ def serve(feed: socket.socket, endpoints: Sequence[Endpoint], silence_s: float, 
                 counts["takeovers"] += 1
                 next_send = now
             if plan is not None and now >= next_send:
-                seq = _send_all(endpoints, socks, plan.step(now), seq)
+                seq = _send_all(endpoints, socks, plan.step(now), seq, key, link_id)
                 counts["setpoints"] += int(plan.controlled.sum())
                 next_send = now + period
                 if closed and plan.stopped():
@@ -201,13 +219,18 @@ class KeepAlive:
     feeds it after every tick. Never raises from :meth:`feed` or :meth:`close`."""
 
     def __init__(self, endpoints: Sequence[Endpoint], silence_s: float, rate_hz: float = DEFAULT_RATE_HZ,
-                 give_up_s: float = DEFAULT_GIVE_UP_S) -> None:
+                 give_up_s: float = DEFAULT_GIVE_UP_S, signing_key: SigningKey | None = None) -> None:
+        from cduuf_mav.signing import LINK_ID_KEEPALIVE
+
         self.endpoints = list(endpoints)
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
         fds = sorted({ep.fd for ep in self.endpoints})
         spec = {"feed": theirs.fileno(), "silence_s": silence_s, "rate_hz": rate_hz, "give_up_s": give_up_s,
+                "signing": signing_key is not None, "link_id": LINK_ID_KEEPALIVE,
                 "endpoints": [{"fd": ep.fd, "addr": list(ep.addr), "sysid": ep.sysid, "compid": ep.compid,
                                "src": list(ep.src)} for ep in self.endpoints]}
+        if signing_key is not None:  # the first datagram the child reads: the key, never on its command line
+            ours.send(_MAGIC_KEY + signing_key.secret)
         try:  # its report (one line, on a take-over) goes to our stderr
             self.proc = subprocess.Popen([sys.executable, "-m", "cduuf_mav.gcs.keepalive", json.dumps(spec)],
                                          pass_fds=[theirs.fileno(), *fds], stdin=subprocess.DEVNULL,
@@ -247,6 +270,25 @@ def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _read_key(feed: socket.socket, timeout_s: float = 5.0) -> SigningKey | None:
+    """The signing key the ground station sent as the feed's first datagram (None if not)."""
+    from cduuf_mav.signing import SigningKey, SigningKeyError
+
+    feed.settimeout(timeout_s)
+    try:
+        data = feed.recv(256)
+    except OSError:
+        return None
+    finally:
+        feed.settimeout(None)
+    if data[:4] != _MAGIC_KEY:
+        return None
+    try:
+        return SigningKey(data[4:])
+    except SigningKeyError:
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="setpoint keep-alive (started by cduuf gcs, not by hand)")
     ap.add_argument("spec", help="JSON: feed fd, silence_s, rate_hz, give_up_s, endpoints")
@@ -258,7 +300,14 @@ def main(argv: list[str] | None = None) -> int:
     eps = [Endpoint(int(e["fd"]), (str(e["addr"][0]), int(e["addr"][1])), int(e["sysid"]), int(e["compid"]),
                     (int(e["src"][0]), int(e["src"][1]))) for e in spec["endpoints"]]
     feed = socket.socket(fileno=int(spec["feed"]))
-    counts = serve(feed, eps, float(spec["silence_s"]), float(spec["rate_hz"]), float(spec["give_up_s"]))
+    key = None
+    if spec.get("signing"):
+        key = _read_key(feed)
+        if key is None:
+            print("keep-alive: signing on but no key on the feed: not started", file=sys.stderr, flush=True)
+            os._exit(2)
+    counts = serve(feed, eps, float(spec["silence_s"]), float(spec["rate_hz"]), float(spec["give_up_s"]), key,
+                   int(spec.get("link_id", 2)))
     if counts["takeovers"]:
         print(f"keep-alive: took over {counts['takeovers']} time(s), sent {counts['setpoints']} setpoints "
               f"({counts['feeds']} feeds, {counts['bad']} malformed)", file=sys.stderr, flush=True)

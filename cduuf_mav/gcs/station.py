@@ -153,6 +153,9 @@ class GcsSettings:
     """A UAV heard, armed and out of offboard (its own failsafe put it in Hold or Land: e.g. after
     a ground-station stall longer than COM_OF_LOSS_T) and not down on a deck is asked for offboard
     again every this many seconds, the setpoint stream kept going (PX4's rule). 0: never."""
+    signing_key: Any = None
+    """A :class:`cduuf_mav.signing.SigningKey`: MAVLink 2 signing on every vehicle link (and the
+    keep-alive's setpoints); None: unsigned. The MAVSDK link cannot sign (refused)."""
 
 
 @dataclass
@@ -196,6 +199,9 @@ class RunOutcome:
     """the configuration's ``sampling_margin_scale`` the run used."""
     retakes: dict[int, int] = field(default_factory=dict)
     """per UAV id: times it came back into offboard after the ground station asked (re-taken)."""
+    security: dict[int, dict[str, int]] = field(default_factory=dict)
+    """per UAV id: frames its link refused (binding, signature; ``security_counters``) and
+    accepted signed, up to the end of the mission (landing commands included)."""
 
 
 @dataclass
@@ -254,15 +260,24 @@ def burst_complete(links: Sequence[VehicleLink], opens: float, deadline: float) 
     return True
 
 
+MAVSDK_NO_SIGNING = ("the MAVSDK link cannot sign: MAVSDK 4.x has no MAVLink 2 signing (no key, no signed sends), "
+                     "so a signing vehicle would ignore every command and setpoint of it; fly the pymavlink link, "
+                     "or fly unsigned (no --signing-key; cduuf up --no-signing)")
+
+
 def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
-              frame_hook: Any = None, hub: Any = None) -> VehicleLink:
+              frame_hook: Any = None, hub: Any = None, signing_key: Any = None) -> VehicleLink:
     """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
-    ``host:port``; pymavlink links share ``hub`` (a :class:`~cduuf_mav.vehicle_link.hub.LinkHub`)."""
+    ``host:port``; pymavlink links share ``hub`` (a :class:`~cduuf_mav.vehicle_link.hub.LinkHub`).
+    ``signing_key``: MAVLink 2 signing (pymavlink only; GcsError for MAVSDK)."""
     if kind == "pymavlink":
         from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
 
-        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook, hub=hub)
+        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook, hub=hub,
+                             signing_key=signing_key)
     if kind == "mavsdk":
+        if signing_key is not None:
+            raise GcsError(MAVSDK_NO_SIGNING)
         from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
 
         return MavsdkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2)
@@ -311,6 +326,8 @@ class GroundStation:
             raise GcsError(f"unknown link {settings.link!r}: use one of {LINKS}")
         if not 1.0 <= settings.rate_hz <= 500.0:
             raise GcsError(f"rate must be within 1..500 Hz, got {settings.rate_hz}")
+        if settings.signing_key is not None and settings.link != "pymavlink":
+            raise GcsError(MAVSDK_NO_SIGNING)
         if settings.tick_trigger not in TICK_TRIGGERS:
             raise GcsError(f"unknown tick trigger {settings.tick_trigger!r}: use one of {TICK_TRIGGERS}")
         slot = settings.trigger_early_s + settings.trigger_late_s
@@ -379,7 +396,8 @@ class GroundStation:
 
             self.hub = LinkHub()
         self.links = [
-            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook, self.hub)
+            make_link(s.link, uid, s.api_port_base + uid - 1, s.host, float(self.uav_limits[uid - 1]), hook, self.hub,
+                      s.signing_key)
             for uid in self.uav_ids
         ]
         self._emit("connecting", link=s.link, ports=[s.api_port_base + k for k in range(self.n_uav)])
@@ -409,7 +427,7 @@ class GroundStation:
             log.warning("keep-alive not started: a vehicle address is unknown")
             return
         silence = s.keepalive_silence_periods / s.rate_hz
-        self.keepalive = KeepAlive(known, silence_s=silence, give_up_s=s.keepalive_give_up_s)
+        self.keepalive = KeepAlive(known, silence_s=silence, give_up_s=s.keepalive_give_up_s, signing_key=s.signing_key)
         for ln in self.links:
             ln.keepalive_yield_after_s = silence  # type: ignore[attr-defined]
 
@@ -739,7 +757,16 @@ class GroundStation:
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
                           fallback_counts, sorted(lost_ever), len(timings), vehicle_rows,
-                          0 if hub is None else hub.stall_pumps, margin_scale, retakes)
+                          0 if hub is None else hub.stall_pumps, margin_scale, retakes, self.security_report())
+
+    def security_report(self) -> dict[int, dict[str, int]]:
+        """Per UAV id: its link's refused and accepted frames (pymavlink links; {} otherwise)."""
+        out = {}
+        for ln in self.links:
+            fn = getattr(ln, "security_counters", None)
+            if fn is not None:
+                out[ln.uav_id] = dict(fn())
+        return out
 
     def _gone(self, i: int) -> bool:
         """UAV index ``i`` cannot be re-taken: its link is dead or it is disarmed."""
@@ -790,9 +817,13 @@ class GroundStation:
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
                                      self.settings.stale, period, margin_scale, self._lead_s)
             self.controller.prewarm(snap)
-            from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint
+            from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint, encode_accel_setpoint_signed
 
-            encode_accel_setpoint(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0)
+            key = self.settings.signing_key
+            if key is None:
+                encode_accel_setpoint(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0)
+            else:  # the signed encoder (its hash) warmed too; timestamp 0: nothing is sent, no timestamp used up
+                encode_accel_setpoint_signed(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0, key, 1, 0)
         except Exception as exc:  # noqa: BLE001 - warming is optional, never fatal
             log.debug("prewarm skipped: %s", exc)
 
@@ -910,6 +941,8 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "max_lost_margin_m": {str(u): float(max((r[3][k] for r in outcome.vehicle_rows), default=0.0))
                                   for k, u in enumerate(uav_ids)},
             "stall_pumps": outcome.stall_pumps,
+            "signing": None if settings.signing_key is None else {"key_id": settings.signing_key.key_id},
+            "security": {str(u): c for u, c in sorted(outcome.security.items())},
             "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
                                 "hold_s": settings.touchdown.hold_s},
         }

@@ -4,6 +4,13 @@ MAVProxy, another ``cduuf`` process) can watch a past run.
 Every frame is sent as its own datagram to ``host:port`` (default 127.0.0.1:14550, where QGC and
 MAVProxy listen), at ``speed`` times the recorded pace on the reader's monotone time base
 (clock jumps removed, so a jump does not stall the replay).
+
+With a signing key (docs/security.md) every MAVLink 2 frame is signed afresh as it is sent (its
+recorded signature, if any, replaced; link id ``LINK_ID_REPLAY``, timestamps from this
+process's clock), so a ground station with the fleet's key accepts the replay as a live stream;
+without one, frames go out as recorded, and a signing receiver refuses the recorded signed ones
+as replayed or too old (what the timestamp rules are for). MAVLink 1 frames and messages
+outside the dialect cannot be re-signed: they are skipped and counted (``unsignable``).
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from cduuf_mav.recording.tlog import TlogReadResult, read_tlog
 
@@ -26,6 +34,8 @@ class LiveStats:
     recorded_s: float = 0.0
     max_lag_s: float = 0.0
     interrupted: bool = False
+    signed: int = 0
+    unsignable: int = 0
 
 
 def parse_hostport(text: str, default_port: int = 14550) -> tuple[str, int]:
@@ -52,13 +62,17 @@ def emit_live(
     stop: threading.Event | None = None,
     start_offset_s: float = 0.0,
     exclude_sysids: frozenset[int] | set[int] = frozenset(),
+    signing_key: Any = None,
 ) -> LiveStats:
     """Send every frame of ``source`` (a ``.tlog`` path or a read result) to ``host:port``.
 
     ``speed``: multiple of recorded pace (<= 0 or inf: as fast as possible). ``stop``: set it to
     end early (the stats say ``interrupted``). A KeyboardInterrupt also ends it cleanly.
     ``exclude_sysids``: frames from these systems are not sent (e.g. the recording ground
-    station's own, 245, when another ground station watches)."""
+    station's own, 245, when another ground station watches). ``signing_key``: a
+    :class:`~cduuf_mav.signing.SigningKey` to sign every frame with as it is sent."""
+    from cduuf_mav.signing import LINK_ID_REPLAY, crc_extra, process_clock, sign_frame
+
     tl = source if isinstance(source, TlogReadResult) else read_tlog(source)
     st = LiveStats()
     frames = [f for f in tl.frames if f.header.sysid not in exclude_sysids] if exclude_sysids else tl.frames
@@ -67,6 +81,7 @@ def emit_live(
     st.recorded_s = tl.duration_s
     paced = speed > 0 and speed != float("inf")
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    clock = process_clock()
     t0_rec = frames[0].t_mono_us * 1e-6 + start_offset_s
     t0 = time.monotonic()
     try:
@@ -90,10 +105,18 @@ def emit_live(
             elif stop is not None and stop.is_set():
                 st.interrupted = True
                 return st
+            data = f.data
+            if signing_key is not None:
+                extra = crc_extra(f.header.msgid) if data[:1] == b"\xfd" else None
+                if extra is None:
+                    st.unsignable += 1
+                    continue
+                data = sign_frame(data, signing_key, LINK_ID_REPLAY, clock.next(), extra)
+                st.signed += 1
             try:
-                sock.sendto(f.data, (host, port))
+                sock.sendto(data, (host, port))
                 st.frames_sent += 1
-                st.bytes_sent += len(f.data)
+                st.bytes_sent += len(data)
             except OSError:
                 st.send_errors += 1
     except KeyboardInterrupt:

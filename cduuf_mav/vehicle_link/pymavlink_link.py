@@ -25,11 +25,22 @@ Setpoints are encoded without building a pymavlink message: one struct pack of t
 SET_POSITION_TARGET_LOCAL_NED payload, the MAVLink 2 header and the CRC-16/MCRF4XX computed in C
 (:func:`mavlink_crc`, equal to pymavlink's ``x25crc``; tested byte for byte against pymavlink's
 encoder).
+
+Signing and binding (docs/security.md): given a :class:`~cduuf_mav.signing.SigningKey`, every
+frame this link sends is signed (pymavlink's packer with its timestamp on the process's
+:class:`~cduuf_mav.signing.SigningClock`; the setpoint encoder's signed variant
+:func:`encode_accel_setpoint_signed`), and every frame received is checked
+(:class:`~cduuf_mav.signing.Verifier`: signature, per-stream timestamps) before anything reads
+it, the fast LOCAL_POSITION_NED decoder included. With or without a key, the link binds to the
+vehicle on its first heartbeat from the vehicle's system id: from then on datagrams from any
+other address, and frames from any other system id, are dropped and counted
+(``security_counters``); before it, nothing but that heartbeat is read.
 """
 
 from __future__ import annotations
 
 import binascii
+import logging
 import math
 import socket
 import struct
@@ -44,6 +55,18 @@ import numpy as np
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
+from cduuf_mav.signing import (
+    LINK_ID_GCS,
+    NOT_REFUSED,
+    REORDER_WINDOW_S,
+    SigningClock,
+    SigningKey,
+    Verifier,
+    frame_length,
+    install_signing,
+    iter_frames,
+    process_clock,
+)
 from cduuf_mav.vehicle_link.base import (
     DEFAULT_STREAM_PERIOD_S,
     CommandDenied,
@@ -59,6 +82,8 @@ from cduuf_mav.vehicle_link.hub import LinkHub
 
 if TYPE_CHECKING:
     from cduuf_mav.gcs.keepalive import Endpoint
+
+log = logging.getLogger(__name__)
 
 ACCEL_TYPE_MASK = 3135
 """SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, velocity, yaw, yaw rate (MAVSDK's)."""
@@ -116,15 +141,17 @@ _LPN_CRC_EXTRA = ml.MAVLink_local_position_ned_message.crc_extra
 _LPN_PAYLOAD = struct.Struct("<I6f")  # time_boot_ms, x y z (m), vx vy vz (m/s), NED
 
 
-def decode_local_position_ned(data: bytes) -> tuple[int, int, int, tuple[float, ...]] | None:
+def decode_local_position_ned(data: bytes, signed: bool = False) -> tuple[int, int, int, tuple[float, ...]] | None:
     """(system id, component id, time_boot_ms, (x, y, z, vx, vy, vz) NED) when ``data`` is
-    exactly one unsigned MAVLink 2 LOCAL_POSITION_NED frame with a valid CRC; None otherwise
-    (anything else goes to pymavlink's parser). MAVLink 2 trims trailing zero bytes of the
-    payload: they are put back."""
-    if len(data) < 12 or data[0] != 0xFD or data[2] != 0 or data[7] != _LPN_ID or data[8] or data[9]:
+    exactly one MAVLink 2 LOCAL_POSITION_NED frame with a valid CRC, unsigned (``signed``
+    False) or signed (``signed`` True: the signature must have been checked already, by a
+    :class:`~cduuf_mav.signing.Verifier`; it is not looked at here); None otherwise (anything
+    else goes to pymavlink's parser). MAVLink 2 trims trailing zero bytes of the payload: they
+    are put back."""
+    if len(data) < 12 or data[0] != 0xFD or data[2] != signed or data[7] != _LPN_ID or data[8] or data[9]:
         return None
     n = data[1]
-    if len(data) != 12 + n or n > _LPN_PAYLOAD.size:
+    if len(data) != 12 + n + (13 if signed else 0) or n > _LPN_PAYLOAD.size:
         return None
     if mavlink_crc(data[1:10 + n], _LPN_CRC_EXTRA) != (data[10 + n] | data[11 + n] << 8):
         return None
@@ -142,6 +169,25 @@ def encode_accel_setpoint(seq: int, src_system: int, src_component: int, target_
     head = _V2_HEADER.pack(0xFD, len(payload), 0, 0, seq & 0xFF, src_system, src_component, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
     crc = mavlink_crc(head[1:] + payload, _SPT_CRC_EXTRA)
     return head + payload + bytes((crc & 0xFF, crc >> 8))
+
+
+_SIG_HEAD = struct.Struct("<BIH")  # link id, signing timestamp (low 32 bits, high 16 bits)
+
+
+def encode_accel_setpoint_signed(seq: int, src_system: int, src_component: int, target_system: int, target_component: int,
+                                 time_boot_ms: int, n: float, e: float, d: float, key: SigningKey, link_id: int,
+                                 timestamp: int) -> bytes:
+    """:func:`encode_accel_setpoint`'s frame, MAVLink 2 signed with ``key`` on ``link_id`` at
+    ``timestamp`` (10 us units since 2015-01-01): the incompatibility flag 0x01 set (so the CRC
+    differs), then link id, 48-bit timestamp and the first 6 bytes of sha256(secret + frame +
+    link id + timestamp). The same bytes pymavlink gives with ``MAVLink.signing`` set so."""
+    payload = _SPT_PAYLOAD.pack(time_boot_ms & 0xFFFFFFFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, e, d, 0.0, 0.0,
+                                ACCEL_TYPE_MASK, target_system, target_component, ml.MAV_FRAME_LOCAL_NED)
+    head = _V2_HEADER.pack(0xFD, len(payload), 1, 0, seq & 0xFF, src_system, src_component, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
+    crc = mavlink_crc(head[1:] + payload, _SPT_CRC_EXTRA)
+    body = head + payload + bytes((crc & 0xFF, crc >> 8)) + _SIG_HEAD.pack(link_id & 0xFF, timestamp & 0xFFFFFFFF,
+                                                                          (timestamp >> 32) & 0xFFFF)
+    return body + key.mac(body)
 
 
 _MAIN_NAMES = {1: "manual", 2: "altctl", 3: "posctl", 4: "auto", 5: "acro", 6: "offboard", 7: "stabilized"}
@@ -214,7 +260,10 @@ def _kernel_stamp(ancdata: Sequence[tuple[int, int, bytes]]) -> float | None:
 class PymavlinkLink(VehicleLink):
     """One UAV over pymavlink. ``listen_port``: the local UDP port the autopilot sends to;
     ``sysid`` defaults to ``uav_id``. ``frame_hook`` sees every frame in and out. ``hub``: the
-    :class:`LinkHub` serving the socket (shared by a fleet's links; None: a private one)."""
+    :class:`LinkHub` serving the socket (shared by a fleet's links; None: a private one).
+    ``signing_key``: sign everything sent and accept only correctly signed frames (PX4's
+    unsigned exceptions aside), on ``link_id``, timestamps from ``signing_clock`` (default the
+    process's)."""
 
     name = "pymavlink"
 
@@ -231,6 +280,9 @@ class PymavlinkLink(VehicleLink):
         telemetry_rate_hz: float = 50.0,
         hub: LinkHub | None = None,
         unused_rate_hz: float | None = 1.0,
+        signing_key: SigningKey | None = None,
+        signing_clock: SigningClock | None = None,
+        link_id: int = LINK_ID_GCS,
     ) -> None:
         super().__init__(uav_id, accel_limit_mps2)
         self.host, self.listen_port = host, int(listen_port)
@@ -264,6 +316,18 @@ class PymavlinkLink(VehicleLink):
         self._streaming = False
         self.frames_in = 0
         self.frames_out = 0
+        self.signing_key = signing_key
+        self.link_id = int(link_id) & 0xFF
+        self._sclock = signing_clock or process_clock()
+        self._verifier = (Verifier(signing_key, self._sclock, reorder_window_s=REORDER_WINDOW_S)
+                          if signing_key is not None else None)
+        self._rx: ml.MAVLink | None = None  # the parser (no signing state of its own: the verifier checks first)
+        self.rx_rejects: dict[str, int] = {"foreign_address": 0, "other_system": 0, "before_bind": 0}
+        """Frames dropped by the binding: from another address than the vehicle's once bound, of
+        another system id, and (``before_bind``, no attack: the vehicle's own telemetry before its
+        first heartbeat, left out of the refused totals) anything but that heartbeat before it."""
+        self.rx_signed_seen = 0  # signed frames from the vehicle (a link without a key notices a signing vehicle)
+        self._bad_addrs: dict[tuple[str, int], int] = {}
         self.keepalive_yield_after_s: float | None = None
         """While a keep-alive process serves this UAV: this link's own keep-alive stops repeating
         the caller's setpoint once it is this old (s), leaving the silence to that process."""
@@ -286,7 +350,9 @@ class PymavlinkLink(VehicleLink):
             self._sock = sock
             self._writer = _Writer(sock, self.sysid, self.frame_hook)
             self._mav = ml.MAVLink(self._writer, srcSystem=self._src[0], srcComponent=self._src[1])
-            self._mav.robust_parsing = True
+            install_signing(self._mav, self.signing_key, self._sclock, self.link_id)
+            self._rx = ml.MAVLink(None, srcSystem=self._src[0], srcComponent=self._src[1])
+            self._rx.robust_parsing = True
             if self._hub is None:
                 self._hub = LinkHub(name=f"uav{self.uav_id}-hub")
             self._hub.add(self, sock)
@@ -295,17 +361,100 @@ class PymavlinkLink(VehicleLink):
         with self._cond:
             while self._writer.addr is None or not math.isfinite(self._status.last_heard_mono_s):
                 left = deadline - time.perf_counter()
+                why = self._signing_mismatch()
+                if why is not None:
+                    raise LinkError(why)
                 if left <= 0:
                     raise LinkTimeout(
-                        f"UAV {self.uav_id}: no heartbeat from system {self.sysid} on UDP {self.host}:{self.listen_port} within {timeout_s:.1f} s"
+                        f"UAV {self.uav_id}: no heartbeat from system {self.sysid} on UDP {self.host}:{self.listen_port} "
+                        f"within {timeout_s:.1f} s{self._reject_note()}"
                     )
                 self._cond.wait(min(left, 0.1))
+        why = self._signing_mismatch()
+        if why is not None:
+            raise LinkError(why)
         if self.telemetry_rate_hz > 0:
             self._command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.telemetry_rate_hz)
         if self.unused_rate_hz is not None:  # streams we skip unparsed: ask for less of them
             us = 1e6 / self.unused_rate_hz if self.unused_rate_hz > 0 else -1.0
             for mid in (ml.MAVLINK_MSG_ID_ATTITUDE, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
                 self._command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, mid, us)
+
+    # ---- security -----------------------------------------------------------------------------
+    MISMATCH_FRAMES = 10
+    """This many refused frames from one address and none accepted: the keys (or the signing
+    settings) of the two ends differ; :meth:`connect` says so at once."""
+
+    def security_counters(self) -> dict[str, int]:
+        """Frames refused by the binding (``rx_rejects``) and by the signature checks (the
+        verifier's counts: ``signed_ok``, ``unsigned_allowed`` and the rejects), one dict."""
+        out = dict(self.rx_rejects)
+        if self._verifier is not None:
+            out.update(self._verifier.counts)
+        return out
+
+    def _signing_mismatch(self) -> str | None:
+        """Why the two ends cannot talk (a clear start-up error), or None."""
+        v = self._verifier
+        where = f"UAV {self.uav_id} (UDP {self.host}:{self.listen_port})"
+        if v is None:
+            if self.rx_signed_seen and self._writer is not None and self._writer.addr is not None:
+                return (f"{where}: the vehicle signs its MAVLink frames (signing on), so it ignores this unsigned "
+                        f"ground station: give the ground station the fleet's key (--signing-key FILE)")
+            return None
+        c = v.counts
+        if c["signed_ok"]:
+            return None
+        if c["bad_signature"] >= self.MISMATCH_FRAMES:
+            return (f"{where}: {c['bad_signature']} frames failed the signature check and none passed: the vehicle "
+                    f"signs with another key than ours (key id {self.signing_key.key_id if self.signing_key else '?'}; "
+                    f"give both ends the same --signing-key FILE)")
+        if c["unsigned"] >= self.MISMATCH_FRAMES:
+            return (f"{where}: {c['unsigned']} unsigned frames and no signed one: the vehicle does not sign (start it "
+                    f"with the same --signing-key FILE, or fly unsigned with --no-signing)")
+        return None
+
+    def _reject_note(self) -> str:
+        c = {k: v for k, v in self.security_counters().items()
+             if v and k not in NOT_REFUSED}
+        return f" (refused frames: {c})" if c else ""
+
+    def _refuse(self, kind: str, addr: tuple[str, int]) -> None:
+        self.rx_rejects[kind] = self.rx_rejects.get(kind, 0) + 1
+        if kind == "foreign_address":
+            n = self._bad_addrs.get(addr, 0)
+            if n == 0 and len(self._bad_addrs) < 16:
+                log.warning("UAV %d: ignoring datagrams from %s:%d (the vehicle is %s)", self.uav_id, addr[0], addr[1],
+                            self._writer.addr if self._writer is not None else None)
+            if n or len(self._bad_addrs) < 16:
+                self._bad_addrs[addr] = n + 1
+
+    def _verified(self, data: bytes, addr: tuple[str, int]) -> bytes | None:
+        """``data`` with only the frames the verifier accepts (None when none): one check for
+        the usual datagram of one frame."""
+        v = self._verifier
+        assert v is not None
+        flen = frame_length(data)
+        if flen == len(data):
+            kind = v.check(data)
+            if kind is None:
+                return data
+            self._refuse_signature(kind, addr)
+            return None
+        ok = []
+        for fr in iter_frames(data):
+            kind = v.check(fr)
+            if kind is None:
+                ok.append(fr)
+            else:
+                self._refuse_signature(kind, addr)
+        return b"".join(ok) or None
+
+    def _refuse_signature(self, kind: str, addr: tuple[str, int]) -> None:
+        v = self._verifier
+        total = 0 if v is None else sum(v.counts[k] for k in ("unsigned", "bad_signature", "replayed", "old_stream", "future"))
+        if total == 1 or total % 1000 == 0:
+            log.warning("UAV %d: refused a frame from %s:%d (%s; %d refused so far)", self.uav_id, addr[0], addr[1], kind, total)
 
     def close(self) -> None:
         if self._closed:
@@ -354,23 +503,44 @@ class PymavlinkLink(VehicleLink):
             self._process(data, addr, t_mono, t_unix)
 
     def _process(self, data: bytes, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        w = self._writer
+        bound = None if w is None else w.addr
+        if bound is not None and addr != bound:  # bound: nothing but the vehicle's address
+            self._refuse("foreign_address", addr)
+            return
+        signed = self._verifier is not None
+        if signed:
+            checked = self._verified(data, addr)  # before anything reads it: signature and timestamps
+            if checked is None:
+                return
+            data = checked
+        elif len(data) > 2 and data[0] == 0xFD and data[2] & 0x01:
+            self.rx_signed_seen += 1
         if self.frame_hook is not None and self._from_vehicle(addr):
             try:
                 self.frame_hook("in", data, self.sysid, t_unix)
             except Exception:  # noqa: BLE001
                 pass
-        if _unhandled_single_frame(data):
+        if bound is None:  # not bound yet: only the vehicle's heartbeat is read (it binds the link)
+            if data[0] != 0xFD or data[7] or data[8] or data[9]:
+                self.rx_rejects["before_bind"] += 1
+                return
+        elif _unhandled_single_frame(data):
             if data[5] == self.sysid:
                 self._touch(t_mono)
+            else:
+                self.rx_rejects["other_system"] += 1
             return
-        lpn = decode_local_position_ned(data)  # the 50 Hz state stream, without pymavlink's parser
+        lpn = decode_local_position_ned(data, signed)  # the 50 Hz state stream, without pymavlink's parser
         if lpn is not None:
             if lpn[0] == self.sysid:
                 self.frames_in += 1
                 self._local_position(lpn[2], lpn[3], t_mono, t_unix)
+            else:
+                self.rx_rejects["other_system"] += 1
             return
         try:
-            msgs = self._mav.parse_buffer(data) or []  # type: ignore[union-attr]
+            msgs = self._rx.parse_buffer(data) or []  # type: ignore[union-attr]
         except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
             return
         for msg in msgs:
@@ -401,9 +571,14 @@ class PymavlinkLink(VehicleLink):
 
     def _handle(self, msg: ml.MAVLink_message, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
         if msg.get_srcSystem() != self.sysid:
+            self.rx_rejects["other_system"] += 1
+            return
+        mid = msg.get_msgId()
+        if self._writer is not None and self._writer.addr is None and (
+                mid != ml.MAVLINK_MSG_ID_HEARTBEAT or msg.get_srcComponent() != self.compid):
+            self.rx_rejects["before_bind"] += 1
             return
         self.frames_in += 1
-        mid = msg.get_msgId()
         if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             m = msg
             self._local_position(int(m.time_boot_ms), (m.x, m.y, m.z, m.vx, m.vy, m.vz), t_mono, t_unix)
@@ -503,8 +678,13 @@ class PymavlinkLink(VehicleLink):
             self._last_send_mono_s = time.perf_counter()
             return
         boot_ms = int(time.monotonic() * 1000.0)
+        key = self.signing_key
         with self._send_lock:
-            buf = encode_accel_setpoint(mav.seq, self._src[0], self._src[1], self.sysid, self.compid, boot_ms, n, e, d)
+            if key is None:
+                buf = encode_accel_setpoint(mav.seq, self._src[0], self._src[1], self.sysid, self.compid, boot_ms, n, e, d)
+            else:
+                buf = encode_accel_setpoint_signed(mav.seq, self._src[0], self._src[1], self.sysid, self.compid, boot_ms,
+                                                   n, e, d, key, self.link_id, self._sclock.next())
             mav.seq = (mav.seq + 1) & 0xFF
             try:
                 w.sock.sendto(buf, w.addr)
