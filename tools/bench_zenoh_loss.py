@@ -11,7 +11,7 @@ Zenoh link between them, for each transport:
 | ``udp-rel`` | ``udp/127.0.0.1:P`` | Zenoh's defaults (reliable, drop, not express) |
 | ``udp`` | ``udp/127.0.0.1:P`` | best effort, drop, express |
 | ``udp-batched`` | ``udp/127.0.0.1:P`` | best effort, drop, batched (express off) |
-| ``tcp+udp`` | both, one session, ``transport/unicast/max_links: 2`` | best effort, drop, express (Zenoh sends it over the UDP link, declarations over TCP) |
+| ``tcp+udp`` | both, one session (``transport/unicast/max_links``, ``cduuf up``'s default) | best effort, drop, express (Zenoh sends it over the UDP link, declarations over TCP) |
 | ``quic`` | ``quic/127.0.0.1:P`` (TLS, self-signed CA made with ``openssl``) | Zenoh's defaults (reliable QUIC streams) |
 | ``quic-dgram`` | ``quic/127.0.0.1:P?rel=0`` (QUIC unreliable datagrams) | best effort, drop, express |
 
@@ -19,7 +19,8 @@ Impairment (``--impair nfqueue``, the only one): as root, the whole run happens 
 network namespace (``ip netns``) whose loopback has an MTU of 1500 (a real link's, not
 loopback's 64 KiB) and whose every loopback packet goes through an iptables NFQUEUE rule to an
 impairer process (``NetfilterQueue``: ``pip install NetfilterQueue``; ``apt-get install
-iptables libnetfilter-queue-dev``). The impairer drops each packet, in either direction (TCP
+iptables libnetfilter-queue-dev``), run under SCHED_FIFO so that the machine's load does not
+delay it. The impairer drops each packet, in either direction (TCP
 segments and ACKs, UDP datagrams, QUIC packets alike), with probability ``loss`` and delays the
 others by ``delay +- jitter`` (normal, clipped at 3 sigma), first in, first out (one queue, as
 one radio link: no reordering). So TCP loses real segments and recovers them by its own
@@ -34,8 +35,14 @@ age of the newest sample held, just before the next arrives: arrival - newest st
 the share of the time the newest sample held was older than 0.5 s and than 1.0 s; then one
 summary row per transport and condition (gaps pooled over the USVs, max over them).
 
+Both ends open their sessions with the project's ``open_session`` (so with
+``zenoh_config.TRANSPORT_SETTINGS``), gossip off so that the link under test is the only one.
+``--repeat N`` runs each transport and condition N times and adds how many runs heard every USV
+within ``--duration`` (session setup under loss). ``--zenoh-cfg KEY:JSON5`` sets a Zenoh
+setting on both ends (e.g. ``transport/unicast/open_timeout:10000``, Zenoh's default).
+
     sudo python tools/bench_zenoh_loss.py [--transports tcp,udp,tcp+udp] [--conditions none,loss20]
-        [--duration 20] [--rate-hz 10] [--port 26100] [--seed 1] [--json FILE] [--no-per-usv]
+        [--duration 20] [--rate-hz 10] [--port 26100] [--seed 1] [--repeat N] [--json FILE] [--no-per-usv]
 
 Ports: ``--port`` + 0, 1, ... (one per run), inside the private namespace only.
 """
@@ -174,6 +181,10 @@ def impairer_main(a: argparse.Namespace) -> int:
         heapq.heappush(held, (float(r), int(state["seq"]), pkt))
         st["held_max"] = max(st["held_max"], len(held))
 
+    try:  # a link emulator must not be starved by the load it is measured under (CPU burners)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except (AttributeError, OSError):
+        pass
     nfq = NetfilterQueue()
     nfq.bind(a.queue, cb, max_len=20000)
     sock = socket.fromfd(nfq.get_fd(), socket.AF_UNIX, socket.SOCK_STREAM)
@@ -281,10 +292,13 @@ def run_one(t: Transport, cond: str, port: int, a: argparse.Namespace, certs: Pa
             published = int(line.split()[1]) if line.startswith("done") else 0
             t_done = time.time()
             time.sleep(0.5 + 3 * delay_ms / 1000.0)  # what is still in flight
+            out.update(t_ready=t_ready, t_done=t_done, published_per_usv=published)
             sub.undeclare()
         finally:
-            session.close()
-        out.update(t_ready=t_ready, t_done=t_done, published_per_usv=published)
+            try:
+                session.close()
+            except Exception as exc:  # noqa: BLE001 - a close timing out under loss does not void the run
+                out["close_error"] = f"{type(exc).__name__}: {exc}"
     except Exception as exc:  # noqa: BLE001 - one failed run is reported, the others go on
         out["error"] = f"{type(exc).__name__}: {exc}"
     finally:
