@@ -187,6 +187,8 @@ class Host:
                     self._step_all(dt)
                     next_step += dt
                     n += 1
+                    if now >= next_step:  # catching up: each step's due streams leave with its state
+                        self._send_telemetry(dt)
                 if now >= next_step:
                     backlog = now - next_step + dt
                     if backlog <= MAX_BACKLOG_S:
@@ -202,14 +204,18 @@ class Host:
                         log.warning("sitl host stalled %.1f s: time jumped, vehicles frozen meanwhile", backlog)
                         self.sim_t = now - self.t0
                         next_step = now + dt
-                # telemetry on the physics clock: stamped with the state's time, sent on the step
-                # nearest each stream's due time (a 50 Hz stream leaves every second 100 Hz step)
-                t_state, half_step = self.t0 + self.sim_t, 0.5 * dt
-                for node in self.nodes:
-                    try:
-                        node.send_due(t_state, half_step)
-                    except Exception:  # noqa: BLE001
-                        self._fault(node, "telemetry")
+                self._send_telemetry(dt)
+
+    def _send_telemetry(self, dt: float) -> None:
+        """Telemetry on the physics clock: stamped with the state's time, sent on the step nearest
+        each stream's due time (a 50 Hz stream leaves every second 100 Hz step), also for each
+        step of a late loop's catch-up."""
+        t_state, half_step = self.t0 + self.sim_t, 0.5 * dt
+        for node in self.nodes:
+            try:
+                node.send_due(t_state, half_step)
+            except Exception:  # noqa: BLE001
+                self._fault(node, "telemetry")
 
     def _step_all(self, h: float) -> None:
         self.sim_t += h

@@ -108,7 +108,7 @@ def test_late_loop_catches_up_exactly_and_a_stall_jumps_the_clock():
         assert v.pos[0] == pytest.approx(0.5 * 0.5**2, abs=1e-9) and v.vel[0] == pytest.approx(0.5, abs=1e-9)
         assert host.overruns == 0
         clock.t += 10.0  # a stall beyond MAX_BACKLOG_S: the clock jumps, the vehicle stands still
-        _wait(lambda: host.overruns == 1)
+        _wait(lambda: host.overruns == 1 and host.sim_t >= clock.t - host.t0 - 0.02)  # the jump lands after the count
         assert host.sim_t == pytest.approx(clock.t - host.t0, abs=0.02)
         # only the MAX_CATCHUP (20) fixed steps ran before the jump: t = 0.7 s of motion in all
         assert v.pos[0] == pytest.approx(0.5 * 0.7**2, abs=1e-9)
