@@ -123,3 +123,19 @@ def read_assignments(out: Path) -> tuple[np.ndarray, np.ndarray]:
     t = np.array([float(r["t"]) for r in rows])
     a = np.array([[int(float(r[f"uav{i}_usv"])) for i in range(1, n_a + 1)] for r in rows])
     return t, a
+
+
+def start_up(argv: list[str], timeout_s: float = 60.0) -> tuple[subprocess.Popen, str]:
+    """Start ``cduuf up`` (``argv`` in full, its own session) and read its stderr until it says
+    the USV emulators started (bounded by ``timeout_s``); returns the process and what it said
+    (which names the USV emulators' pid). The caller communicates with it and reaps it."""
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + timeout_s
+    seen = ""
+    assert p.stderr is not None
+    while time.monotonic() < deadline and "USV emulators started" not in seen:
+        line = p.stderr.readline()
+        if not line:
+            break
+        seen += line
+    return p, seen

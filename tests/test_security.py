@@ -56,7 +56,7 @@ from cduuf_mav.vehicle_link.pymavlink_link import (
     encode_accel_setpoint,
     encode_accel_setpoint_signed,
 )
-from gcs_procs import PY, describe, wait_gone
+from gcs_procs import PY, describe, start_up, wait_gone
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -639,15 +639,8 @@ def test_attack_table_against_a_running_signed_stack(tmp_path):
     fleet = "t13attack"
     argv = PY + ["up", "--out", str(run), "--api-port-base", str(UP_PORT), "--api-local-base", str(UP_PORT + 20),
                  "--zenoh-port", str(UP_PORT + 40), "--fleet", fleet, "--no-figures", "--quiet", "--time-limit", "25"]
-    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p, seen = start_up(argv, timeout_s=90.0)
     try:
-        seen = ""
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and "USV emulators started" not in seen:
-            line = p.stderr.readline()
-            if not line:
-                break
-            seen += line
         assert "USV emulators started" in seen, seen[-2000:]
         t_attack = time.time()
         result = _attacks(run, seen)

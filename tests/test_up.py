@@ -20,7 +20,7 @@ import pytest
 from cduuf_mav.features import compatibility
 from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
-from gcs_procs import describe, read_assignments, run_up, wait_gone
+from gcs_procs import describe, read_assignments, run_up, start_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 
@@ -125,15 +125,8 @@ def test_up_stops_cleanly_on_sigterm(tmp_path):
     out = tmp_path / "run"
     argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--out", str(out), "--api-port-base", "22420",
             "--api-local-base", "22440", "--zenoh-port", "22460", "--fleet", fleet, "--no-figures", "--no-record"]
-    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p, seen = start_up(argv)
     try:
-        deadline = time.monotonic() + 60
-        seen = ""
-        while time.monotonic() < deadline and "USV emulators started" not in seen:
-            line = p.stderr.readline()
-            if not line:
-                break
-            seen += line
         assert "USV emulators started" in seen, seen
         time.sleep(2.0)  # flying
         p.send_signal(signal.SIGTERM)
@@ -159,15 +152,8 @@ def test_up_fails_when_the_usv_emulators_die_mid_mission(tmp_path):
     argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--out", str(out), "--api-port-base", "24000",
             "--api-local-base", "24020", "--zenoh-port", "24040", "--fleet", fleet, "--no-figures", "--no-record",
             "--quiet"]
-    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p, seen = start_up(argv)
     try:
-        deadline = time.monotonic() + 60
-        seen = ""
-        while time.monotonic() < deadline and "USV emulators started" not in seen:
-            line = p.stderr.readline()
-            if not line:
-                break
-            seen += line
         m = re.search(r"USV emulators started \(pid (\d+)\)", seen)
         assert m, seen
         time.sleep(2.0)  # flying
