@@ -198,7 +198,9 @@ def test_silent_usv_its_uav_is_reassigned(tmp_path):
     path = _silent_scenario(tmp_path, silent, t_silent)
     sc = load_scenario(path)
     out = tmp_path / "run"
-    res, wall, left = run_up(out, 22600, "t5faultsilent", "--scenario", str(path), "--time-limit", "25",
+    # the scenario's 30 s: the UAV that loses its boat at 5 s (out of the candidate set about 1.5 s
+    # later) re-routes, and under load lands after 25 s (1 of 2 soak runs with CPU burners)
+    res, wall, left = run_up(out, 22600, "t5faultsilent", "--scenario", str(path), "--time-limit", "30",
                              "--no-figures", "--no-record")
     assert not left, f"orphans: {left}"
     assert res.returncode == 0, res.stderr[-3000:]
