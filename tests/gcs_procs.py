@@ -139,3 +139,10 @@ def start_up(argv: list[str], timeout_s: float = 60.0) -> tuple[subprocess.Popen
             break
         seen += line
     return p, seen
+
+
+def reap(p: subprocess.Popen) -> None:
+    """Kill ``p`` if it still runs and wait for it (at most 5 s): a test's cleanup."""
+    if p.poll() is None:
+        p.kill()
+        p.wait(5)

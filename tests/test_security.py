@@ -56,7 +56,7 @@ from cduuf_mav.vehicle_link.pymavlink_link import (
     encode_accel_setpoint,
     encode_accel_setpoint_signed,
 )
-from gcs_procs import PY, describe, start_up, wait_gone
+from gcs_procs import PY, describe, reap, start_up, wait_gone
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -646,9 +646,7 @@ def test_attack_table_against_a_running_signed_stack(tmp_path):
         result = _attacks(run, seen)
         stdout, stderr = p.communicate(timeout=120)
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(5)
+        reap(p)
     left = wait_gone(fleet, 10.0)
     assert not left, f"orphans: {describe(left)}"
     sent, replies = result["sent"], result["replies"]  # type: ignore[index]

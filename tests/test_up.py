@@ -20,7 +20,7 @@ import pytest
 from cduuf_mav.features import compatibility
 from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
-from gcs_procs import describe, read_assignments, run_up, start_up, wait_gone
+from gcs_procs import describe, read_assignments, reap, run_up, start_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 
@@ -132,9 +132,7 @@ def test_up_stops_cleanly_on_sigterm(tmp_path):
         p.send_signal(signal.SIGTERM)
         stdout, stderr = p.communicate(timeout=40)
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(5)
+        reap(p)
     left = wait_gone(fleet, 10.0)
     assert not left, f"orphans after SIGTERM: {left}"
     assert p.returncode == 130, stderr[-2000:]  # stopped on request
@@ -160,9 +158,7 @@ def test_up_fails_when_the_usv_emulators_die_mid_mission(tmp_path):
         os.kill(int(m.group(1)), signal.SIGKILL)
         stdout, stderr = p.communicate(timeout=60)
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(5)
+        reap(p)
     left = wait_gone(fleet, 10.0)
     assert not left, f"orphans: {left}"
     assert p.returncode == 1, stderr[-2000:]
