@@ -16,6 +16,13 @@ import numpy as np
 
 PY = [sys.executable, "-m", "cduuf_mav.cli"]
 
+SESSION_ENV = "CDUUF_TEST_SESSION"
+"""Set once per test process (inherited by every child it starts): orphan checks count only
+processes that carry this process's value, so a suite running beside another (a soak, a second
+clone) never counts the other's processes as its own orphans."""
+os.environ.setdefault(SESSION_ENV, f"{os.getpid()}-{time.time_ns()}")
+_MARK = f"{SESSION_ENV}={os.environ[SESSION_ENV]}".encode()
+
 
 class Proc:
     """A ``cduuf`` child in its own process group, output to ``log``."""
@@ -63,17 +70,21 @@ class Proc:
 
 
 def processes_mentioning(token: str) -> list[int]:
-    """PIDs of live processes (other than this one) whose command line contains ``token``."""
+    """PIDs of live processes (other than this one) started from this test process (their
+    environment carries :data:`SESSION_ENV`) whose command line contains ``token``."""
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit() or int(d.name) == os.getpid():
             continue
         try:
             cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            if token not in cmd:
+                continue
             state = (d / "stat").read_text().split()[2]
+            ours = _MARK in (d / "environ").read_bytes().split(b"\0")
         except OSError:
             continue
-        if token in cmd and state != "Z":
+        if ours and state != "Z":
             out.append(int(d.name))
     return out
 

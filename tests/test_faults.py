@@ -463,8 +463,12 @@ def test_up_with_a_mild_profile_judges_the_run_on_the_truth(tmp_path):
     # every link went through the proxies: MAVLink both ways, the USVs' Zenoh samples
     tot = s["faults"]["totals"]
     assert tot["mavlink.to_gcs"]["forwarded"] > 1000 and tot["mavlink.from_gcs"]["forwarded"] > 100
-    assert tot["mavlink.to_gcs"]["dropped"] > 0 and tot["zenoh.to_gcs"]["forwarded_bytes"] > 10_000
+    assert tot["mavlink.to_gcs"]["dropped"] > 0 and tot["zenoh.to_gcs"]["forwarded_bytes"] > 0  # the session and declarations
+    # the default transport is tcp+udp: the USV states ride Zenoh's UDP link, through its own proxy
+    udp = tot["zenoh-udp.to_gcs"]
+    assert udp["forwarded"] > 500 and udp["dropped"] == 0 and udp["delayed"] > 500  # mild: 10 ms, no Zenoh loss
     faults = json.loads((out / "faults.json").read_text())
-    assert faults["profile"] == "mild" and faults["seed"] == 7 and set(faults["links"]) >= {"uav1", "uav5", "zenoh"}
+    assert faults["profile"] == "mild" and faults["seed"] == 7
+    assert set(faults["links"]) >= {"uav1", "uav5", "zenoh", "zenoh-udp"}
     assert "truth: min inter-UAV distance" in res.stdout and "verdict on the emulators' truth" in res.stdout
     assert os.path.exists(out / "logs" / "faults.log")

@@ -6,10 +6,14 @@
   ``--api-remote-base``), the proxy forwards from an ephemeral loopback port to the ground
   station's ``--gcs-base`` + i - 1 and relays the answers back;
 - with ``--zenoh-upstream PORT``, a TCP proxy listening on ``--zenoh-listen`` (0: ephemeral) and
-  relaying each connection to the ground station's Zenoh listener on PORT.
+  relaying each connection to the ground station's Zenoh TCP listener on PORT;
+- with ``--zenoh-udp-upstream PORT``, a UDP proxy listening on ``--zenoh-udp-listen`` (0:
+  ephemeral) and relaying datagrams to the ground station's Zenoh UDP listener on PORT (Zenoh's
+  best-effort link: the profile's ``zenoh`` loss drops datagrams here, where on TCP it stalls the
+  stream until a retransmission).
 
 It prints one JSON line on stdout when its sockets are bound (``{"event": "ready",
-"mavlink_ports": [...], "zenoh_port": P}``), reads JSON lines on stdin (``{"epoch_unix_s": E}``:
+"mavlink_ports": [...], "zenoh_port": P, "zenoh_udp_port": Q}``, null where not proxied), reads JSON lines on stdin (``{"epoch_unix_s": E}``:
 mission time 0, for profiles on the mission clock), writes its counters to ``--out``
 (``faults.json``) every second and at the end, and stops on SIGTERM/SIGINT. docs/faults.md.
 """
@@ -44,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="emulator-side UDP port of UAV 1, where to send before the emulator is heard (default: learn it)")
     ap.add_argument("--zenoh-upstream", type=_port, default=None, help="TCP port of the ground station's Zenoh listener")
     ap.add_argument("--zenoh-listen", type=_port, default=0, help="TCP port to listen on for the USV emulators (0: ephemeral)")
+    ap.add_argument("--zenoh-udp-upstream", type=_port, default=None, help="UDP port of the ground station's Zenoh listener")
+    ap.add_argument("--zenoh-udp-listen", type=_port, default=0,
+                    help="UDP port to listen on for the USV emulators (0: ephemeral)")
     ap.add_argument("--start-unix", type=float, default=None, help="Unix time of t = 0 for profiles on the start clock (default now)")
     ap.add_argument("--out", type=Path, default=None, metavar="FILE", help="counters (JSON), rewritten every second")
     ap.add_argument("--log-level", default="INFO")
@@ -121,6 +128,12 @@ def main(argv: list[str]) -> int:
                                     profile.impairment("zenoh", "to_gcs"), profile.impairment("zenoh", "from_gcs"),
                                     profile.seed)
             zport = px.port
+        zuport = None
+        if args.zenoh_udp_upstream is not None:
+            zl = loop.add_udp_link("zenoh-udp", (h, args.zenoh_udp_listen), (h, args.zenoh_udp_upstream),
+                                   profile.impairment("zenoh", "to_gcs"), profile.impairment("zenoh", "from_gcs"),
+                                   profile.seed)
+            zuport = zl.listen_port
     except OSError as exc:
         print(f"cduuf faults: {exc}", file=sys.stderr)
         loop.close()
@@ -149,7 +162,8 @@ def main(argv: list[str]) -> int:
     threading.Thread(target=read_stdin, name="faults-stdin", daemon=True).start()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: loop.request_stop())
-    print(json.dumps({"event": "ready", "mavlink_ports": ports, "zenoh_port": zport, "pid": os.getpid()}), flush=True)
+    print(json.dumps({"event": "ready", "mavlink_ports": ports, "zenoh_port": zport, "zenoh_udp_port": zuport,
+                      "pid": os.getpid()}), flush=True)
 
     def writer() -> None:
         while not loop.wait(1.0):

@@ -454,8 +454,6 @@ def main(argv: list[str]) -> int:
                 _check_free(socket.SOCK_DGRAM, fault_base + i, f"UAV {i + 1} fault-proxy port")
         for proto in args.zenoh_transport.split("+"):  # --zenoh-transport
             _check_free(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM, args.zenoh_port, f"Zenoh ({proto})")
-        if profile is not None and "tcp" not in args.zenoh_transport:
-            raise ValueError("--faults proxies the USVs' Zenoh link over TCP: use --zenoh-transport tcp+udp or tcp")
         if args.link == "mavsdk" and not args.no_signing:
             from cduuf_mav.gcs.station import MAVSDK_NO_SIGNING
 
@@ -485,7 +483,6 @@ def main(argv: list[str]) -> int:
         (out / name).unlink(missing_ok=True)
     py = [sys.executable, "-m", "cduuf_mav.cli"]
     zen_eps = loopback_endpoints(args.zenoh_transport, args.zenoh_port)  # --zenoh-transport
-    zen = zen_eps[0]
     sc_arg = ["--scenario", args.scenario]
     seed = [] if args.seed is None else ["--seed", str(args.seed)]
     sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-remote-base", str(fault_base if profile else args.api_port_base),
@@ -494,7 +491,9 @@ def main(argv: list[str]) -> int:
                       "--gcs-sysid", str(GCS_SYSID), "--gcs-compid", str(GCS_COMPID), "--gcs-address", "remote"]
     faults_argv = py + ["faults", "--profile", str(args.faults), "--uavs", str(n_uav), "--listen-base", str(fault_base),
                         "--gcs-base", str(args.api_port_base), "--emulator-base", str(args.api_local_base),
-                        "--zenoh-upstream", str(args.zenoh_port), "--out", str(out / FAULTS_JSON),
+                        *([] if "tcp" not in args.zenoh_transport else ["--zenoh-upstream", str(args.zenoh_port)]),
+                        *([] if "udp" not in args.zenoh_transport else ["--zenoh-udp-upstream", str(args.zenoh_port)]),
+                        "--out", str(out / FAULTS_JSON),
                         "--start-unix", repr(t_start_unix)]
     if profile is not None:
         faults_argv += ["--seed", str(profile.seed)]
@@ -539,7 +538,7 @@ def main(argv: list[str]) -> int:
     epoch: float | None = None
     fault_events: list[dict[str, Any]] = []
     schedule: list[tuple[float, int, str, Any]] = []  # (Unix time, seq, what, ProcessFault)
-    usv_zen = zen
+    usv_zen = list(zen_eps)  # where the USV emulators connect: the ground station, or the fault proxies
     faults: Child | None = None
     try:
         if profile is not None:
@@ -549,7 +548,8 @@ def main(argv: list[str]) -> int:
             if ready is None:
                 died.append(f"the fault proxies did not start (code {faults.proc.poll()}); see {logs / 'faults.log'}")
                 raise _StartFailed
-            usv_zen = f"tcp/127.0.0.1:{ready['zenoh_port']}"
+            usv_zen = [f"{proto}/127.0.0.1:{ready[key]}" for proto, key in (("tcp", "zenoh_port"), ("udp", "zenoh_udp_port"))
+                       if ready.get(key)]  # every transport through its proxy (tcp first: the session opens on it)
             print(f"cduuf up: fault profile {profile.name} (seed {profile.seed}): proxies up (pid {faults.pid}); "
                   + "; ".join(profile.describe().splitlines()), file=sys.stderr)
             if profile.clock == "start":
@@ -612,9 +612,10 @@ def main(argv: list[str]) -> int:
                 if kind == "ready" and usv is None and not gcs_stopped:
                     epoch = time.time()
                     usv_argv = py + ["usv", *sc_arg, "--fleet", args.fleet, "--epoch", repr(epoch),
-                                     "--truth", str(out / TRUTH_USV), "--zenoh-connect", usv_zen]
+                                     "--truth", str(out / TRUTH_USV), "--zenoh-connect", usv_zen[0]]
                     if faults is not None:  # through the proxy only: no listener, no gossip to find a way around it
                         usv_argv += ["--zenoh-cfg", "listen/endpoints:[]", "--zenoh-cfg", "scouting/gossip/enabled:false"]
+                        usv_argv += [x for ep in usv_zen[1:] for x in ("--zenoh-connect", ep)]
                         _tell(faults, {"epoch_unix_s": epoch})
                         if profile is not None and profile.clock == "mission":
                             schedule = _schedule(profile, epoch)
