@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -141,15 +143,27 @@ def start_up(argv: list[str], timeout_s: float = 60.0) -> tuple[subprocess.Popen
     the USV emulators started (bounded by ``timeout_s``); returns the process and what it said
     (which names the USV emulators' pid). The caller communicates with it and reaps it."""
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return p, read_until(p, lambda text: "USV emulators started" in text, timeout_s)
+
+
+def read_until(p: subprocess.Popen, done: Callable[[str], bool], timeout_s: float = 60.0) -> str:
+    """Read ``p``'s stderr line by line until ``done(everything read)`` (or EOF, or ``timeout_s``
+    after the start: checked between lines); returns what was read."""
     deadline = time.monotonic() + timeout_s
     seen = ""
     assert p.stderr is not None
-    while time.monotonic() < deadline and "USV emulators started" not in seen:
+    while time.monotonic() < deadline and not done(seen):
         line = p.stderr.readline()
         if not line:
             break
         seen += line
-    return p, seen
+    return seen
+
+
+def mission_time_s(progress: str) -> float:
+    """The newest mission time in ``cduuf up``'s progress lines (``t   2.04 s | ...``), -1 if none."""
+    times = re.findall(r"^t +(\d+\.\d+) s \|", progress, flags=re.M)
+    return float(times[-1]) if times else -1.0
 
 
 def reap(p: subprocess.Popen) -> None:

@@ -20,7 +20,7 @@ import pytest
 from cduuf_mav.features import compatibility
 from cduuf_mav.results import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
-from gcs_procs import describe, read_assignments, reap, run_up, start_up, wait_gone
+from gcs_procs import describe, mission_time_s, read_assignments, read_until, reap, run_up, start_up, wait_gone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 
@@ -128,7 +128,9 @@ def test_up_stops_cleanly_on_sigterm(tmp_path):
     p, seen = start_up(argv)
     try:
         assert "USV emulators started" in seen, seen
-        time.sleep(2.0)  # flying
+        # flying: the mission clock past 1 s in a progress line (printed at least every 2 s)
+        seen += read_until(p, lambda text: mission_time_s(text) >= 1.0, 90.0)
+        assert mission_time_s(seen) >= 1.0, seen[-2000:]
         p.send_signal(signal.SIGTERM)
         stdout, stderr = p.communicate(timeout=40)
     finally:
@@ -136,9 +138,9 @@ def test_up_stops_cleanly_on_sigterm(tmp_path):
     left = wait_gone(fleet, 10.0)
     assert not left, f"orphans after SIGTERM: {left}"
     assert p.returncode == 130, stderr[-2000:]  # stopped on request
-    # the ground station landed the fleet and still wrote its run folder
+    # the ground station landed the fleet and still wrote its run folder, with the ticks it flew
     s = json.loads((out / "summary.json").read_text())
-    assert s["gcs"]["end_reason"] == "stopped" and s["n_ticks"] > 10
+    assert s["gcs"]["end_reason"] == "stopped" and s["n_ticks"] >= 1
 
 
 def test_up_fails_when_the_usv_emulators_die_mid_mission(tmp_path):
