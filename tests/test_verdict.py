@@ -38,3 +38,20 @@ def test_a_distance_measured_elsewhere_overrides_the_trajectorys():
     assert mission_verdict(traj, {1: (1, 4.0), 2: (2, 2.5)}, "all down", 1.0, min_distance_m=1.2).ok
     v = mission_verdict(traj, {1: (1, 4.0), 2: (2, 2.5)}, "all down", 0.4, min_distance_m=0.3)
     assert v.reasons == ("two UAVs 0.300 m apart (D_min = 0.4 m)",)
+
+
+def test_touchdowns_are_judged_on_the_truth_when_given():
+    """A UAV the ground station declared down must be over its deck on the emulators' truth."""
+    traj = hand_made()
+    tds = {1: (1, 4.0), 2: (2, 2.5)}
+    assert mission_verdict(traj, tds, "all down", 0.4, touchdown_truth_m={"1": 0.05, "2": 0.2}).ok  # 0.2: the limit
+    v = mission_verdict(traj, tds, "all down", 0.4, touchdown_truth_m={"1": 27.93, "2": 0.05})
+    assert v.reasons == ("UAV 1 declared down on USV 1 at t = 4.00 s but 27.93 m from it on the emulators' truth "
+                         "(> 0.2 m: off the deck)",)
+    v = mission_verdict(traj, tds, "all down", 0.4, touchdown_truth_m={"1": float("nan"), "2": None})
+    assert v.reasons == ("UAV 1 declared down on USV 1 at t = 4.00 s but nan m from it on the emulators' truth "
+                         "(> 0.2 m: off the deck)",
+                         "UAV 2's touchdown on USV 2 at t = 2.50 s is not covered by the emulators' truth")
+    assert mission_verdict(traj, tds, "all down", 0.4, touchdown_truth_m={"1": 0.3, "2": 0.0},
+                           touchdown_truth_max_m=0.5).ok
+    assert mission_verdict(traj, tds, "all down", 0.4).ok  # no truth given: the ground station's touchdowns stand

@@ -388,12 +388,15 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
         try:
             usv = read_truth(out / TRUTH_USV)
             section["touchdown_error_m"] = touchdown_errors(uav, usv, tds, epoch)
-        except (OSError, ValueError):
+        except (OSError, ValueError) as exc:
             section["touchdown_error_m"] = None
+            if tds:
+                missing = f"no ground truth from the USV emulators to judge the touchdowns on ({exc})"
     if missing:
         line = f"truth: {missing}"
     v = mission_verdict(traj, tds, str(g.get("end_reason", "?")), d_min, g.get("lost_uavs") or (),
-                        min_distance_m=min_d, distance_basis="the emulators' truth")
+                        min_distance_m=min_d, distance_basis="the emulators' truth",
+                        touchdown_truth_m=section.get("touchdown_error_m") if not missing else None)
     if missing:
         v = Verdict(False, (*v.reasons, missing))
     summ["truth"] = section

@@ -2,7 +2,8 @@
 
 A mission succeeded when every UAV is down (the touchdown rule) on a USV that was compatible
 with it when it touched down, at most one UAV per USV, within the time limit, and no two UAVs
-came closer than D_min at any tick. A UAV lost for a while (its link silent, or out of offboard)
+came closer than D_min at any tick; judged on the emulators' truth (``cduuf up``), also every
+touchdown within :data:`TOUCHDOWN_TRUTH_MAX_M` of its USV. A UAV lost for a while (its link silent, or out of offboard)
 and re-taken before it touched down is not a failure; one lost and never down is. Anything else is a failure with a one-line reason. Pure:
 no I/O; reads the trajectory and the touchdowns.
 """
@@ -16,6 +17,12 @@ import numpy as np
 
 from cduuf_mav.features import compatibility
 from cduuf_mav.results import Trajectory
+
+TOUCHDOWN_TRUTH_MAX_M = 0.2
+"""Largest true distance (m, 3D) between a UAV and its USV's deck reference point at the moment
+the ground station declared it down: half the smallest platform side of the packaged scenarios
+(0.4 m), i.e. the UAV's centre over the deck. Farther, the UAV came down off the deck (on the sea)
+whatever the ground station believed."""
 
 
 @dataclass(frozen=True)
@@ -33,12 +40,16 @@ class Verdict:
 
 def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]], end_reason: str,
                     d_min_m: float, lost_uavs: Sequence[int] = (), min_distance_m: float | None = None,
-                    distance_basis: str | None = None) -> Verdict:
+                    distance_basis: str | None = None,
+                    touchdown_truth_m: Mapping[str, float | None] | None = None,
+                    touchdown_truth_max_m: float = TOUCHDOWN_TRUTH_MAX_M) -> Verdict:
     """The verdict of a run. ``touchdowns``: UAV id -> (USV id, mission time s); ``end_reason``:
     the loop's (``all down``, ``time limit``, ``stopped``); ``min_distance_m``: the smallest
     inter-UAV distance (m) if measured elsewhere (e.g. on the emulators' truth), else the
     trajectory's; ``distance_basis``: where it was measured, named in the reason
-    (``two UAVs 0.912 m apart on the emulators' truth``)."""
+    (``two UAVs 0.912 m apart on the emulators' truth``); ``touchdown_truth_m``: per UAV id (str)
+    its true distance (m) to its USV at the declared touchdown (None: the truth does not cover that
+    moment), checked against ``touchdown_truth_max_m``."""
     reasons: list[str] = []
     lost = sorted(set(lost_uavs) - set(touchdowns))  # lost for a while and re-taken, then down: not a failure
     missing = [u for u in traj.uav_ids if u not in touchdowns and u not in lost]
@@ -61,6 +72,14 @@ def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]
             m = compatibility(traj.uav_features, traj.usv_features[max(k, 0)], traj.feature_rules)
             if not m[col[v], traj.uav_ids.index(u)]:
                 reasons.append(f"UAV {u} down on incompatible USV {v} at t = {t:.2f} s")
+    if touchdown_truth_m is not None:
+        for u, (v, t) in sorted(touchdowns.items()):
+            e = touchdown_truth_m.get(str(u))
+            if e is None:
+                reasons.append(f"UAV {u}'s touchdown on USV {v} at t = {t:.2f} s is not covered by the emulators' truth")
+            elif not e <= touchdown_truth_max_m:  # NaN fails too
+                reasons.append(f"UAV {u} declared down on USV {v} at t = {t:.2f} s but {e:.2f} m from it on the "
+                               f"emulators' truth (> {touchdown_truth_max_m:g} m: off the deck)")
     d = min_distance_m if min_distance_m is not None else _min_distance(traj)
     if d < d_min_m:
         on = f" on {distance_basis}" if distance_basis else ""
