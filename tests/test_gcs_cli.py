@@ -9,7 +9,8 @@ import pytest
 
 from cduuf_mav.commands import gcs as gcs_cmd
 from cduuf_mav.commands import up as up_cmd
-from cduuf_mav.gcs.station import GcsError, explicit_fleet
+from cduuf_mav.gcs.links import explicit_fleet
+from cduuf_mav.gcs.settings import GcsError
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,9 @@ import pytest
 
 from cduuf_mav.config import load_config
 from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu
-from cduuf_mav.gcs.station import GcsError, GcsSettings, GroundStation, burst_complete
+from cduuf_mav.gcs.schedule import burst_complete
+from cduuf_mav.gcs.settings import GcsError, GcsSettings
+from cduuf_mav.gcs.station import GroundStation
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.zenoh_config import ZenohOptions
 from gcs_procs import Proc

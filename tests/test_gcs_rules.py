@@ -202,7 +202,7 @@ def test_touchdown_not_on_an_unavailable_usv_or_when_uncontrolled():
 
 
 def test_phase_aligner_moves_the_schedule_towards_the_target_age():
-    from cduuf_mav.gcs.station import PhaseAligner
+    from cduuf_mav.gcs.schedule import PhaseAligner
 
     al = PhaseAligner(window=5, target_s=0.003, tolerance_s=0.0015)
     # samples 12 ms old at tick start: after a full window, shift 9 ms earlier
@@ -236,7 +236,7 @@ def test_realtime_priority_is_best_effort_and_restored():
 
 
 def test_telemetry_phase_wraps_on_the_arrival_interval():
-    from cduuf_mav.gcs.station import telemetry_phase_s
+    from cduuf_mav.gcs.schedule import telemetry_phase_s
 
     # 50 Hz telemetry (20 ms): 17 ms old at the scheduled time is the phase of one arriving 3 ms after it
     assert telemetry_phase_s(0.017, [0.02, 0.02, float("nan")], 0.04) == pytest.approx(-0.003)

@@ -15,6 +15,13 @@ Sequence (:meth:`GroundStation.setup` then :meth:`GroundStation.run`):
 7. the mission ends when every UAV is down (or lost) for ``linger_s``, at the time limit, or on
    stop; every UAV still linked is then commanded to land (and disarmed once on the surface).
 
+Where each part lives: the options and their checks in :mod:`cduuf_mav.gcs.settings`, the
+vehicle links in :mod:`cduuf_mav.gcs.links`, when ticks start in :mod:`cduuf_mav.gcs.schedule`,
+a tick's snapshot and setpoints in :mod:`cduuf_mav.gcs.fleet_io` (the stale rules in
+:mod:`cduuf_mav.gcs.snapshot`), the mission's bookkeeping in :mod:`cduuf_mav.gcs.mission`, the
+outcome and the run folder's files in :mod:`cduuf_mav.gcs.outputs`; this module runs the
+sequence and the loop.
+
 Events go to ``on_event(dict)`` (the ``cduuf gcs`` command prints them; ``cduuf up`` reads them).
 Frames: ENU everywhere here; NED only inside the vehicle links.
 """
@@ -28,11 +35,8 @@ import os
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,281 +44,26 @@ import numpy as np
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.cpu_layout import pin_current_thread, unpin_current_thread
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
-from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, lost_margins_m, mission_epoch_unix_s
-from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules
+from cduuf_mav.gcs.fleet_io import FleetIO, TickInput
+from cduuf_mav.gcs.links import explicit_fleet, make_link, wait_sample
+from cduuf_mav.gcs.mission import Mission, TickBook
+from cduuf_mav.gcs.outputs import RunOutcome, TickTiming, summary_extras, write_vehicles_csv
+from cduuf_mav.gcs.schedule import TickSchedule, Waiter, make_waiter
+from cduuf_mav.gcs.settings import MAVSDK_NO_SIGNING, GcsError, GcsSettings, check_settings
+from cduuf_mav.gcs.snapshot import mission_epoch_unix_s
 from cduuf_mav.results import TrajectoryRecorder
 from cduuf_mav.scenario import Scenario
-from cduuf_mav.usv_schema import DEFAULT_FLEET, usv_id_from_key
+from cduuf_mav.usv_schema import usv_id_from_key
 from cduuf_mav.vehicle_link.base import LinkError, VehicleLink, hold_accel_enu
-from cduuf_mav.zenoh_config import ZenohOptions
+
+__all__ = [  # the ground station's entry points (the commands, tools and tests import them from here)
+    "MAVSDK_NO_SIGNING", "GcsError", "GcsSettings", "GroundStation", "RunOutcome", "TickTiming",
+    "explicit_fleet", "summary_extras", "write_vehicles_csv",
+]
 
 log = logging.getLogger(__name__)
 
 EventSink = Callable[[dict[str, Any]], None]
-ALIGN_WINDOW = 15
-"""Ticks over which the newest sample's age at tick start is measured (median) before a phase shift."""
-ALIGN_TARGET_S = 0.003
-"""Aimed-for age of the newest UAV sample when a tick starts (s): a margin for arrival jitter."""
-ALIGN_TOLERANCE_S = 0.0025
-"""No shift while the median age is within the target +- this (s)."""
-LINKS = ("pymavlink", "mavsdk")
-TICK_TRIGGERS = ("telemetry", "clock")
-TRIGGER_ALIGN_TARGET_S = 0.001
-"""Telemetry-triggered ticks: the bursts are aimed at this long before the scheduled time (s),
-early in the slot (the prewarm ends just before the slot opens)."""
-TRIGGER_ALIGN_TOLERANCE_S = 0.001
-"""Telemetry-triggered ticks: no phase shift while the bursts' median phase is within this of
-the target (s)."""
-COMMAND_HISTORY = 16
-"""Setpoints kept per UAV for the prediction to actuation (0.64 s at 25 Hz: past the lost threshold)."""
-PREWARM_HISTORY = 16
-"""Prewarms whose longest duration sets the next prewarm's start (``GcsSettings.prewarm_gap_s``)."""
-
-
-class GcsError(RuntimeError):
-    """The ground station cannot start (a vehicle not heard, a port busy, a bad option)."""
-
-
-@dataclass(frozen=True)
-class GcsSettings:
-    """Options of a ground-station run. Rates in Hz, times in s (mission clock for
-    ``time_limit_s``; None = the scenario's ``duration_s``, counted from the ground station's
-    start when the USVs started more than 1 s before it). ``align_to_telemetry``: keep the
-    rate fixed but shift the schedule's phase so ticks start just after UAV telemetry arrives.
-    ``require_vehicle_features``: refuse to start when a UAV does not give its ``LF_*``
-    parameters (explicit fleets, no scenario values to fall back on)."""
-
-    link: str = "pymavlink"
-    rate_hz: float = 25.0
-    host: str = "127.0.0.1"
-    api_port_base: int = 14540
-    fleet: str = DEFAULT_FLEET
-    zenoh: ZenohOptions | None = None
-    time_limit_s: float | None = None
-    linger_s: float = 1.0
-    usv_stale_s: float = 0.5
-    """Floor of a USV's stale limit, max(floor, ``usv_stale_k`` x its smoothed arrival interval)."""
-    usv_stale_k: float = 5.0
-    usv_accel_max_mps2: float = 1.0
-    usv_error_bound_m: float = 0.5
-    """A USV is used while 0.5 ``usv_accel_max_mps2`` a^2 <= this, a its newest sample's age (docs/zenoh.md)."""
-    stale: StaleRules = field(default_factory=StaleRules)
-    touchdown: TouchdownRules = field(default_factory=TouchdownRules)
-    connect_timeout_s: float = 20.0
-    usv_wait_s: float = 20.0
-    hold_stream_s: float = 1.0
-    progress_period_s: float = 0.5
-    switch_interval_s: float = 0.0005
-    prewarm: bool = True
-    """Run the tick's side-effect-free parts once just before each tick (``_prewarm``)."""
-    prewarm_gap_s: float = 0.0003
-    """The prewarm starts this long plus its own recent duration (the longest of the last
-    ``PREWARM_HISTORY`` prewarms) before the tick, so that it ends just before the tick."""
-    loop_cpu: int | None = None
-    """Pin the control loop's thread to this CPU while the mission runs (``cduuf_mav.cpu_layout``;
-    ``cduuf up`` picks the last CPU and keeps the emulators off it). None: not pinned."""
-    realtime_priority: int = 0
-    """> 0: run the loop thread under SCHED_FIFO at this priority while the mission runs (needs
-    CAP_SYS_NICE; silently not used otherwise). Off by default."""
-    align_to_telemetry: bool = True
-    tick_trigger: str = "telemetry"
-    """``telemetry`` (default; pymavlink links): the slot of a tick opens ``trigger_early_s`` before its
-    scheduled time; the tick starts as soon as every live UAV whose next sample is due within
-    the slot (its last arrival plus its smoothed arrival interval) has one that arrived since the
-    slot opened, at the latest ``trigger_late_s`` after the scheduled time; the slots follow the
-    telemetry's phase (modulo its interval). ``clock``: ticks start at their scheduled time
-    (phase aligned to the telemetry, ``align_to_telemetry``), ~3 ms after the burst. MAVSDK links
-    always run on the clock (no kernel receive stamps there)."""
-    trigger_early_s: float = 0.003
-    trigger_late_s: float = 0.003
-    trigger_spin: bool | None = None
-    """Telemetry-triggered ticks: poll the sockets without sleeping while waiting for the burst
-    (the slot is at most trigger_early_s + trigger_late_s) instead of sleeping in select. None
-    (default): spin only when the loop has a CPU of its own (``loop_cpu`` set and the pin
-    granted, as ``cduuf up`` does): on a CPU shared with the emulators, spinning delays their
-    bursts past the slot (docs/gcs.md, *Measured*: ``python tools/bench_gcs.py --no-pin
-    --trigger-spin on``)."""
-    require_vehicle_features: bool = False
-    recording_dir: Path | None = None
-    predict_to_actuation: bool = True
-    """Predict every vehicle to when this tick's setpoints will act (the tick's recent time to
-    its sends plus the uplink delay, half the TIMESYNC round trip), UAVs through the setpoints
-    recently sent (each from when it reached the vehicle), and widen the sampling margin over
-    the sample's age plus that lead (docs/gcs.md, *Latency*). False: states at the tick's start,
-    the last setpoint assumed throughout."""
-    keepalive: bool = True
-    """pymavlink links: run the setpoint keep-alive process (``cduuf_mav.gcs.keepalive``), which
-    brakes every UAV to a stop and holds it there when this process goes silent (frozen, stalled
-    or crashed) for ``keepalive_silence_periods`` tick periods."""
-    keepalive_silence_periods: float = 3.0
-    keepalive_give_up_s: float = 10.0
-    """The keep-alive process stops after this long without a feed (the autopilots' failsafe then)."""
-    retake_interval_s: float = 0.5
-    """A UAV heard, armed and out of offboard (its own failsafe put it in Hold or Land: e.g. after
-    a ground-station stall longer than COM_OF_LOSS_T) and not down on a deck is asked for offboard
-    again every this many seconds, the setpoint stream kept going (PX4's rule). 0: never."""
-    signing_key: Any = None
-    """A :class:`cduuf_mav.signing.SigningKey`: MAVLink 2 signing on every vehicle link (and the
-    keep-alive's setpoints); None: unsigned. The MAVSDK link cannot sign (refused)."""
-
-
-@dataclass
-class TickTiming:
-    """perf_counter stamps (s) of one tick, for the benchmark: scheduled start, actual start,
-    arrival of the newest UAV sample used, snapshot built, controller returned, last send."""
-
-    scheduled: float
-    start: float
-    newest_arrival: float
-    built: float
-    solved: float
-    sent: float
-    solver_s: float
-    cpu_s: float = 0.0
-    """CPU time of the loop thread from tick start to the last send (s): wall time minus this
-    is time the thread waited (for the GIL, or descheduled by the OS)."""
-    prewarm_s: float = 0.0
-    """Duration of the prewarm before this tick (s; 0: none ran)."""
-
-
-@dataclass
-class RunOutcome:
-    """What a run did: why it ended, the touchdowns, the trajectory recorder, the timings."""
-
-    reason: str
-    touchdowns: dict[int, Touchdown]
-    recorder: TrajectoryRecorder
-    timings: list[TickTiming]
-    min_distance_m: float
-    param_sources: dict[int, dict[str, tuple[float, str]]]
-    fallback_counts: dict[str, int]
-    lost_uavs: list[int]
-    ticks: int
-    vehicle_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
-    """per tick: mission time (s), uav_controlled (n_a,) bool, uav_margin_m (n_a,) m (the total the
-    CBF used), lost margin (n_a,) m (its lost-UAV part: the widened separation itself)."""
-    stall_pumps: int = 0
-    """pymavlink: times the link hub's thread had to pump because a tick stalled the loop."""
-    sampling_margin_scale: float = 0.0
-    """the configuration's ``sampling_margin_scale`` the run used."""
-    retakes: dict[int, int] = field(default_factory=dict)
-    """per UAV id: times it came back into offboard after the ground station asked (re-taken)."""
-    security: dict[int, dict[str, int]] = field(default_factory=dict)
-    """per UAV id: frames its link refused (binding, signature; ``security_counters``) and
-    accepted signed, up to the end of the mission (landing commands included)."""
-
-
-@dataclass
-class PhaseAligner:
-    """Phase-locks a fixed-rate schedule to the telemetry: feed it, every tick, the age of the
-    newest UAV sample at tick start; every ``window`` ticks, when the median age is off
-    ``target_s`` by more than ``tolerance_s`` (and below a period), it returns the shift (s) to
-    subtract from the schedule's origin (positive: earlier, when samples wait; negative: later,
-    when they are about to come). The rate is unchanged."""
-
-    window: int = ALIGN_WINDOW
-    target_s: float = ALIGN_TARGET_S
-    tolerance_s: float = ALIGN_TOLERANCE_S
-    shifts: int = 0
-    _ages: list[float] = field(default_factory=list)
-
-    def update(self, age_s: float, period_s: float) -> float:
-        self._ages.append(age_s)
-        if len(self._ages) < self.window:
-            return 0.0
-        w = float(np.median(self._ages))
-        self._ages.clear()
-        if abs(w - self.target_s) > self.tolerance_s and w < period_s:
-            self.shifts += 1
-            return w - self.target_s
-        return 0.0
-
-
-def telemetry_phase_s(age_s: float, intervals_s: Sequence[float], period_s: float) -> float:
-    """The newest sample's age at a tick's scheduled time (s), wrapped into +- half the UAVs'
-    median arrival interval: a sample that came just after the slot and one a whole interval
-    earlier are the same telemetry phase (unwrapped, their ages read -3 and +17 ms and the
-    median hunts). Unchanged when no interval is known or it is not below the period."""
-    known = [x for x in intervals_s if x == x]
-    if not known:
-        return age_s
-    step = float(np.median(known))
-    if not 0.0 < step < period_s:
-        return age_s
-    return (age_s + 0.5 * step) % step - 0.5 * step
-
-
-def burst_complete(links: Sequence[VehicleLink], opens: float, deadline: float) -> bool:
-    """Telemetry-triggered ticks: True when every live UAV whose next sample is due within the
-    slot (its last arrival plus its smoothed arrival interval <= ``deadline``; perf_counter s)
-    has a sample that arrived at or after ``opens``. UAVs with no sample yet, a dead link, or
-    whose telemetry phase falls outside the slot are not waited for; a live UAV whose arrival
-    interval is still unknown (NaN) is."""
-    for ln in links:
-        smp = ln.latest_sample()
-        if smp is None or smp.t_recv_mono_s >= opens or not ln.link_alive():
-            continue
-        step = ln.arrival_interval_s
-        if not step == step or smp.t_recv_mono_s + step <= deadline:  # unknown interval: wait
-            return False
-    return True
-
-
-MAVSDK_NO_SIGNING = ("the MAVSDK link cannot sign: MAVSDK 4.x has no MAVLink 2 signing (no key, no signed sends), "
-                     "so a signing vehicle would ignore every command and setpoint of it; fly the pymavlink link, "
-                     "or fly unsigned (no --signing-key; cduuf up --no-signing)")
-
-
-def make_link(kind: str, uav_id: int, port: int, host: str, accel_limit_mps2: float,
-              frame_hook: Any = None, hub: Any = None, signing_key: Any = None) -> VehicleLink:
-    """A vehicle link of ``kind`` (``pymavlink`` or ``mavsdk``) for UAV ``uav_id`` listening on
-    ``host:port``; pymavlink links share ``hub`` (a :class:`~cduuf_mav.vehicle_link.hub.LinkHub`).
-    ``signing_key``: MAVLink 2 signing (pymavlink only; GcsError for MAVSDK)."""
-    if kind == "pymavlink":
-        from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
-
-        return PymavlinkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2, frame_hook=frame_hook, hub=hub,
-                             signing_key=signing_key)
-    if kind == "mavsdk":
-        if signing_key is not None:
-            raise GcsError(MAVSDK_NO_SIGNING)
-        from cduuf_mav.vehicle_link.mavsdk_link import MavsdkLink
-
-        return MavsdkLink(uav_id, port, host=host, accel_limit_mps2=accel_limit_mps2)
-    raise GcsError(f"unknown link {kind!r}: use one of {LINKS}")
-
-
-def explicit_fleet(n_uav: int, n_usv: int, features: Sequence[tuple[str, str]], duration_s: float = 600.0) -> Scenario:
-    """A stand-in Scenario for a fleet given by counts only (``cduuf gcs --uavs N --usvs M``):
-    UAV features must then come from the vehicles' parameters (placeholders 0 here), limits from
-    CDUUF_ACC_MAX / MPC_ACC_HOR_MAX (10 m/s^2 if neither answers), USVs only from Zenoh."""
-    from cduuf_mav.paths import StationaryPath
-    from cduuf_mav.scenario import FeatureDecl, UavDecl, UsvDecl
-
-    if n_uav < 1 or n_usv < 1:
-        raise GcsError("--uavs and --usvs must be >= 1")
-    decls = [FeatureDecl(n, r) for n, r in features]  # type: ignore[arg-type]
-    zero = {n: 0.0 for n, _ in features}
-    return Scenario(name=f"explicit-{n_uav}x{n_usv}", duration_s=duration_s, features=decls,
-                    uavs=[UavDecl(features=dict(zero)) for _ in range(n_uav)],
-                    usvs=[UsvDecl(path=StationaryPath(), features=dict(zero)) for _ in range(n_usv)])
-
-
-def _uplink_s(ln: VehicleLink) -> float:
-    """One-way delay to the vehicle (s): half the link's shortest recent TIMESYNC round trip, 0
-    when unknown."""
-    rtt = getattr(ln, "round_trip_s", math.nan)
-    return 0.5 * rtt if rtt == rtt and rtt < 1.0 else 0.0
-
-
-def _min_pair_distance(q: np.ndarray) -> float:
-    n = len(q)
-    if n < 2:
-        return math.inf
-    d = q[:, None, :] - q[None, :, :]
-    dist = np.sqrt((d * d).sum(-1))
-    dist[np.diag_indices(n)] = np.inf
-    return float(dist.min())
 
 
 class GroundStation:
@@ -322,18 +71,7 @@ class GroundStation:
 
     def __init__(self, scenario: Scenario, config: ControllerConfig, settings: GcsSettings,
                  on_event: EventSink | None = None, recorder: Any = None) -> None:
-        if settings.link not in LINKS:
-            raise GcsError(f"unknown link {settings.link!r}: use one of {LINKS}")
-        if not 1.0 <= settings.rate_hz <= 500.0:
-            raise GcsError(f"rate must be within 1..500 Hz, got {settings.rate_hz}")
-        if settings.signing_key is not None and settings.link != "pymavlink":
-            raise GcsError(MAVSDK_NO_SIGNING)
-        if settings.tick_trigger not in TICK_TRIGGERS:
-            raise GcsError(f"unknown tick trigger {settings.tick_trigger!r}: use one of {TICK_TRIGGERS}")
-        slot = settings.trigger_early_s + settings.trigger_late_s
-        if not (settings.trigger_early_s >= 0 and settings.trigger_late_s >= 0 and slot < 0.5 / settings.rate_hz):
-            raise GcsError(f"trigger slot {settings.trigger_early_s} + {settings.trigger_late_s} s must be >= 0 and under "
-                           f"half the period ({0.5 / settings.rate_hz:g} s)")
+        check_settings(settings)
         self.scenario = scenario
         self.config = config
         self.settings = settings
@@ -354,7 +92,6 @@ class GroundStation:
         self.param_sources: dict[int, dict[str, tuple[float, str]]] = {}
         self.stop_event = threading.Event()
         self.keepalive: Any = None  # cduuf_mav.gcs.keepalive.KeepAlive while it runs
-        self._lead_s = 0.0  # s, the last tick's prediction lead
         self._closed = False
 
     # ---- events -------------------------------------------------------------------------------
@@ -402,7 +139,7 @@ class GroundStation:
         ]
         self._emit("connecting", link=s.link, ports=[s.api_port_base + k for k in range(self.n_uav)])
         self._parallel("connect", lambda ln: ln.connect(s.connect_timeout_s))
-        self._parallel("first state sample", lambda ln: _wait_sample(ln, 5.0))
+        self._parallel("first state sample", lambda ln: wait_sample(ln, 5.0))
         self._read_params()
         self.controller = Controller(self.config, self.scenario.feature_rules, self.n_uav, self.n_usv)
         self._warm_up()
@@ -538,19 +275,20 @@ class GroundStation:
         pinned = pin_current_thread(self.settings.loop_cpu)
         spin = self.settings.trigger_spin
         self.slot_spin = spin if spin is not None else pinned is not None  # auto: on a CPU of its own
+        waiter = make_waiter(self.hub, self.stop_event)
         try:
-            return self._run()
+            return self._run(waiter)
         finally:
             sys.setswitchinterval(previous)
             unpin_current_thread(pinned)
             _leave_realtime(sched)
-            if self.hub is not None:
-                self.hub.give_back()
+            waiter.end()
 
-    def _run(self) -> RunOutcome:
+    def _run(self, waiter: Waiter) -> RunOutcome:
+        """The mission: wait for the USVs, then one tick per slot until the mission ends."""
         s = self.settings
-        recorder = TrajectoryRecorder(self.uav_ids, self.usv_ids, self.scenario.feature_names,
-                                      self.uav_features.copy(), self.scenario.feature_rules)
+        trajectory = TrajectoryRecorder(self.uav_ids, self.usv_ids, self.scenario.feature_names,
+                                        self.uav_features.copy(), self.scenario.feature_rules)
         try:
             epoch = self._wait_usvs()
         except GcsError:
@@ -559,205 +297,89 @@ class GroundStation:
         if epoch is None:
             self._end_mission()
             self._emit("end", reason="stopped", landed=0, ticks=0, min_distance_m=math.inf, touchdowns={})
-            return RunOutcome("stopped", {}, recorder, [], math.inf, self.param_sources, {}, [], 0)
+            return RunOutcome("stopped", {}, trajectory, [], math.inf, self.param_sources, {}, [], 0)
         period = 1.0 / s.rate_hz
-        limit = s.time_limit_s
-        if limit is None:  # the scenario's duration, counted from our start if the USVs began earlier
-            t_now = time.time() - epoch
-            limit = self.scenario.duration_s + (t_now if t_now > 1.0 else 0.0)
-        detector = TouchdownDetector(s.touchdown)
+        limit = self._time_limit_s(epoch)
+        margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
+        mission = Mission(self.uav_ids, self.links, s, period, limit, self._emit)
+        io = FleetIO(self.uav_ids, self.links, self.fleet_view, self.uav_features, self.uav_limits, s.stale, period,
+                     margin_scale, s.predict_to_actuation, s.signing_key)
         timings: list[TickTiming] = []
-        fallback_counts: dict[str, int] = {}
-        last_accel = np.zeros((self.n_uav, 3))
-        min_dist = math.inf
-        lost_ever: set[int] = set()
-        vehicle_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
-        all_down_since: float | None = None
-        next_progress = 0.0
         reason = "time limit"
         self._emit("started", epoch_unix_s=epoch, rate_hz=s.rate_hz, time_limit_s=limit)
-        t_start = time.perf_counter()
-        k = 0
         self.phase_shifts = 0
-        hub = self.hub
-        trigger = s.tick_trigger == "telemetry" and hub is not None
-        if trigger:  # aim the slots at the telemetry: the newest arrival just before the scheduled time
-            aligner = (PhaseAligner(target_s=TRIGGER_ALIGN_TARGET_S, tolerance_s=TRIGGER_ALIGN_TOLERANCE_S)
-                       if s.align_to_telemetry else None)
-        else:
-            aligner = PhaseAligner() if s.align_to_telemetry else None
-        if hub is not None:
-            hub.take()  # the loop receives from now on, between ticks
-        links = self.links
-        limits = self.uav_limits
-        limits_col = limits[:, None]
-        margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
+        schedule = TickSchedule(period, waiter, self.links, trigger=s.tick_trigger == "telemetry" and waiter.receives,
+                                early_s=s.trigger_early_s, late_s=s.trigger_late_s, spin=self.slot_spin,
+                                align=s.align_to_telemetry, prewarm_gap_s=s.prewarm_gap_s,
+                                prewarm=(lambda: io.prewarm(self.controller.prewarm)) if s.prewarm else None)
+        waiter.begin()  # the loop receives from now on, between ticks
         gc_was_enabled = gc.isenabled()
-        warm_durations: deque[float] = deque([0.001], maxlen=PREWARM_HISTORY)  # s, the recent prewarms'
-        opens = deadline = 0.0
-        spin = self.slot_spin
-        retake_asked: dict[int, float] = {}  # UAV index -> perf_counter of the last offboard request
-        history: list[deque[tuple[float, list[float]]]] = [deque(maxlen=COMMAND_HISTORY) for _ in self.links]
-        send_spans: deque[float] = deque([0.002], maxlen=15)  # s, tick start -> last send, recent ticks
-        predict = s.predict_to_actuation
-        self._lead_s = 0.0
-        retakes: dict[int, int] = {}
-
-        def burst_in() -> bool:
-            return burst_complete(links, opens, deadline)
-
         while True:
-            scheduled = t_start + k * period
-            opens = scheduled - s.trigger_early_s if trigger else scheduled
-            delay = opens - time.perf_counter()
-            if delay < -period:  # overran by more than a period: skip the missed slots
-                k = int((time.perf_counter() - t_start) / period) + 1
-                continue
-            warm_s = 0.0
-            if delay > 0.001:
-                lead = s.prewarm_gap_s + max(warm_durations) if s.prewarm else 0.0
-                warm_at = opens - lead if s.prewarm and delay > lead + 0.001 else None
-                until = warm_at if warm_at is not None else opens - 0.0005
-                stopped = (hub.pump_until(until, self.stop_event) if hub is not None
-                           else self.stop_event.wait(until - time.perf_counter()))
-                if warm_at is not None and not stopped:
-                    w0 = time.perf_counter()
-                    self._prewarm(period, margin_scale, last_accel)
-                    warm_s = time.perf_counter() - w0
-                    warm_durations.append(min(warm_s, 0.25 * period))
-                    stopped = (hub.pump_until(opens - 0.0005, self.stop_event) if hub is not None
-                               else self.stop_event.wait(max(0.0, opens - 0.0005 - time.perf_counter())))
-                if stopped:
-                    reason = "stopped"
-                    break
-            if trigger:  # start when the slot's samples are in (kernel arrival stamps), at the latest at the deadline
-                deadline = scheduled + s.trigger_late_s
-                while time.perf_counter() < opens:
-                    pass
-                if not burst_in() and hub.pump_until(deadline, self.stop_event, ready=burst_in, spin=spin):
-                    reason = "stopped"
-                    break
-            else:
-                while time.perf_counter() < scheduled:  # spin the last half millisecond
-                    pass
-                if hub is not None:
-                    hub.poll()  # what arrived while spinning (or while the prewarm ran)
-            if self.stop_event.is_set():
+            slot = schedule.next_slot()
+            if slot is None:
                 reason = "stopped"
                 break
             t0 = time.perf_counter()
             c0 = time.thread_time()
             if gc_was_enabled:
                 gc.disable()  # no collection inside the tick; it runs after the sends
-            now_unix = time.time()
-            t_mission = now_unix - epoch
-            # ---- snapshot ----
-            inputs = []
-            newest = -math.inf
-            if predict:  # the setpoints act after our own work and the uplink delay
-                uplink = [_uplink_s(ln) for ln in links]
-                lead = float(np.median(send_spans)) + float(np.median(uplink))
-            else:
-                uplink, lead = [0.0] * len(links), 0.0
-            self._lead_s = lead
-            for i, ln in enumerate(links):
-                smp = ln.latest_sample()
-                if smp is None:
-                    raise GcsError(f"UAV {ln.uav_id}: no state sample ever received")
-                if smp.t_recv_mono_s > newest:
-                    newest = smp.t_recv_mono_s
-                cmds = [(t + uplink[i], a) for t, a in history[i]] if predict else ()
-                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], limits[i], ln.status().offboard, cmds))
-            fv = self.fleet_view.snapshot(now_unix)
-            snap, ages = build_snapshot(t_mission + lead, now_unix, self.uav_ids, inputs, self.uav_features,
-                                        limits, fv, s.stale, period, margin_scale, lead)
+            tick = io.read(epoch)
             t1 = time.perf_counter()
-            # ---- solve ----
-            try:
-                result = self.controller.tick(snap)
-            except Exception as exc:  # noqa: BLE001 - the contract says never; brake if it does
-                result = self._brake(snap, exc)
+            result = self._solve(tick.snap)
             t2 = time.perf_counter()
-            # ---- send ----
-            acc = np.asarray(result.accel_enu_mps2, dtype=float).reshape(self.n_uav, 3)
-            acc = np.clip(acc, -limits_col, limits_col)  # +-inf -> the limit
-            acc[np.isnan(acc)] = 0.0
-            acc[~snap.uav_controlled] = 0.0
-            rows = acc.tolist()
-            t3 = t2
-            sent_at = [math.nan] * len(links)
-            for i, ln in enumerate(links):
-                if snap.uav_controlled[i]:
-                    t3 = sent_at[i] = ln.send_accel_enu(tuple(rows[i]))
-            last_accel = acc
-            c3 = time.thread_time()
-            send_spans.append(t3 - t0)
-            for i, ts in enumerate(sent_at):
-                if ts == ts:
-                    history[i].append((now_unix + (ts - t0), rows[i]))
-            if self.keepalive is not None:  # after the sends: what to brake from if we go silent
-                self.keepalive.feed(snap.uav_controlled, snap.uav_velocity_enu_mps, acc, limits)
+            t3, c3 = io.send(tick, result, t0, t2)
+            self._feed_keepalive(tick.snap, io.last_accel)
             if gc_was_enabled:
                 gc.enable()
-            d = result.diagnostics
-            timings.append(TickTiming(scheduled, t0, newest, t1, t2, t3, float(d.solver_time_s), c3 - c0, warm_s))
-            if aligner is not None:
-                if trigger:
-                    age = telemetry_phase_s(scheduled - newest, [ln.arrival_interval_s for ln in links], period)
-                    t_start -= aligner.update(age, period)
-                else:
-                    t_start -= aligner.update(t0 - newest, period)
+            timings.append(TickTiming(slot.scheduled, t0, tick.newest_arrival, t1, t2, t3,
+                                      float(result.diagnostics.solver_time_s), c3 - c0, slot.prewarm_s))
+            schedule.tick_done(slot, t0, tick.newest_arrival)
             # ---- bookkeeping (after the sends: not on the latency path) ----
-            if d.fallback:
-                fallback_counts[d.status] = fallback_counts.get(d.status, 0) + 1
-            lost = [u for u, c in zip(self.uav_ids, snap.uav_controlled) if not c]
-            lost_ever.update(lost)
-            stale = [j for j, a in zip(fv.usv_ids, fv.available) if not a]
-            self.publisher.publish(k, t_mission, now_unix, self.uav_ids, result, fallback_counts, stale, lost,
-                                   {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v},
-                                   t3 - t0, fleet=fv)
-            recorder.record_tick(snap, result)
-            vehicle_rows.append((snap.t_s, snap.uav_controlled.copy(), np.asarray(snap.uav_margin_m, dtype=float).copy(),
-                                 lost_margins_m(ages + self._lead_s, self._lost_mask(inputs, ages), s.stale, period)))
-            if self.recorder is not None:
-                self.recorder.decision(snap, result, now_unix)
-            min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
-            for td in detector.update(snap, result.assignment):
-                self._emit("touchdown", uav=td.uav_id, usv=td.usv_id, t_s=td.t_s, error_m=td.error_m, speed_mps=td.speed_mps)
-            if s.retake_interval_s > 0:
-                self._retake(t0, snap.uav_controlled, detector.down, retake_asked, retakes)
-            # done: every UAV down on a deck, or gone for good (link dead or disarmed; one that is
-            # heard, armed and out of offboard is still to be re-taken, unless re-taking is off)
-            done = all(u in detector.down or (u in lost and (s.retake_interval_s <= 0 or self._gone(i)))
-                       for i, u in enumerate(self.uav_ids))
-            if done:
-                all_down_since = t_mission if all_down_since is None else all_down_since
-            else:
-                all_down_since = None
-            if t0 >= next_progress:
-                next_progress = t0 + s.progress_period_s
-                self._emit("progress", t_s=round(t_mission, 3), assignment=[None if a is None else int(a) for a in result.assignment],
-                           landed=len(detector.down), min_distance_m=round(min_dist, 4), lost=lost, stale=stale,
-                           status=d.status, fallbacks=int(sum(fallback_counts.values())))
-            k += 1
-            if all_down_since is not None and t_mission - all_down_since >= s.linger_s:
-                reason = "all down"
+            book = mission.account(tick, result)
+            self._report(slot.k, tick, result, book, mission.fallback_counts, t3 - t0, trajectory)
+            end = mission.advance(t0, tick, result, book)
+            if end is not None:
+                reason = end
                 break
-            if t_mission >= limit:
-                reason = "time limit"
-                break
-        self.phase_shifts = 0 if aligner is None else aligner.shifts
+        self.phase_shifts = schedule.phase_shifts
         if gc_was_enabled:
             gc.enable()
         self._stop_keepalive()  # the mission is over: no take-over of our own silence from here
-        if hub is not None:
-            hub.give_back()
+        waiter.end()
         self._end_mission()
-        self._emit("end", reason=reason, landed=len(detector.down), ticks=len(timings), min_distance_m=min_dist,
-                   touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
-        return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
-                          fallback_counts, sorted(lost_ever), len(timings), vehicle_rows,
-                          0 if hub is None else hub.stall_pumps, margin_scale, retakes, self.security_report())
+        self._emit("end", **mission.end_fields(reason, len(timings)))
+        return mission.outcome(reason, trajectory, timings, self.param_sources, waiter.stall_pumps, margin_scale,
+                               self.security_report())
+
+    def _time_limit_s(self, epoch: float) -> float:
+        """The mission's time limit (mission time, s): ``time_limit_s``, else the scenario's
+        duration, counted from now if the USVs began more than 1 s before (``epoch``: Unix s)."""
+        limit = self.settings.time_limit_s
+        if limit is None:
+            t_now = time.time() - epoch
+            limit = self.scenario.duration_s + (t_now if t_now > 1.0 else 0.0)
+        return limit
+
+    def _solve(self, snap: FleetSnapshot) -> TickResult:
+        """``Controller.tick``; the brake of every UAV if it ever raised (its contract says never)."""
+        try:
+            return self.controller.tick(snap)
+        except Exception as exc:  # noqa: BLE001 - the contract says never; brake if it does
+            return self._brake(snap, exc)
+
+    def _feed_keepalive(self, snap: FleetSnapshot, accel: np.ndarray) -> None:
+        """After the sends: what the keep-alive process brakes from if this process goes silent."""
+        if self.keepalive is not None:
+            self.keepalive.feed(snap.uav_controlled, snap.uav_velocity_enu_mps, accel, self.uav_limits)
+
+    def _report(self, k: int, tick: TickInput, result: TickResult, book: TickBook, fallback_counts: dict[str, int],
+                wall_s: float, trajectory: TrajectoryRecorder) -> None:
+        """Tick ``k`` out: assignment and diagnostics on Zenoh, the trajectory, the recording."""
+        self.publisher.publish(k, tick.t_mission, tick.now_unix, self.uav_ids, result, fallback_counts, book.stale,
+                               book.lost, book.rejected, wall_s, fleet=tick.fleet)
+        trajectory.record_tick(tick.snap, result)
+        if self.recorder is not None:
+            self.recorder.decision(tick.snap, result, tick.now_unix)
 
     def security_report(self) -> dict[int, dict[str, int]]:
         """Per UAV id: its link's refused and accepted frames (pymavlink links; {} otherwise)."""
@@ -767,65 +389,6 @@ class GroundStation:
             if fn is not None:
                 out[ln.uav_id] = dict(fn())
         return out
-
-    def _gone(self, i: int) -> bool:
-        """UAV index ``i`` cannot be re-taken: its link is dead or it is disarmed."""
-        ln = self.links[i]
-        return not ln.link_alive() or not ln.status().armed
-
-    def _retake(self, now: float, controlled: np.ndarray, down: Mapping[int, Touchdown],
-                asked: dict[int, float], retakes: dict[int, int]) -> None:
-        """Ask the UAVs that are heard, armed, out of offboard and not down on a deck for offboard
-        again (``GcsSettings.retake_interval_s`` apart); count and report those that came back."""
-        for i, ln in enumerate(self.links):
-            uid = ln.uav_id
-            if controlled[i]:
-                if i in asked:  # it was out and is ours again
-                    del asked[i]
-                    retakes[uid] = retakes.get(uid, 0) + 1
-                    self._emit("retake", uav=uid, count=retakes[uid])
-                continue
-            if uid in down or not ln.link_alive():
-                continue
-            st = ln.status()
-            if not st.armed or st.offboard or now - asked.get(i, -math.inf) < self.settings.retake_interval_s:
-                continue
-            if ln.request_offboard():
-                asked[i] = now
-
-    def _lost_mask(self, inputs: Sequence[UavInput], ages: np.ndarray) -> np.ndarray:
-        """Per UAV: lost (link dead or newest sample older than the lost threshold), as in snapshot.py."""
-        return np.array([not u.link_alive for u in inputs], dtype=bool) | (ages > self.settings.stale.uav_lost_after_s)
-
-    def _prewarm(self, period: float, margin_scale: float, last_accel: np.ndarray) -> None:
-        """Shortly before a tick, run its side-effect-free parts once on the current data and
-        discard the result: the snapshot (links, fleet view, build_snapshot), the controller's
-        pure parts (``Controller.prewarm``: input check, rows, bounds, the QP model re-loaded
-        with the numbers it holds, solution check) and one setpoint encoding. On this shared VM
-        the code and data of a tick are evicted from the CPU caches during the 30+ ms between
-        ticks, which makes the same work 2-5x slower than back to back; this brings them back.
-        The tick itself then does all of its work again, on the newest data."""
-        try:
-            now_unix = time.time()
-            inputs = []
-            for i, ln in enumerate(self.links):
-                smp = ln.latest_sample()
-                if smp is None:
-                    return
-                inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], self.uav_limits[i], ln.status().offboard))
-            fv = self.fleet_view.snapshot(now_unix)
-            snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
-                                     self.settings.stale, period, margin_scale, self._lead_s)
-            self.controller.prewarm(snap)
-            from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint, encode_accel_setpoint_signed
-
-            key = self.settings.signing_key
-            if key is None:
-                encode_accel_setpoint(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0)
-            else:  # the signed encoder (its hash) warmed too; timestamp 0: nothing is sent, no timestamp used up
-                encode_accel_setpoint_signed(0, 245, 190, 1, 1, 0, 0.0, 0.0, 0.0, key, 1, 0)
-        except Exception as exc:  # noqa: BLE001 - warming is optional, never fatal
-            log.debug("prewarm skipped: %s", exc)
 
     def _brake(self, snap: FleetSnapshot, exc: Exception) -> TickResult:
         """The safe command if ``Controller.tick`` ever raised: brake every UAV within its limit."""
@@ -883,67 +446,8 @@ def _leave_realtime(old: tuple[int, int] | None) -> None:
         _quiet(lambda: os.sched_setscheduler(0, old[0], os.sched_param(old[1])))
 
 
-def _wait_sample(ln: VehicleLink, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while ln.latest_sample() is None:
-        if time.monotonic() > deadline:
-            raise LinkError(f"UAV {ln.uav_id}: heard, but no LOCAL_POSITION_NED within {timeout_s:.0f} s")
-        time.sleep(0.02)
-
-
 def _quiet(fn: Callable[..., Any], *args: Any) -> None:
     try:
         fn(*args)
     except Exception as exc:  # noqa: BLE001
         log.debug("ignored during teardown: %s", exc)
-
-
-def write_vehicles_csv(path: Path, uav_ids: Sequence[int],
-                       rows: Sequence[tuple[float, np.ndarray, np.ndarray, np.ndarray]]) -> Path:
-    """``vehicles.csv``: per tick (rows as in trajectory.csv), mission time ``t`` (s) and per UAV
-    ``uav<i>_controlled`` (0/1), ``uav<i>_margin_m`` (the separation margin the CBF used, m:
-    lost-UAV margin + sampling margin) and ``uav<i>_lost_margin_m`` (its lost-UAV part, m)."""
-    import csv
-
-    with Path(path).open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["t"] + [f"uav{i}_{c}" for i in uav_ids for c in ("controlled", "margin_m", "lost_margin_m")])
-        for t, ctl, m, lm in rows:
-            w.writerow([repr(float(t))] + [v for c, x, y in zip(ctl, m, lm) for v in (int(bool(c)), repr(float(x)), repr(float(y)))])
-    return Path(path)
-
-
-def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence[int]) -> dict[str, Any]:
-    """The ground-station facts added to summary.json beside :func:`cduuf_mav.results.summarize`."""
-    tds = outcome.touchdowns
-    return {
-        "gcs": {
-            "link": settings.link,
-            "rate_hz": settings.rate_hz,
-            "end_reason": outcome.reason,
-            "ticks": outcome.ticks,
-            "touchdowns": {str(u): {"usv": tds[u].usv_id, "t_s": tds[u].t_s, "error_m": tds[u].error_m} for u in sorted(tds)},
-            "landed": len(tds),
-            "all_landed": all(u in tds for u in uav_ids),
-            "lost_uavs": outcome.lost_uavs,
-            "retakes": {str(u): n for u, n in sorted(outcome.retakes.items())},
-            "fallback_counts": outcome.fallback_counts,
-            "param_sources": {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in outcome.param_sources.items()},
-            "usv_rule": {"stale_floor_s": settings.usv_stale_s, "stale_k": settings.usv_stale_k,
-                         "accel_max_mps2": settings.usv_accel_max_mps2, "error_bound_m": settings.usv_error_bound_m},
-            "lost_margin_rule": {"speed_mps": settings.stale.lost_margin_speed_mps,
-                                 "accel_mps2": settings.stale.lost_margin_accel_mps2,
-                                 "cap_m": settings.stale.lost_margin_cap_m},
-            "sampling_margin_rule": "scale * 0.5 * sqrt(3) * xi * (T + a)^2, a = sample age clipped to [0, T]",
-            "sampling_margin_scale": outcome.sampling_margin_scale,
-            "max_margin_m": {str(u): float(max((r[2][k] for r in outcome.vehicle_rows), default=0.0))
-                             for k, u in enumerate(uav_ids)},
-            "max_lost_margin_m": {str(u): float(max((r[3][k] for r in outcome.vehicle_rows), default=0.0))
-                                  for k, u in enumerate(uav_ids)},
-            "stall_pumps": outcome.stall_pumps,
-            "signing": None if settings.signing_key is None else {"key_id": settings.signing_key.key_id},
-            "security": {str(u): c for u, c in sorted(outcome.security.items())},
-            "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
-                                "hold_s": settings.touchdown.hold_s},
-        }
-    }
