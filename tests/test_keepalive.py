@@ -123,8 +123,8 @@ def test_the_process_stops_on_goodbye_and_after_a_crash_releases_the_port():
         ka.feed(np.array([True]), np.array([[0.0, 2.0, 0.0]]), np.zeros((1, 3)), np.array([10.0]))
         gcs.close()  # the ground station "crashes": its socket and feed close without goodbye
         ka._sock.close()
-        got = _setpoints(vehicle, 1.0)
         ka.proc.wait(timeout=20.0)  # stopped: it leaves the vehicle to its failsafe and exits
+        got = _setpoints(vehicle, 0.2)  # all it sent, queued at the vehicle's socket (however slow its start)
         assert got and got[0][1].afx == pytest.approx(-10.0)  # ENU north 2 m/s = NED x
         again = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         again.bind(("127.0.0.1", port))  # the port is free for a new ground station

@@ -56,7 +56,7 @@ from cduuf_mav.scenario import Scenario
 from cduuf_mav.usv_schema import usv_id_from_key
 from cduuf_mav.vehicle_link.base import LinkError, VehicleLink, hold_accel_enu
 
-__all__ = [  # the ground station's entry points (the commands, tools and tests import them from here)
+__all__ = [  # what cduuf gcs, cduuf up and tools/bench_gcs.py import from here (each defined where its module says)
     "MAVSDK_NO_SIGNING", "GcsError", "GcsSettings", "GroundStation", "RunOutcome", "TickTiming",
     "explicit_fleet", "summary_extras", "write_vehicles_csv",
 ]
@@ -78,6 +78,7 @@ class GroundStation:
         self.on_event = on_event or (lambda e: None)
         self.recorder = recorder  # cduuf_mav.recording Recorder (frames, USV samples, ticks) or None
         self.slot_spin = False  # the last run polled without sleeping in the trigger's slots
+        self.phase_shifts = 0  # the last run's phase shifts of the schedule
         self.n_uav, self.n_usv = len(scenario.uavs), len(scenario.usvs)
         self.uav_ids = tuple(range(1, self.n_uav + 1))
         self.usv_ids = tuple(range(1, self.n_usv + 1))
