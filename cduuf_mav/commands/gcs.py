@@ -135,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--loop-cpu", type=_cpu, default=None, metavar="N",
                     help="pin the control loop's thread to CPU N while the mission runs (default: not pinned; "
                          "cduuf up pins it to the last CPU and keeps the emulators off it)")
+    from cduuf_mav.foxglove_view.options import add_foxglove_arguments
+
+    add_foxglove_arguments(ap)
     return ap
 
 
@@ -260,14 +263,26 @@ def main(argv: list[str]) -> int:
 
         try:
             recorder = Recorder(out / "recording", scenario.name, config, feature_rules=scenario.feature_rules,
-                                source="gcs", extra={"link": args.link, "rate_hz": args.rate_hz,
+                                source="gcs", datum=scenario.datum, extra={"link": args.link, "rate_hz": args.rate_hz,
                                                      "api_port_base": args.api_port_base, "fleet": args.fleet,
                                                      "signing": None if signing_key is None else {"key_id": signing_key.key_id}})
         except RecordingError as exc:
             print(f"cduuf gcs: {exc}", file=sys.stderr)
             return 2
+    from cduuf_mav.foxglove_view.live import LiveViewError
+    from cduuf_mav.foxglove_view.options import live_view_from_args
+
+    try:  # --foxglove: the live view, fed by the station after each tick's sends
+        live = live_view_from_args(args, scenario, config, avoid_cpu=args.loop_cpu)
+    except LiveViewError as exc:
+        print(f"cduuf gcs: {exc}", file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
+        return 2
+    if live is not None:
+        print(f"gcs: Foxglove live view on {live.url}", file=sys.stderr, flush=True)
     try:
-        station = GroundStation(scenario, config, settings, on_event=printer, recorder=recorder)
+        station = GroundStation(scenario, config, settings, on_event=printer, recorder=recorder, live=live)
     except GcsError as exc:
         print(f"cduuf gcs: {exc}", file=sys.stderr)
         return 2
@@ -296,6 +311,8 @@ def main(argv: list[str]) -> int:
         station.close()
         if recorder is not None:
             recorder.close()
+        if live is not None:
+            live.close()
     if outcome is None:
         return status or 1
     if outcome.ticks == 0:

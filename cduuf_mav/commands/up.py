@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--fault-seed", type=int, default=None, metavar="N", help="override the profile's seed")
     f.add_argument("--fault-port-base", type=_port, default=None, metavar="PORT",
                    help="UDP port of UAV 1's proxy, where its emulator sends (default: --api-port-base + 60)")
+    from cduuf_mav.foxglove_view.options import add_foxglove_arguments
+
+    add_foxglove_arguments(ap)  # --foxglove [PORT]: served by the ground station
     return ap
 
 
@@ -454,6 +457,10 @@ def main(argv: list[str]) -> int:
                 _check_free(socket.SOCK_DGRAM, fault_base + i, f"UAV {i + 1} fault-proxy port")
         for proto in args.zenoh_transport.split("+"):  # --zenoh-transport
             _check_free(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM, args.zenoh_port, f"Zenoh ({proto})")
+        if args.foxglove is not None:  # --foxglove: the ground station serves it
+            from cduuf_mav.foxglove_view.options import check_port_free
+
+            check_port_free(args.foxglove_host, args.foxglove)
         if profile is not None and "tcp" not in args.zenoh_transport:
             raise ValueError("--faults proxies the USVs' Zenoh link over TCP: use --zenoh-transport tcp+udp or tcp")
         if args.link == "mavsdk" and not args.no_signing:
@@ -522,6 +529,8 @@ def main(argv: list[str]) -> int:
         gcs_argv.append("--no-figures")
     if args.rt_priority:
         gcs_argv += ["--rt-priority", str(args.rt_priority)]
+    if args.foxglove is not None:
+        gcs_argv += ["--foxglove", str(args.foxglove), "--foxglove-host", args.foxglove_host]
 
     children: list[Child] = []
     stop_requested: list[int] = []
@@ -561,6 +570,11 @@ def main(argv: list[str]) -> int:
         procs: dict[str, Child | None] = {"sitl": sitl, "gcs": gcs, "usv": None}
         print(f"cduuf up: {scenario.name}: {n_uav} UAV emulators (pid {sitl.pid}), ground station (pid {gcs.pid}, "
               f"link {args.link}, {args.rate_hz:g} Hz); run folder {out}", file=sys.stderr)
+        if args.foxglove is not None:
+            from cduuf_mav.foxglove_view.layout import LAYOUT_PATH
+
+            print(f"cduuf up: Foxglove live view on ws://{args.foxglove_host}:{args.foxglove} (layout {LAYOUT_PATH})",
+                  file=sys.stderr)
         assert gcs.proc.stdout is not None
         sel = selectors.DefaultSelector()
         sel.register(gcs.proc.stdout, selectors.EVENT_READ)

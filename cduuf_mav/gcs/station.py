@@ -321,7 +321,7 @@ class GroundStation:
     """One ground-station run of ``scenario`` (see the module docstring)."""
 
     def __init__(self, scenario: Scenario, config: ControllerConfig, settings: GcsSettings,
-                 on_event: EventSink | None = None, recorder: Any = None) -> None:
+                 on_event: EventSink | None = None, recorder: Any = None, live: Any = None) -> None:
         if settings.link not in LINKS:
             raise GcsError(f"unknown link {settings.link!r}: use one of {LINKS}")
         if not 1.0 <= settings.rate_hz <= 500.0:
@@ -339,6 +339,7 @@ class GroundStation:
         self.settings = settings
         self.on_event = on_event or (lambda e: None)
         self.recorder = recorder  # cduuf_mav.recording Recorder (frames, USV samples, ticks) or None
+        self.live = live  # cduuf_mav.foxglove_view.live.LiveView (ticks) or None
         self.slot_spin = False  # the last run polled without sleeping in the trigger's slots
         self.n_uav, self.n_usv = len(scenario.uavs), len(scenario.usvs)
         self.uav_ids = tuple(range(1, self.n_uav + 1))
@@ -721,6 +722,8 @@ class GroundStation:
                                  lost_margins_m(ages + self._lead_s, self._lost_mask(inputs, ages), s.stale, period)))
             if self.recorder is not None:
                 self.recorder.decision(snap, result, now_unix)
+            if self.live is not None:
+                self.live.decision(snap, result, now_unix)
             min_dist = min(min_dist, _min_pair_distance(snap.uav_position_enu_m))
             for td in detector.update(snap, result.assignment):
                 self._emit("touchdown", uav=td.uav_id, usv=td.usv_id, t_s=td.t_s, error_m=td.error_m, speed_mps=td.speed_mps)

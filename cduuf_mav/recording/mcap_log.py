@@ -31,6 +31,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
+from cduuf_mav.foxglove_view.scene import METRICS_SCHEMA
 
 TOPIC_SNAPSHOT = "/cduuf/gcs/snapshot"
 TOPIC_TICK = "/cduuf/gcs/tick"
@@ -144,6 +145,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
         "required": ["usv_id", "t_rx_unix_s", "valid"],
     },
+    "cduuf.LiveMetrics": METRICS_SCHEMA,
     "cduuf.Note": {
         "title": "cduuf.Note",
         "type": "object",
@@ -318,6 +320,23 @@ class McapLogWriter:
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
         self._w.add_message(cid, log_time=int(log_time_ns), data=bytes(payload), publish_time=int(log_time_ns), sequence=seq)
+        self.messages_written += 1
+
+    def write_foxglove(self, topic: str, message: Any, log_time_ns: int) -> None:
+        """One message of a Foxglove well-known schema (a ``foxglove.messages`` object), protobuf
+        encoded with the SDK's own schema (``foxglove.SceneUpdate``, ...)."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema = type(message).get_schema()
+            sid = self._schema_ids.get(schema.name)
+            if sid is None:
+                sid = self._w.register_schema(schema.name, schema.encoding, bytes(schema.data))
+                self._schema_ids[schema.name] = sid
+            cid = self._w.register_channel(topic, "protobuf", sid)
+            self._channels[topic] = cid
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        self._w.add_message(cid, log_time=int(log_time_ns), data=message.encode(), publish_time=int(log_time_ns), sequence=seq)
         self.messages_written += 1
 
     def metadata(self, name: str, values: Mapping[str, Any]) -> None:

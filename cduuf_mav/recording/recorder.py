@@ -27,6 +27,8 @@ from typing import Any
 import msgspec
 
 from cduuf_mav.fleet import PAPER_FEATURES, FeatureRule, FleetSnapshot, TickResult
+from cduuf_mav.foxglove_view import DEFAULT_SCENE_HZ
+from cduuf_mav.foxglove_view.scene import ChannelSchedule, SceneBuilder, frame_from_dicts
 from cduuf_mav.recording import mcap_log
 from cduuf_mav.recording.manifest import (
     MANIFEST,
@@ -44,7 +46,7 @@ from cduuf_mav.recording.tlog import TlogWriter
 log = logging.getLogger(__name__)
 _enc = msgspec.json.Encoder()
 
-_MAV, _MSG = 0, 1
+_MAV, _MSG, _SCENE = 0, 1, 2
 
 
 def default_folder(root: str | Path, scenario_name: str, t_unix_s: float | None = None) -> Path:
@@ -56,6 +58,15 @@ def default_folder(root: str | Path, scenario_name: str, t_unix_s: float | None 
     while cand.exists():
         cand, k = base.with_name(f"{base.name}-{k}"), k + 1
     return cand
+
+
+def _resolve_datum(scenario_name: str) -> tuple[float, float, float] | None:
+    try:
+        from cduuf_mav.scenario import load_scenario
+
+        return tuple(load_scenario(scenario_name).datum)  # type: ignore[return-value]
+    except Exception:  # noqa: BLE001 - unknown scenario: no geodetic fixes
+        return None
 
 
 def _resolve_rules(scenario_name: str, feature_rules: Sequence[FeatureRule] | None) -> tuple[FeatureRule, ...]:
@@ -96,6 +107,8 @@ class Recorder:
         max_pending: int = 500_000,
         mcap_chunk_bytes: int = 1 << 18,
         attachments: Mapping[str, tuple[str, bytes]] | None = None,
+        datum: Sequence[float] | None = None,
+        scene_hz: float | None = DEFAULT_SCENE_HZ,
     ) -> None:
         self.folder = Path(folder)
         if (self.folder / MANIFEST).exists():
@@ -132,6 +145,9 @@ class Recorder:
         self._flush_interval = float(flush_interval_s)
         self._recent_out: deque[bytes] = deque(maxlen=32)
         self._recent_out_set: set[bytes] = set()
+        self._scene = None if scene_hz is None else ChannelSchedule(
+            SceneBuilder([r.name for r in self.manifest.feature_rules], float(self._cfg.get("d_min_m") or 1.0),
+                         datum if datum is not None else _resolve_datum(str(scenario_name))), float(scene_hz))
         self._thread = threading.Thread(target=self._run, name="cduuf-recorder", daemon=True)
         self._thread.start()
 
@@ -184,10 +200,12 @@ class Recorder:
             with self._lock:
                 k = self._tick
                 self._tick += 1
-            snap_b = _enc.encode(mcap_log.snapshot_to_dict(snapshot, k))
-            res_b = _enc.encode(mcap_log.result_to_dict(result, k, snapshot.t_s, snapshot.uav_ids))
-            items = [(_MSG, mcap_log.TOPIC_SNAPSHOT, "cduuf.FleetSnapshot", snap_b, ns, "decision"),
-                     (_MSG, mcap_log.TOPIC_TICK, "cduuf.TickResult", res_b, ns, None)]
+            snap_d = mcap_log.snapshot_to_dict(snapshot, k)
+            res_d = mcap_log.result_to_dict(result, k, snapshot.t_s, snapshot.uav_ids)
+            items: list[tuple[Any, ...]] = [(_MSG, mcap_log.TOPIC_SNAPSHOT, "cduuf.FleetSnapshot", _enc.encode(snap_d), ns, "decision"),
+                     (_MSG, mcap_log.TOPIC_TICK, "cduuf.TickResult", _enc.encode(res_d), ns, None)]
+            if self._scene is not None:  # the Foxglove channels, built on the writer thread
+                items.append((_SCENE, snap_d, res_d, ns))
             for uid, sp in mcap_log.setpoint_dicts(snapshot, result, k):
                 items.append((_MSG, mcap_log.topic_setpoint(uid), "cduuf.Setpoint", _enc.encode(sp), ns, None))
             self._put_many(items)
@@ -264,6 +282,8 @@ class Recorder:
                     n = self._tlog.write(data, t_us)
                     self._counts[f"frames_{direction}"] += n
                     self._by_sysid[f"{direction}:{sysid}"] += n
+                elif item[0] == _SCENE:
+                    self._write_scene(*item[1:])
                 else:
                     _, topic, schema, data, ns, kind = item
                     self._mcap.write(topic, schema, data, ns)
@@ -275,6 +295,15 @@ class Recorder:
                         self._counts["notes"] += 1
             except Exception as exc:  # noqa: BLE001
                 self._fail("write", exc)
+
+    def _write_scene(self, snap_d: dict[str, Any], res_d: dict[str, Any], ns: int) -> None:
+        assert self._scene is not None
+        for topic, msg in self._scene.step(frame_from_dicts(snap_d, res_d, ns)):
+            if isinstance(msg, dict):
+                self._mcap.write(topic, "cduuf.LiveMetrics", msg, ns)
+            else:
+                self._mcap.write_foxglove(topic, msg, ns)
+        self._counts["scene_frames"] += 1
 
     def _write_header(self, start: float, attachments: Mapping[str, tuple[str, bytes]]) -> None:
         import tomli_w
