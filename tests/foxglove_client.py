@@ -46,7 +46,7 @@ async def _session(url: str, wanted: set[str], prefixes: tuple[str, ...], connec
         try:
             ws = await asyncio.wait_for(websockets.connect(url, subprotocols=list(SUBPROTOCOLS), max_size=None,  # type: ignore[arg-type]
                                                            open_timeout=2.0), timeout=3.0)
-        except (OSError, asyncio.TimeoutError, websockets.exceptions.InvalidHandshake):
+        except (TimeoutError, OSError, websockets.exceptions.InvalidHandshake):
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.3)
@@ -64,7 +64,7 @@ async def _session(url: str, wanted: set[str], prefixes: tuple[str, ...], connec
                 break
             try:
                 frame = await asyncio.wait_for(ws.recv(), timeout=0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if isinstance(frame, str):
                 msg = json.loads(frame)
