@@ -38,6 +38,7 @@ off by default; needs root or CAP_SYS_NICE).
     python tools/bench_gcs.py --rate-hz 50 --json   # machine-readable
     python tools/bench_gcs.py --replay-ticks        # plus the controller re-timed in-process on the same ticks
     python tools/bench_gcs.py --signing both        # unsigned, then MAVLink 2 signed, in one run: the difference
+    python tools/bench_gcs.py --foxglove 8765       # with the Foxglove live view served from this process
 
 ``--signing on`` flies with MAVLink 2 signing (a fresh key; the emulators sign and check as
 PX4 with signing on and obey only the ground station, as ``cduuf up`` runs them); ``both``
@@ -94,7 +95,7 @@ def _stop(p: subprocess.Popen) -> None:
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
         prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0,
-        pin: bool = True, spin: bool | None = None, signing: bool = False) -> dict:
+        pin: bool = True, spin: bool | None = None, signing: bool = False, foxglove_port: int | None = None) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -132,7 +133,13 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         from cduuf_mav.recording import Recorder
 
         recorder = Recorder(logs / "recording", sc.name, cfg, feature_rules=sc.feature_rules, source="bench")
-    station = GroundStation(sc, cfg, settings, recorder=recorder)
+    live = None
+    if foxglove_port is not None:  # the live view as cduuf gcs --foxglove runs it
+        from cduuf_mav.foxglove_view.live import LiveView
+        from cduuf_mav.foxglove_view.scene import SceneBuilder
+
+        live = LiveView(SceneBuilder(sc.feature_names, cfg.d_min_m, sc.datum), port=foxglove_port, avoid_cpu=loop_cpu)
+    station = GroundStation(sc, cfg, settings, recorder=recorder, live=live)
     try:
         station.setup()
         snaps: list = []
@@ -151,6 +158,8 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         station.close()
         if recorder is not None:
             recorder.close()
+        if live is not None:
+            live.close()
         for p in (usv, sitl):
             if p is not None:
                 _stop(p)
@@ -186,7 +195,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "signing": signing, "security": {str(u): c for u, c in outcome.security.items()},
+        "signing": signing, "foxglove": foxglove_port, "security": {str(u): c for u, c in outcome.security.items()},
         "scenario": scenario_name, "recording": record, "prewarm_on": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "spin": station.slot_spin, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
@@ -324,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="MAVLink 2 signing: off (default), on, or both (unsigned then signed, and the difference)")
     ap.add_argument("--pairs", type=int, default=1, metavar="N",
                     help="with --signing both: N pairs of runs, the order alternating (default 1)")
+    ap.add_argument("--foxglove", type=int, default=None, metavar="PORT",
+                    help="serve the Foxglove live view on PORT as cduuf gcs --foxglove does (default off)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
     if args.pairs < 1:
@@ -336,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
         res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align,
                   args.switch_interval, args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger,
                   args.replay_gap, args.rt_priority, pin=not args.no_pin,
-                  spin={"auto": None, "on": True, "off": False}[args.trigger_spin], signing=signing)
+                  spin={"auto": None, "on": True, "off": False}[args.trigger_spin], signing=signing,
+                  foxglove_port=args.foxglove)
         results.append(res)
         if not args.json:
             report(res)
@@ -361,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
 def report(res: dict) -> None:
     warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm_on"] else "off"
     print(f"{'SIGNED ' if res['signing'] else ''}{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
-          f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
+          f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, Foxglove live view {res['foxglove'] or 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
           f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}"
           + (f", slot {'spinning' if res['spin'] else 'sleeping'}" if res["tick_trigger"] == "telemetry" else ""))
