@@ -13,7 +13,8 @@ load favours none:
 - ``live``: ``rec`` plus ``LiveView`` on ``--port`` with one subscribed client.
 
 Prints per mode median / p95 / max (ms) of the loop's wake-up lateness and of its tick's work
-(wall), the ``decision`` calls' cost (us), and the live client's message counts. Asserts nothing.
+(wall), the ``decision`` calls' cost (us), the live client's message counts, and the per-call
+costs of the loop's copy and of each message's build. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ def _client(url: str, seconds: float) -> None:
                     m = await asyncio.wait_for(ws.recv(), timeout=0.5)
                 except TimeoutError:
                     continue
+                except websockets.exceptions.ConnectionClosed:  # the run ended first
+                    break
                 if isinstance(m, str):
                     d = json.loads(m)
                     if d.get("op") == "advertise":
@@ -152,6 +155,29 @@ def run_mode(mode: str, seconds: float, port: int) -> dict[str, Any]:
     return out
 
 
+def per_call_costs(n: int = 2000) -> dict[str, tuple[float, float]]:
+    """Median and p95 (us) of the hot path's copy (``frame_from_tick``) and of building each
+    message on the publisher thread (5 x 6 fleet)."""
+    from cduuf_mav.foxglove_view.scene import SceneBuilder, frame_from_tick
+
+    snap, res = _fleet(3)
+    b = SceneBuilder(["size_m", "energy_wh"], 1.0, (30.5, 114.4, 0.0))
+    fr = frame_from_tick(snap, res, 0, 1.0)
+    out = {}
+    for name, fn in (("loop: frame_from_tick", lambda: frame_from_tick(snap, res, 0, 1.0)),
+                     ("metrics", lambda: b.metrics(fr)), ("scene + encode", lambda: b.scene(fr).encode()),
+                     ("transforms + encode", lambda: b.transforms(fr).encode()),
+                     ("11 fixes + encode", lambda: [m.encode() for _, m in b.fixes(fr)])):
+        ts = []
+        for _ in range(n):
+            a = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - a)
+        us = np.array(ts) * 1e6
+        out[name] = (float(np.median(us)), float(np.percentile(us, 95)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each run (default 20 s)")
@@ -181,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{mode:<6}{f(late):>36}{f(work):>34}{np.median(calls):>17.1f}{np.percentile(calls, 95):>9.1f}")
     for r in by_mode["live"]:
         print(f"live run: {r['ticks']} ticks, view {r['live']}, client received {r['client']}")
+    print("per call, us (median / p95): " + "; ".join(f"{k} {m:.1f} / {p:.1f}" for k, (m, p) in per_call_costs().items()))
     return 0
 
 

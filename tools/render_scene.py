@@ -5,7 +5,8 @@ the MCAP carries, drawn in 3D (the ENU world frame), with each vehicle's track s
 
     python tools/render_scene.py runs/up-.../recording --t-s 4 --out docs/figures/foxglove-scene.png
 
-Axes are scaled to the data each (not to one scale). Drawn: USV hulls (grey) and decks (the USV's colour), UAVs (their colour), the assignment lines,
+Axes are scaled to the data each (not to one scale). Drawn: USV hulls (grey) and decks (the USV's
+colour, true size, and a square marker), UAVs (their colour), the assignment lines,
 the D_min spheres of the closest pair, labels; tracks thin. Needs ``protobuf`` (a test extra).
 """
 
@@ -74,7 +75,12 @@ def render(scene: Any, tracks: dict[str, np.ndarray], title: str, out: Path, ele
         ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], lw=0.6, color="0.55" if name.startswith("usv") else "0.35", alpha=0.8)
     for e in scene.entities:
         for cube in e.cubes:
-            _box(ax, cube.pose, cube.size, cube.color, 0.9 if cube.size.z < 0.1 else 0.35)
+            deck = cube.size.z < 0.1
+            _box(ax, cube.pose, cube.size, cube.color, 0.9 if deck else 0.35)
+            if deck:  # a marker too: a 1 m deck is a speck at this scale
+                p = cube.pose.position
+                ax.scatter([p.x], [p.y], [p.z], s=30, marker="s", color=[(cube.color.r, cube.color.g, cube.color.b)],
+                           edgecolors="k", linewidths=0.4, depthshade=False)
         for sp in e.spheres:
             p, col = sp.pose.position, (sp.color.r, sp.color.g, sp.color.b)
             if e.id == "dmin":  # a wireframe sphere of diameter D_min
@@ -136,8 +142,10 @@ def main(argv: list[str] | None = None) -> int:
         for tr in msg.transforms:
             tracks.setdefault(tr.child_frame_id, []).append((tr.translation.x, tr.translation.y, tr.translation.z))
     t_shown = float(t_mis[int(np.argmin(np.abs(t_log - when)))])
+    run = path.resolve().parent
+    run = run.parent if run.name == "recording" else run
     render(scene, {n: np.array(v) for n, v in tracks.items()}, f"{TOPIC_SCENE} at mission time {t_shown:.2f} s "
-           f"({path.parent.name or path.name})", args.out, args.elev, args.azim)
+           f"({run.name})", args.out, args.elev, args.azim)
     print(f"wrote {args.out} (scene {k + 1} of {len(scenes)}, t = {t_shown:.2f} s)")
     return 0
 
