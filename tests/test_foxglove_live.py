@@ -129,3 +129,43 @@ def test_gcs_refuses_a_taken_foxglove_port(tmp_path):
     assert res.returncode == 2, res.stderr
     assert "--foxglove 30571: TCP port 30571 on 127.0.0.1 is already in use" in res.stderr
     assert not Path(tmp_path / "run" / "summary.json").exists()
+
+
+def test_replay_live_serves_the_recorded_ticks_to_foxglove(tmp_path):
+    import numpy as np
+
+    from cduuf_mav.config import load_config
+    from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
+    from cduuf_mav.recording import Recorder
+
+    rec = Recorder(tmp_path / "rec", "paper-sinusoid", load_config(None), source="test")
+    n = 250  # 10 s at 25 Hz
+    for k in range(n):
+        snap = FleetSnapshot(
+            t_s=k * 0.04, uav_ids=(1, 2), uav_position_enu_m=np.array([[k * 0.01, 0, 10], [0, 3, 10]]),
+            uav_velocity_enu_mps=np.zeros((2, 3)), uav_features=np.tile([0.3, 70.0], (2, 1)),
+            uav_accel_limit_mps2=np.full(2, 10.0), usv_ids=(1, 2), usv_position_enu_m=np.array([[0, 0, 0], [5, 0, 0]], float),
+            usv_velocity_enu_mps=np.zeros((2, 3)), usv_accel_enu_mps2=np.zeros((2, 3)), usv_features=np.tile([1.0, 200.0], (2, 1)))
+        rec.decision(snap, TickResult(np.zeros((2, 3)), (1, 2), TickDiagnostics("optimal", "gurobi", 0.001, 0.0005)),
+                     1000.0 + k * 0.04)
+    rec.close()
+    p = subprocess.Popen(PY + ["replay", str(tmp_path / "rec"), "--live", "--udp", "127.0.0.1:30595", "--speed", "1",
+                               "--foxglove", "30596"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        got = collect("ws://127.0.0.1:30596", {TOPIC_SCENE, TOPIC_METRICS}, connect_s=20.0, advertise_s=10.0, collect_s=3.0)
+        out, err = p.communicate(timeout=60)
+    finally:
+        reap(p)
+    assert p.returncode == 0, err
+    assert "Foxglove live view on ws://127.0.0.1:30596" in out and f"served {n} ticks to Foxglove" in out, out
+    ticks = [json.loads(b)["tick"] for _, b in got.messages[TOPIC_METRICS]]
+    assert len(ticks) >= 10 and ticks == list(range(ticks[0], ticks[0] + len(ticks)))
+    t_s = [json.loads(b)["t_s"] for _, b in got.messages[TOPIC_METRICS]]
+    assert all(abs(b - a - 0.04) < 1e-6 for a, b in zip(t_s, t_s[1:]))  # the recorded ticks, in order
+    assert got.messages[TOPIC_SCENE]
+
+
+def test_replay_foxglove_needs_live(tmp_path):
+    res = subprocess.run(PY + ["replay", str(tmp_path), "--foxglove", "30597"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "use it with --live" in res.stderr

@@ -264,7 +264,7 @@ def main(argv: list[str]) -> int:
         try:
             recorder = Recorder(out / "recording", scenario.name, config, feature_rules=scenario.feature_rules,
                                 source="gcs", datum=scenario.datum, extra={"link": args.link, "rate_hz": args.rate_hz,
-                                                     "api_port_base": args.api_port_base, "fleet": args.fleet,
+                                                     "api_port_base": args.api_port_base, "fleet": args.fleet, "datum": list(scenario.datum),
                                                      "signing": None if signing_key is None else {"key_id": signing_key.key_id}})
         except RecordingError as exc:
             print(f"cduuf gcs: {exc}", file=sys.stderr)

@@ -6,6 +6,7 @@ import argparse
 import sys
 import threading
 from pathlib import Path
+from typing import Any
 
 from cduuf_mav.commands.common import parse_set, stop_on_signals
 
@@ -60,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="with --live: sign every frame afresh with the fleet's key as it is sent (docs/security.md; "
                          "default: as recorded, which a signing receiver refuses as replayed)")
+    from cduuf_mav.foxglove_view.options import add_foxglove_arguments
+
+    add_foxglove_arguments(ap)  # with --live: the recorded ticks to Foxglove at the same pace
     return ap
 
 
@@ -90,13 +94,46 @@ def _live(args: argparse.Namespace, stop: threading.Event) -> int:
     print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
           f"at {'max' if speed <= 0 else f'{speed:g}x'} pace"
           f"{'' if key is None else f', signed afresh (key id {key.key_id})'}", flush=True)
+    fox = _start_foxglove(args, p, speed, stop, tl.frames[0].t_us * 1e-6 if tl.frames else None)
+    if fox is not None and fox[0] is None:
+        return 2
     st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid), signing_key=key)
+    if fox is not None:
+        fox[1].join()
+        print(f"served {fox[2][0] if fox[2] else 0} ticks to Foxglove; {fox[0].close()}")
     print(f"sent {st.frames_sent} frames ({st.bytes_sent} bytes) in {st.wall_time_s:.1f} s"
           f"{', interrupted' if st.interrupted else ''}; send errors {st.send_errors}, max lag {st.max_lag_s * 1e3:.1f} ms"
           + ("" if key is None else f"; signed {st.signed}, not signable (MAVLink 1 / unknown message) {st.unsignable}"))
     if st.interrupted:
         return 130
     return 3 if damaged else 0
+
+
+def _start_foxglove(args: argparse.Namespace, folder: Path, speed: float, stop: threading.Event,
+                    t0_unix_s: float | None) -> tuple[Any, Any, list[int]] | None:
+    """``--foxglove``: the live view and a thread feeding it the recording's ticks; None when not
+    asked for, (None, None, []) after printing why it cannot start."""
+    if args.foxglove is None:
+        return None
+    from cduuf_mav.foxglove_view.live import LiveView, LiveViewError
+    from cduuf_mav.foxglove_view.replay import builder_for_recording, serve_ticks
+    from cduuf_mav.recording.manifest import MANIFEST, RecordingError
+
+    if not (folder.is_dir() and (folder / MANIFEST).exists()):
+        print(f"cduuf replay: --foxglove needs a recording folder (its fleet.mcap), not {folder}", file=sys.stderr)
+        return None, None, []
+    try:
+        live = LiveView(builder_for_recording(folder), port=args.foxglove, host=args.foxglove_host)
+    except (LiveViewError, RecordingError, OSError) as exc:
+        print(f"cduuf replay: {exc}", file=sys.stderr)
+        return None, None, []
+    print(f"Foxglove live view on {live.url}", flush=True)
+    count: list[int] = []
+    th = threading.Thread(target=lambda: count.append(serve_ticks(folder, live, speed=speed, stop=stop,
+                                                                   t0_recorded_unix_s=t0_unix_s)),
+                          name="cduuf-replay-foxglove", daemon=True)
+    th.start()
+    return live, th, count
 
 
 def _make_mapping(args: argparse.Namespace) -> int:
@@ -132,6 +169,9 @@ def _main(args: argparse.Namespace, interrupted: threading.Event) -> int:
         return 2
     if args.jobs < 1 or args.warmup < 0:
         print("cduuf replay: --jobs must be >= 1 and --warmup >= 0", file=sys.stderr)
+        return 2
+    if args.foxglove is not None and not args.live:
+        print("cduuf replay: --foxglove serves a replay live: use it with --live", file=sys.stderr)
         return 2
     if args.live:
         return _live(args, interrupted)
