@@ -85,12 +85,17 @@ def test_recorder_writes_standard_files(tmp_path: Path) -> None:
     assert "cduuf-mav" in man.versions and "python" in man.versions
     raw = json.loads((folder / "manifest.json").read_text())
     assert raw["format"] == "cduuf-recording" and raw["start_time_utc"].endswith("Z")
-    # the standard MCAP reader (indexed, seeking) opens it; channels are JSON with JSON-schema schemas
+    # the standard MCAP reader (indexed, seeking) opens it; the project's channels are JSON with
+    # JSON-schema schemas, the Foxglove ones protobuf with Foxglove's well-known schemas
     with open(folder / "fleet.mcap", "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
-        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
-        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"json", "protobuf"}
+        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema", "protobuf"}
+        for c in summary.channels.values():
+            sch = summary.schemas[c.schema_id]
+            assert (c.message_encoding, sch.encoding) in (("json", "jsonschema"), ("protobuf", "protobuf"))
+            assert sch.name.startswith("foxglove.") == (c.message_encoding == "protobuf"), (c.topic, sch.name)
         topics = {c.topic for c in summary.channels.values()}
         assert {TOPIC_SNAPSHOT, TOPIC_TICK, "/cduuf/uav/1/setpoint", "/cduuf/usv/1/state", "/cduuf/note"} <= topics
         assert "/cduuf/uav/3/setpoint" not in topics  # UAV 3 is not controlled: no setpoint sent
@@ -103,10 +108,11 @@ def test_recorder_writes_standard_files(tmp_path: Path) -> None:
         jsonschema = pytest.importorskip("jsonschema")
         fh.seek(0)
         n = 0
-        for schema, _channel, message in make_reader(fh).iter_messages():
-            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
-            n += 1
-        assert n == 20 * 2 + 20 * 2 + 21 + 1
+        for schema, channel, message in make_reader(fh).iter_messages():
+            if channel.message_encoding == "json":
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                n += 1
+        assert n == 20 * 2 + 20 * 2 + 21 + 1 + 20  # snapshot + tick, 2 setpoints, USV samples, note, metrics
     res = read_mcap(folder / "fleet.mcap")
     assert res.error is None and len(res.ticks) == 20
     assert all(np.array_equal(t.snapshot.usv_position_enu_m, s.usv_position_enu_m) for t, s in zip(res.ticks, snaps))
