@@ -168,6 +168,8 @@ class SceneBuilder:
     every tick in order to :meth:`metrics`."""
 
     def __init__(self, feature_names: Sequence[str], d_min_m: float, datum: Sequence[float] | None) -> None:
+        import foxglove.messages  # noqa: F401 - imported here (~0.1 s), not on the first build mid-mission
+
         from cduuf_mav.frames import LocalTangentPlane
 
         names = list(feature_names)
