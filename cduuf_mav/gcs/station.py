@@ -70,13 +70,14 @@ class GroundStation:
     """One ground-station run of ``scenario`` (see the module docstring)."""
 
     def __init__(self, scenario: Scenario, config: ControllerConfig, settings: GcsSettings,
-                 on_event: EventSink | None = None, recorder: Any = None) -> None:
+                 on_event: EventSink | None = None, recorder: Any = None, live: Any = None) -> None:
         check_settings(settings)
         self.scenario = scenario
         self.config = config
         self.settings = settings
         self.on_event = on_event or (lambda e: None)
         self.recorder = recorder  # cduuf_mav.recording Recorder (frames, USV samples, ticks) or None
+        self.live = live  # cduuf_mav.foxglove_view.live.LiveView (ticks) or None
         self.slot_spin = False  # the last run polled without sleeping in the trigger's slots
         self.phase_shifts = 0  # the last run's phase shifts of the schedule
         self.n_uav, self.n_usv = len(scenario.uavs), len(scenario.usvs)
@@ -381,6 +382,8 @@ class GroundStation:
         trajectory.record_tick(tick.snap, result)
         if self.recorder is not None:
             self.recorder.decision(tick.snap, result, tick.now_unix)
+        if self.live is not None:
+            self.live.decision(tick.snap, result, tick.now_unix)
 
     def security_report(self) -> dict[int, dict[str, int]]:
         """Per UAV id: its link's refused and accepted frames (pymavlink links; {} otherwise)."""
