@@ -1,12 +1,10 @@
-"""Run results shared by the simulator, the ground station and replay.
+"""Run results shared by the simulator, the ground station and replay: the trajectory and its
+figures (pure: no files, no plots).
 
 A :class:`TrajectoryRecorder` is filled one control tick at a time; it yields a
-:class:`Trajectory` (arrays over ticks). :func:`write_trajectory_csv` / :func:`read_trajectory_csv`
-store and load the issue's ``trajectory.csv`` (exactly: ``t``; per UAV i ``uav{i}_x, _y, _z, _vx,
-_vy, _vz, _usv``; per USV j ``usv{j}_x, _y, _z`` and ``usv{j}_<feature name>``). Per-tick solver
-diagnostics go beside it in ``ticks.csv``. :func:`summarize` computes every reported figure from
-trajectory-level data only; :func:`write_run` writes a run folder (CSV files, ``summary.json``,
-PNG figures).
+:class:`Trajectory` (arrays over ticks). :func:`summarize` computes every reported figure from
+trajectory-level data only and :func:`format_summary` prints it. Storing a run (``trajectory.csv``,
+``ticks.csv``, ``summary.json``, figures) is :mod:`cduuf_mav.run_folder`.
 
 Frames and units: ENU metres (z up, sea surface z = 0), m/s, seconds. Vehicle ids are 1-based
 (the paper's numbering, or the ground station's ids); an assignment of 0 / empty means "none".
@@ -15,24 +13,16 @@ This module does not depend on the simulator.
 
 from __future__ import annotations
 
-import csv
 import itertools
-import json
-import math
-import re
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
-
-TRAJECTORY_CSV = "trajectory.csv"
-TICKS_CSV = "ticks.csv"
-SUMMARY_JSON = "summary.json"
+from cduuf_mav.stats import median_p95_max
 
 DEFAULT_D_MIN_M = 1.0
 """The paper's safe distance D_min (m)."""
@@ -41,9 +31,6 @@ DEFAULT_LANDING_THRESHOLD_M = 0.1
 DEFAULT_FINAL_WINDOW_S = 2.0
 """The final landing error is the maximum over the last this-many seconds (docs/paper.md: the
 error oscillates with the USV's sinusoid, so the last tick alone understates it)."""
-
-_TICK_FIELDS = ("status", "backend", "wall_time_s", "solver_time_s", "objective", "fallback", "switched", "message")
-
 
 @dataclass
 class Trajectory:
@@ -199,144 +186,10 @@ class TrajectoryRecorder:
         )
 
 
-# ---- CSV ---------------------------------------------------------------------------------------
-def trajectory_columns(uav_ids: Sequence[int], usv_ids: Sequence[int], feature_names: Sequence[str]) -> list[str]:
-    """The ``trajectory.csv`` header, in order."""
-    cols = ["t"]
-    for i in uav_ids:
-        cols += [f"uav{i}_{s}" for s in ("x", "y", "z", "vx", "vy", "vz", "usv")]
-    for j in usv_ids:
-        cols += [f"usv{j}_{s}" for s in ("x", "y", "z")]
-        cols += [f"usv{j}_{name}" for name in feature_names]
-    return cols
-
-
-def write_trajectory_csv(path: str | Path, traj: Trajectory) -> Path:
-    """Write ``trajectory.csv`` (one row per tick; an unassigned UAV has an empty ``_usv``)."""
-    path = Path(path)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(trajectory_columns(traj.uav_ids, traj.usv_ids, traj.feature_names))
-        for k in range(traj.n_ticks):
-            row: list[Any] = [repr(float(traj.t_s[k]))]
-            for i in range(len(traj.uav_ids)):
-                row += [repr(float(v)) for v in traj.uav_position_enu_m[k, i]]
-                row += [repr(float(v)) for v in traj.uav_velocity_enu_mps[k, i]]
-                a = int(traj.assignment[k, i])
-                row.append(str(a) if a else "")
-            for j in range(len(traj.usv_ids)):
-                row += [repr(float(v)) for v in traj.usv_position_enu_m[k, j]]
-                row += [repr(float(v)) for v in traj.usv_features[k, j]]
-            w.writerow(row)
-    return path
-
-
-def write_ticks_csv(path: str | Path, ticks: Sequence[TickDiagnostics], t_s: np.ndarray) -> Path:
-    """Write per-tick diagnostics (``t`` and the TickDiagnostics fields) to ``ticks.csv``."""
-    path = Path(path)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(("t",) + _TICK_FIELDS)
-        for t, d in zip(t_s, ticks):
-            w.writerow(
-                [repr(float(t)), d.status, d.backend, repr(float(d.wall_time_s)), repr(float(d.solver_time_s)),
-                 "" if d.objective is None else repr(float(d.objective)), int(d.fallback), int(d.switched), d.message]
-            )
-    return path
-
-
-def read_ticks_csv(path: str | Path) -> list[TickDiagnostics]:
-    """Read ``ticks.csv`` back into TickDiagnostics (one per tick)."""
-    out = []
-    with Path(path).open(newline="") as fh:
-        for r in csv.DictReader(fh):
-            out.append(
-                TickDiagnostics(
-                    status=r["status"],  # type: ignore[arg-type]
-                    backend=r["backend"],
-                    wall_time_s=float(r["wall_time_s"]),
-                    solver_time_s=float(r["solver_time_s"]),
-                    objective=float(r["objective"]) if r["objective"] else None,
-                    fallback=r["fallback"] == "1",
-                    switched=r["switched"] == "1",
-                    message=r["message"],
-                )
-            )
-    return out
-
-
-def read_trajectory_csv(
-    path: str | Path,
-    uav_features: np.ndarray | None = None,
-    feature_rules: Sequence[FeatureRule] | None = None,
-) -> Trajectory:
-    """Read a ``trajectory.csv`` (ids and feature names come from the header). A ``ticks.csv``
-    beside it, if present, fills ``Trajectory.ticks``."""
-    path = Path(path)
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
-    if not rows or rows[0][:1] != ["t"]:
-        raise ValueError(f"{path}: not a trajectory.csv (first column must be `t`)")
-    header = rows[0]
-    uav_ids = tuple(int(m.group(1)) for c in header if (m := re.fullmatch(r"uav(\d+)_x", c)))
-    usv_ids = tuple(int(m.group(1)) for c in header if (m := re.fullmatch(r"usv(\d+)_x", c)))
-    feature_names: tuple[str, ...] = ()
-    if usv_ids:
-        pre = f"usv{usv_ids[0]}_"
-        feature_names = tuple(c[len(pre):] for c in header if c.startswith(pre) and c[len(pre):] not in ("x", "y", "z"))
-    expected = trajectory_columns(uav_ids, usv_ids, feature_names)
-    if header != expected:
-        raise ValueError(f"{path}: unexpected columns; expected {len(expected)} columns starting {expected[:8]}")
-    col = {c: k for k, c in enumerate(header)}
-    body = rows[1:]
-    n_a, n_s, n_f, T = len(uav_ids), len(usv_ids), len(feature_names), len(body)
-
-    def num(name: str) -> np.ndarray:
-        c = col[name]
-        return np.array([float(r[c]) for r in body], dtype=float)
-
-    q = np.zeros((T, n_a, 3))
-    p = np.zeros((T, n_a, 3))
-    a = np.zeros((T, n_a), dtype=int)
-    for i, uid in enumerate(uav_ids):
-        for d, s in enumerate("xyz"):
-            q[:, i, d] = num(f"uav{uid}_{s}")
-            p[:, i, d] = num(f"uav{uid}_v{s}")
-        c = col[f"uav{uid}_usv"]
-        a[:, i] = [int(r[c]) if r[c] else 0 for r in body]
-    eta = np.zeros((T, n_s, 3))
-    f = np.zeros((T, n_s, n_f))
-    for j, sid in enumerate(usv_ids):
-        for d, s in enumerate("xyz"):
-            eta[:, j, d] = num(f"usv{sid}_{s}")
-        for kf, name in enumerate(feature_names):
-            f[:, j, kf] = num(f"usv{sid}_{name}")
-    ticks_path = path.with_name(TICKS_CSV)
-    ticks = read_ticks_csv(ticks_path) if ticks_path.exists() else None
-    if ticks is not None and len(ticks) != T:
-        ticks = None
-    return Trajectory(
-        t_s=num("t"),
-        uav_ids=uav_ids,
-        usv_ids=usv_ids,
-        feature_names=feature_names,
-        uav_position_enu_m=q,
-        uav_velocity_enu_mps=p,
-        assignment=a,
-        usv_position_enu_m=eta,
-        usv_features=f,
-        ticks=ticks,
-        uav_features=None if uav_features is None else np.asarray(uav_features, dtype=float),
-        feature_rules=None if feature_rules is None else tuple(feature_rules),
-    )
-
-
 # ---- summary -----------------------------------------------------------------------------------
 def _stats_ms(x: Sequence[float]) -> dict[str, float | None]:
-    if len(x) == 0:
-        return {"median": None, "p95": None, "max": None}
-    arr = np.asarray(x, dtype=float) * 1e3
-    return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95)), "max": float(arr.max())}
+    s = median_p95_max(x, scale=1e3)
+    return {"median": None, "p95": None, "max": None} if s is None else dict(s)
 
 
 def _assign_list(row: np.ndarray) -> list[int | None]:
@@ -539,54 +392,3 @@ def format_summary(s: dict[str, Any]) -> str:
         )
         lines.append(f"infeasible ticks {s['infeasible_ticks']}, fallback ticks {s['fallback_ticks']}, status {s['status_counts']}")
     return "\n".join(lines)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def write_summary_json(path: str | Path, summary: dict[str, Any]) -> Path:
-    """Write a :func:`summarize` dict (plus any extra keys) as JSON; non-finite floats as null."""
-
-    def clean(o: Any) -> Any:
-        if isinstance(o, float) and not math.isfinite(o):
-            return None
-        if isinstance(o, dict):
-            return {k: clean(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [clean(v) for v in o]
-        return o
-
-    path = Path(path)
-    path.write_text(json.dumps(clean(summary), indent=2, default=_json_default) + "\n")
-    return path
-
-
-def write_run(
-    folder: str | Path,
-    traj: Trajectory,
-    summary: dict[str, Any] | None = None,
-    figures: bool = True,
-    d_min_m: float = DEFAULT_D_MIN_M,
-    title: str = "",
-) -> dict[str, Path]:
-    """Write a run folder: ``trajectory.csv``, ``ticks.csv`` (when diagnostics are known),
-    ``summary.json`` and, with ``figures``, the PNG figures of :mod:`cduuf_mav.plots`. Returns the
-    written paths by name."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    out = {"trajectory": write_trajectory_csv(folder / TRAJECTORY_CSV, traj)}
-    if traj.ticks is not None:
-        out["ticks"] = write_ticks_csv(folder / TICKS_CSV, traj.ticks, traj.t_s)
-    if summary is None:
-        summary = summarize(traj, d_min_m=d_min_m)
-    out["summary"] = write_summary_json(folder / SUMMARY_JSON, summary)
-    if figures and traj.n_ticks:
-        from cduuf_mav.plots import write_figures
-
-        out.update(write_figures(folder, traj, d_min_m=d_min_m, title=title))
-    return out

@@ -19,7 +19,7 @@ import pytest
 
 from cduuf_mav.features import compatibility
 from cduuf_mav.fleet_view import USV_ACCEL_MAX_MPS2, USV_ERROR_BOUND_M
-from cduuf_mav.results import read_trajectory_csv
+from cduuf_mav.run_folder import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 from cduuf_mav.usv_schema import GcsAssignment, GcsDiagnostics, decode, gcs_assignment_key, gcs_diagnostics_key
 from cduuf_mav.zenoh_config import ZenohOptions, open_session

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from cduuf_mav.features import compatibility
-from cduuf_mav.results import read_trajectory_csv
+from cduuf_mav.run_folder import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 
 pytestmark = pytest.mark.timeout(600)

@@ -1,5 +1,5 @@
-"""results.py: recorder, trajectory.csv round trip, and summarize() on a hand-made trajectory
-whose every figure is known by construction."""
+"""results.py and run_folder.py: recorder, trajectory.csv round trip, and summarize() on the
+hand-made trajectory (tests/builders.py) whose every figure is known by construction."""
 
 from __future__ import annotations
 
@@ -10,44 +10,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cduuf_mav.fleet import FeatureRule, TickDiagnostics
-from cduuf_mav.results import (
-    TrajectoryRecorder,
+from builders import SIZE_RULES, hand_made_trajectory
+from cduuf_mav.results import TrajectoryRecorder, summarize
+from cduuf_mav.run_folder import (
     read_trajectory_csv,
-    summarize,
     trajectory_columns,
     write_run,
+    write_ticks_csv,
     write_trajectory_csv,
 )
-
-RULES = (FeatureRule("size_m", "ge"),)
-
-
-def _diag(ms: float, status: str = "optimal") -> TickDiagnostics:
-    return TickDiagnostics(status=status, backend="test", wall_time_s=ms / 1e3, solver_time_s=ms / 2e3,
-                           objective=None if status != "optimal" else 1.5, fallback=status != "optimal",
-                           switched=False, message="m,with comma" if status != "optimal" else "")
-
-
-def hand_made():
-    """2 UAVs, 2 stationary USVs at (0,0,0) and (10,0,0); ticks t = 0..4 s.
-
-    UAV1 at (0,0,z1), z1 = 4, 2, 0.05, 0.2, 0.05, assigned USV 2 then USV 1 from t = 1.
-    UAV2 at (10,0,z2) except at t = 2 where it is at (0.5,0,0.05); assigned USV 1 then USV 2.
-    USV2's platform shrinks to 0.1 m at t = 3 (UAV2, 0.8 m, becomes incompatible with it).
-    """
-    rec = TrajectoryRecorder((1, 2), (1, 2), ("size_m",), np.array([[0.3], [0.8]]), RULES)
-    z1 = [4.0, 2.0, 0.05, 0.2, 0.05]
-    z2 = [3.0, 0.05, 0.05, 0.05, 0.05]
-    x2 = [10.0, 10.0, 0.5, 10.0, 10.0]
-    assign = [(2, 1), (1, 2), (1, 2), (1, 2), (1, 2)]
-    eta = np.array([[0.0, 0, 0], [10.0, 0, 0]])
-    for k in range(5):
-        q = np.array([[0.0, 0.0, z1[k]], [x2[k], 0.0, z2[k]]])
-        v = np.array([[0.1 * k, 0, -1.0], [0, 0.2, -0.5]])
-        f = np.array([[0.5], [1.0 if k < 3 else 0.1]])
-        rec.record(float(k), q, v, assign[k], eta, f, _diag(k + 1.0, "infeasible" if k == 2 else "optimal"))
-    return rec.trajectory()
 
 
 def test_columns_exactly_as_the_issue_lists():
@@ -61,13 +32,11 @@ def test_columns_exactly_as_the_issue_lists():
 
 
 def test_csv_round_trip(tmp_path):
-    traj = hand_made()
+    traj = hand_made_trajectory()
     traj.assignment[0, 0] = 0  # an unassigned UAV survives the round trip as 0 / empty cell
-    from cduuf_mav.results import write_ticks_csv
-
     p = write_trajectory_csv(tmp_path / "trajectory.csv", traj)
     write_ticks_csv(tmp_path / "ticks.csv", traj.ticks, traj.t_s)
-    back = read_trajectory_csv(p, traj.uav_features, RULES)
+    back = read_trajectory_csv(p, traj.uav_features, SIZE_RULES)
     assert back.uav_ids == (1, 2) and back.usv_ids == (1, 2) and back.feature_names == ("size_m",)
     for name in ("t_s", "uav_position_enu_m", "uav_velocity_enu_mps", "assignment", "usv_position_enu_m", "usv_features"):
         np.testing.assert_array_equal(getattr(back, name), getattr(traj, name), err_msg=name)
@@ -83,7 +52,7 @@ def test_reader_rejects_a_foreign_csv(tmp_path):
 
 
 def test_summarize_known_answers():
-    s = summarize(hand_made(), d_min_m=1.0, landing_threshold_m=0.1, final_window_s=1.5)
+    s = summarize(hand_made_trajectory(), d_min_m=1.0, landing_threshold_m=0.1, final_window_s=1.5)
     assert s["n_ticks"] == 5 and s["duration_s"] == 4.0
     assert s["assignment_segments"] == [
         {"t_start_s": 0.0, "t_end_s": 0.0, "assignment": [2, 1]},
@@ -116,7 +85,7 @@ def test_summarize_known_answers():
 
 
 def test_summarize_counts_two_uavs_on_one_usv():
-    traj = hand_made()
+    traj = hand_made_trajectory()
     traj.assignment[3] = [2, 2]
     s = summarize(traj)
     assert s["max_uavs_per_usv"] == 2 and s["one_uav_per_usv"] is False
@@ -124,7 +93,7 @@ def test_summarize_counts_two_uavs_on_one_usv():
 
 
 def test_landing_time_none_when_the_error_ends_high():
-    traj = hand_made()
+    traj = hand_made_trajectory()
     traj.uav_position_enu_m[-1, 0] = [0.0, 0.0, 1.0]
     s = summarize(traj)
     assert s["landing_time_s"][0] is None
@@ -132,7 +101,7 @@ def test_landing_time_none_when_the_error_ends_high():
 
 
 def test_write_run_folder(tmp_path):
-    traj = hand_made()
+    traj = hand_made_trajectory()
     paths = write_run(tmp_path / "run", traj, title="hand-made")
     names = {p.name for p in paths.values()}
     assert {"trajectory.csv", "ticks.csv", "summary.json", "trajectories_3d.png", "top_view.png",
@@ -149,7 +118,7 @@ def test_write_run_folder(tmp_path):
 def test_summarize_ignores_unknown_positions():
     """A UAV whose position is unknown at a tick (NaN, e.g. a lost link in the ground station)
     does not poison the distance figures."""
-    traj = hand_made()
+    traj = hand_made_trajectory()
     traj.uav_position_enu_m[1, 1] = np.nan
     s = summarize(traj)
     assert s["min_distance"]["distance_m"] == pytest.approx(0.5)
@@ -157,7 +126,7 @@ def test_summarize_ignores_unknown_positions():
 
 
 def test_summarize_reports_a_uav_below_the_sea_surface():
-    traj = hand_made()
+    traj = hand_made_trajectory()
     traj.uav_position_enu_m[2, 1, 2] = -0.5
     traj.uav_position_enu_m[3, 0, 2] = -0.8
     s = summarize(traj)

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cduuf_mav.features import compatibility
-from cduuf_mav.results import read_trajectory_csv
+from cduuf_mav.run_folder import read_trajectory_csv
 from cduuf_mav.scenario import load_scenario
 from gcs_procs import describe, read_assignments, reap, run_up, start_up, wait_gone
 

@@ -201,7 +201,8 @@ def main(argv: list[str]) -> int:
     )
     from cduuf_mav.gcs.touchdown import TouchdownRules
     from cduuf_mav.gcs.verdict import mission_verdict
-    from cduuf_mav.results import format_summary, summarize, write_run
+    from cduuf_mav.results import format_summary, summarize
+    from cduuf_mav.run_folder import write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
     from cduuf_mav.signing import SigningKeyError, load_key
     from cduuf_mav.usv_schema import check_fleet

@@ -67,7 +67,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     import msgspec
 
     from cduuf_mav.config import ConfigError, load_config
-    from cduuf_mav.results import format_summary, write_run
+    from cduuf_mav.results import format_summary
+    from cduuf_mav.run_folder import write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
     from cduuf_mav.sim import simulate
 

@@ -221,7 +221,7 @@ def make_run_key(out: Path) -> Any:
 def add_security(out: Path, key: Any, signing_requested: bool) -> str:
     """summary.json's ``security``: signing, binding, the frames refused by the emulators
     (``sitl_stats.json``) and by the ground station's links, by reason. Returns one line."""
-    from cduuf_mav.results import write_summary_json
+    from cduuf_mav.run_folder import write_summary_json
     from cduuf_mav.signing import NOT_REFUSED
 
     summ = json.loads((out / "summary.json").read_text())
@@ -347,7 +347,7 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
     ``faults``: profile, process events, the proxies' counters). Returns (one line for a
     person, the Verdict)."""
     from cduuf_mav.gcs.verdict import Verdict, mission_verdict
-    from cduuf_mav.results import read_trajectory_csv, write_summary_json
+    from cduuf_mav.run_folder import read_trajectory_csv, write_summary_json
     from cduuf_mav.truth import read_truth, separation_report, touchdown_errors
 
     summ = json.loads((out / "summary.json").read_text())

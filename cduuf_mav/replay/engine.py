@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickResult
+from cduuf_mav.stats import median_p95_max
 
 DEFAULT_SETPOINT_TOL_MPS2 = 1e-6
 """Setpoints within this (max abs per axis, m/s^2) count as equal: solver tolerance."""
@@ -122,8 +123,7 @@ class ReplayReport:
             "setpoint_mismatch_ticks": self.setpoint_mismatches,
             "first_setpoint_mismatch": None if first_sp is None else {"tick": first_sp.tick, "t_s": first_sp.t_s,
                                                                        "diff_mps2": first_sp.setpoint_diff_mps2},
-            "setpoint_diff_mps2": None if diffs.size == 0 else {
-                "median": float(np.median(diffs)), "p95": float(np.percentile(diffs, 95)), "max": float(diffs.max())},
+            "setpoint_diff_mps2": median_p95_max(diffs),
             "identical": self.identical,
             "recorded_duration_s": dur,
             "wall_time_s": wall,

@@ -166,7 +166,8 @@ def plot_replay_diff(report: ReplayReport, path: str | Path, title: str = "") ->
 def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict[str, Path]:
     """The run folder of ``cduuf sim`` (trajectory.csv, ticks.csv, summary.json, figures) for the
     replayed decisions on the recorded states, plus ``replay_ticks.csv``."""
-    from cduuf_mav.results import TrajectoryRecorder, summarize, write_run
+    from cduuf_mav.results import TrajectoryRecorder, summarize
+    from cduuf_mav.run_folder import write_run
 
     rep = run.report
     out = Path(out)
