@@ -17,7 +17,7 @@ from typing import Any, Literal
 import msgspec
 import numpy as np
 
-from cduuf_mav.fleet import FeatureRule
+from cduuf_mav.fleet import FeatureRule, FleetSnapshot
 from cduuf_mav.paths import UsvPath
 
 
@@ -98,6 +98,10 @@ class Scenario(_S, frozen=True):
         """(n_a, n_f) UAV feature values in feature order."""
         return np.array([[u.features[n] for n in self.feature_names] for u in self.uavs], dtype=float)
 
+    def uav_accel_limits(self) -> np.ndarray:
+        """(n_a,) per-axis acceleration limits xi (m/s^2)."""
+        return np.array([u.accel_limit_mps2 for u in self.uavs], dtype=float)
+
     def usv_feature_matrix(self, t_s: float = 0.0) -> np.ndarray:
         """(n_s, n_f) USV feature values in force at ``t_s`` (events applied, in time order)."""
         f = np.array([[s.features[n] for n in self.feature_names] for s in self.usvs], dtype=float)
@@ -120,6 +124,50 @@ class Scenario(_S, frozen=True):
         states = [s.path.state(t_s) for s in self.usvs]
         pos, vel, acc = (np.array([st[k] for st in states]) for k in range(3))
         return pos, vel, acc
+
+    def snapshot(
+        self,
+        t_s: float,
+        uav_position_enu_m: np.ndarray,
+        uav_velocity_enu_mps: np.ndarray,
+        previous: FleetSnapshot | None = None,
+        *,
+        uav_features: np.ndarray | None = None,
+        uav_accel_limit_mps2: np.ndarray | None = None,
+    ) -> FleetSnapshot:
+        """The controller's input at ``t_s`` (s) for UAV states (n_a, 3) ENU m and m/s (copied)
+        and the scripted USVs: paths, feature events, and ``silent`` USVs unavailable.
+
+        A silent USV shows what it last published: its rows of ``previous`` (the snapshot of the
+        tick before), or its scripted state at ``t_s`` when there is none. ``uav_features`` (n_a,
+        n_f) and ``uav_accel_limit_mps2`` (n_a,) replace the scenario's (e.g. values read from the
+        vehicles). Ids are 1-based in file order; every UAV is controlled.
+        """
+        eta, nu, tau = self.usv_states(t_s)
+        feats = self.usv_feature_matrix(t_s)
+        silent = self.usv_silent(t_s)
+        if previous is not None and silent.any():
+            eta[silent] = previous.usv_position_enu_m[silent]
+            nu[silent] = previous.usv_velocity_enu_mps[silent]
+            tau[silent] = previous.usv_accel_enu_mps2[silent]
+            feats[silent] = previous.usv_features[silent]
+        n_a = len(self.uavs)
+        return FleetSnapshot(
+            t_s=t_s,
+            uav_ids=tuple(range(1, n_a + 1)),
+            uav_position_enu_m=np.array(uav_position_enu_m, dtype=float).reshape(n_a, 3),
+            uav_velocity_enu_mps=np.array(uav_velocity_enu_mps, dtype=float).reshape(n_a, 3),
+            uav_features=self.uav_feature_matrix() if uav_features is None else np.asarray(uav_features, dtype=float),
+            uav_accel_limit_mps2=self.uav_accel_limits() if uav_accel_limit_mps2 is None
+            else np.asarray(uav_accel_limit_mps2, dtype=float),
+            usv_ids=tuple(range(1, len(self.usvs) + 1)),
+            usv_position_enu_m=eta,
+            usv_velocity_enu_mps=nu,
+            usv_accel_enu_mps2=tau,
+            usv_features=feats,
+            usv_available=~silent,
+            uav_controlled=np.ones(n_a, dtype=bool),
+        )
 
     def uav_initial_states(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(n_a, 3) start positions (m) and velocities (m/s), ENU. UAVs without a fixed

@@ -90,17 +90,14 @@ def simulate(
     q, p = scenario.uav_initial_states(seed_used)
     q = q.astype(float).copy()
     p = p.astype(float).copy()
-    xi = np.array([u.accel_limit_mps2 for u in scenario.uavs], dtype=float)
+    xi = scenario.uav_accel_limits()
     uav_features = scenario.uav_feature_matrix()
     uav_ids = tuple(range(1, n_a + 1))
     usv_ids = tuple(range(1, n_s + 1))
 
     controller = Controller(cfg, scenario.feature_rules, n_a, n_s)
     recorder = TrajectoryRecorder(uav_ids, usv_ids, scenario.feature_names, uav_features, scenario.feature_rules)
-
-    # last state each USV published (frozen while it is silent)
-    seen_eta, seen_nu, seen_tau = (a.copy() for a in scenario.usv_states(0.0))
-    seen_f = scenario.usv_feature_matrix(0.0)
+    snap: FleetSnapshot | None = None  # the previous tick's (a silent USV keeps what it last published)
 
     t0 = time.perf_counter()
     bar = tqdm(
@@ -110,28 +107,10 @@ def simulate(
     try:
         for k in range(n_steps + 1):
             t = k * dt
-            eta, nu, tau = scenario.usv_states(t)
-            feats = scenario.usv_feature_matrix(t)
-            silent = scenario.usv_silent(t)
-            live = ~silent
-            seen_eta[live], seen_nu[live], seen_tau[live], seen_f[live] = eta[live], nu[live], tau[live], feats[live]
-            snap = FleetSnapshot(
-                t_s=t,
-                uav_ids=uav_ids,
-                uav_position_enu_m=q.copy(),
-                uav_velocity_enu_mps=p.copy(),
-                uav_features=uav_features,
-                uav_accel_limit_mps2=xi,
-                usv_ids=usv_ids,
-                usv_position_enu_m=seen_eta.copy(),
-                usv_velocity_enu_mps=seen_nu.copy(),
-                usv_accel_enu_mps2=seen_tau.copy(),
-                usv_features=seen_f.copy(),
-                usv_available=live.copy(),
-                uav_controlled=np.ones(n_a, dtype=bool),
-            )
+            snap = scenario.snapshot(t, q, p, previous=snap)
             result = controller.tick(snap)
-            recorder.record(t, q, p, result.assignment, eta, feats, result.diagnostics)
+            eta, _, _ = scenario.usv_states(t)  # recorded: where the USVs truly are
+            recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
             if on_tick is not None:
                 on_tick(snap, result)
             u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))

@@ -16,17 +16,6 @@ from cduuf_mav.miqp.problem import Solution
 from cduuf_mav.scenario import load_scenario
 
 
-def scenario_snapshot(sc, t, q, p):
-    eta, nu, tau = sc.usv_states(t)
-    n_a, n_s = len(sc.uavs), len(sc.usvs)
-    return FleetSnapshot(
-        t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
-        uav_features=sc.uav_feature_matrix(), uav_accel_limit_mps2=np.array([u.accel_limit_mps2 for u in sc.uavs]),
-        usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta, usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau,
-        usv_features=sc.usv_feature_matrix(t),
-    )
-
-
 @pytest.fixture(scope="module")
 def sin():
     return load_scenario("paper-sinusoid")
@@ -39,7 +28,7 @@ def _ctl(sc, cfg=None):
 def test_optimal_tick(sin):
     ctl = _ctl(sin)
     q, p = sin.uav_initial_states(0)
-    r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    r = ctl.tick(sin.snapshot(0.0, q, p))
     d = r.diagnostics
     assert d.status == "optimal" and not d.fallback and d.backend == ctl.backend_name == "gurobi"
     assert r.accel_enu_mps2.shape == (5, 3) and np.all(np.abs(r.accel_enu_mps2) <= 10.0 + 1e-9)
@@ -55,16 +44,16 @@ def test_optimal_tick(sin):
 def test_nan_input_gives_invalid_input_and_a_bounded_brake(sin):
     ctl = _ctl(sin)
     q, p = sin.uav_initial_states(0)
-    ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    ctl.tick(sin.snapshot(0.0, q, p))
     q2 = q.copy()
     q2[2, 1] = np.nan
     p2 = np.full_like(p, 30.0)
-    r = ctl.tick(scenario_snapshot(sin, 0.02, q2, p2))
+    r = ctl.tick(sin.snapshot(0.02, q2, p2))
     assert r.diagnostics.status == "invalid_input" and r.diagnostics.fallback
     assert "uav_position_enu_m" in r.diagnostics.message
     np.testing.assert_allclose(r.accel_enu_mps2, -10.0)  # brake: -clip(2 * 30, 10)
     assert all(a is not None for a in r.assignment)  # last assignment kept (documented rule)
-    snap = scenario_snapshot(sin, 0.04, q, p)
+    snap = sin.snapshot(0.04, q, p)
     bad = dataclasses.replace(snap, usv_velocity_enu_mps=np.full((6, 3), np.inf))
     assert ctl.tick(bad).diagnostics.status == "invalid_input"
     wrong = dataclasses.replace(snap, uav_features=np.ones((5, 3)))
@@ -78,7 +67,7 @@ def test_brake_is_proportional_below_saturation(sin):
     q, p = sin.uav_initial_states(0)
     p = np.tile([1.0, -2.0, 20.0], (5, 1))
     q[0, 0] = np.nan
-    r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    r = ctl.tick(sin.snapshot(0.0, q, p))
     np.testing.assert_allclose(r.accel_enu_mps2, np.tile([-2.0, 4.0, -10.0], (5, 1)))
     assert r.assignment == (None,) * 5  # nothing decided yet
 
@@ -86,7 +75,7 @@ def test_brake_is_proportional_below_saturation(sin):
 def test_forced_infeasible_falls_back(sin):
     ctl = _ctl(sin)
     q, p = sin.uav_initial_states(0)
-    snap = scenario_snapshot(sin, 0.0, q, p)
+    snap = sin.snapshot(0.0, q, p)
     snap = dataclasses.replace(snap, usv_available=np.array([True, True, False, False, False, True]))
     r = ctl.tick(snap)  # 5 controlled UAVs, 3 USVs: (17e)-(17f) cannot hold
     assert r.diagnostics.status == "infeasible" and r.diagnostics.fallback
@@ -97,7 +86,7 @@ def test_forced_infeasible_falls_back(sin):
 def test_solver_error_and_exception_fall_back(sin, caplog):
     ctl = _ctl(sin)
     q, p = sin.uav_initial_states(0)
-    snap = scenario_snapshot(sin, 0.0, q, p)
+    snap = sin.snapshot(0.0, q, p)
     good = ctl.tick(snap)
     real = ctl._backend.solve
 
@@ -120,9 +109,9 @@ def test_solver_error_and_exception_fall_back(sin, caplog):
 def test_drop_rule_forgets_the_assignment(sin):
     ctl = _ctl(sin, default_config(fallback_assignment="drop", fallback="zero"))
     q, p = sin.uav_initial_states(0)
-    ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    ctl.tick(sin.snapshot(0.0, q, p))
     q[0] = np.inf
-    r = ctl.tick(scenario_snapshot(sin, 0.02, q, p))
+    r = ctl.tick(sin.snapshot(0.02, q, p))
     assert r.assignment == (None,) * 5 and np.all(r.accel_enu_mps2 == 0)
 
 
@@ -132,7 +121,7 @@ def test_time_limit_gives_timeout_not_exception(sin):
     fallback command, not an exception."""
     ctl = _ctl(sin, default_config(time_limit_s=1e-6, certify_assignment=False))
     q, p = sin.uav_initial_states(0)
-    r = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    r = ctl.tick(sin.snapshot(0.0, q, p))
     d = r.diagnostics
     assert d.status == "timeout" and d.fallback and d.message.startswith("gurobi: time limit"), d.message
     assert d.counters["timeout"] == d.counters["fallbacks"] == 1
@@ -142,7 +131,7 @@ def test_time_limit_gives_timeout_not_exception(sin):
 def test_uncontrolled_uav_and_unavailable_usv(sin):
     ctl = _ctl(sin)
     q, p = sin.uav_initial_states(0)
-    snap = scenario_snapshot(sin, 0.0, q, p)
+    snap = sin.snapshot(0.0, q, p)
     snap = dataclasses.replace(snap, uav_controlled=np.array([True, True, False, True, True]),
                                usv_available=np.array([True, True, True, True, False, True]))
     r = ctl.tick(snap)
@@ -202,9 +191,9 @@ def test_switch_check_catches_a_non_optimal_answer(sin):
     liar = LyingBackend(ctl._backend)
     ctl._backend = liar
     q, p = sin.uav_initial_states(0)
-    first = ctl.tick(scenario_snapshot(sin, 0.0, q, p))
+    first = ctl.tick(sin.snapshot(0.0, q, p))
     liar.lie = True
-    r = ctl.tick(scenario_snapshot(sin, 0.02, q, p))
+    r = ctl.tick(sin.snapshot(0.02, q, p))
     assert r.assignment == first.assignment  # the worse switch was rejected
     assert r.diagnostics.counters["switch_rejected_not_optimal"] == 1
     assert "not optimal" in r.diagnostics.message and not r.diagnostics.switched
@@ -269,7 +258,7 @@ def _fly(sc, cfg, seed, duration=None):
     errs, statuses, mind, minz = [], set(), np.inf, np.inf
     for k in range(steps + 1):
         t = k * dt
-        snap = scenario_snapshot(sc, t, q, p)
+        snap = sc.snapshot(t, q, p)
         r = ctl.tick(snap)
         statuses.add(r.diagnostics.status)
         assigned = [a for a in r.assignment if a is not None]
@@ -349,7 +338,7 @@ def _closed_loop_min_separation(sc, margin, duration_s=10.0, seed=0):
     dmin = np.full((n_a, n_a), np.inf)
     statuses = set()
     for k in range(int(round(duration_s / cfg.dt_s))):
-        snap = dataclasses.replace(scenario_snapshot(sc, k * cfg.dt_s, q, p), uav_margin_m=np.asarray(margin, float))
+        snap = dataclasses.replace(sc.snapshot(k * cfg.dt_s, q, p), uav_margin_m=np.asarray(margin, float))
         r = ctl.tick(snap)
         statuses.add(r.diagnostics.status)
         u = r.accel_enu_mps2
@@ -420,7 +409,7 @@ def _delayed_loop(sc, cfg, until_s, delay_ticks=3, seed=0, on_tick=None):
     q, p = sc.uav_initial_states(seed)
     pend = [np.zeros((5, 3))] * delay_ticks
     for k in range(int(round(until_s / cfg.dt_s))):
-        snap = scenario_snapshot(sc, k * cfg.dt_s, q, p)
+        snap = sc.snapshot(k * cfg.dt_s, q, p)
         snap = dataclasses.replace(snap, usv_available=~sc.usv_silent(snap.t_s))
         r = ctl.tick(snap)
         if on_tick is not None:
@@ -453,7 +442,7 @@ def test_hard_compatibility_never_reports_an_incompatible_usv(sin):
     rng = np.random.default_rng(5)
     relaxed = 0
     for _ in range(15):
-        snap = scenario_snapshot(sin, 6.84, q + rng.normal(scale=0.05, size=q.shape), p + rng.normal(scale=0.1, size=q.shape))
+        snap = sin.snapshot(6.84, q + rng.normal(scale=0.05, size=q.shape), p + rng.normal(scale=0.1, size=q.shape))
         snap = dataclasses.replace(snap, usv_available=~sin.usv_silent(6.84))
         before = ctl.counters["compat_relaxed"]
         r = ctl.tick(snap)
@@ -494,7 +483,7 @@ def test_backend_ignoring_forbid_is_caught_without_a_second_solve(sin):
     ctl = _ctl(sin)
     ctl._backend = wrapped = IgnoresForbid(ctl._backend)
     q, p = sin.uav_initial_states(0)
-    snap = dataclasses.replace(scenario_snapshot(sin, 0.0, q, p), uav_controlled=np.array([True, True, False, True, True]),
+    snap = dataclasses.replace(sin.snapshot(0.0, q, p), uav_controlled=np.array([True, True, False, True, True]),
                                usv_available=np.array([True, True, True, True, False, True]))
     r = ctl.tick(snap)
     assert r.diagnostics.status == "optimal" and r.diagnostics.counters["compat_relaxed"] == 1
@@ -510,12 +499,12 @@ def test_no_uav_under_control_is_a_clean_idle_tick(sin, backend):
 
     ctl = _ctl(sin, msgspec.structs.replace(default_config(), backend=backend))
     q, p = sin.uav_initial_states(0)
-    assert ctl.tick(scenario_snapshot(sin, 0.0, q, p)).diagnostics.status == "optimal"
-    idle = dataclasses.replace(scenario_snapshot(sin, 0.04, q, p), uav_controlled=np.zeros(5, dtype=bool))
+    assert ctl.tick(sin.snapshot(0.0, q, p)).diagnostics.status == "optimal"
+    idle = dataclasses.replace(sin.snapshot(0.04, q, p), uav_controlled=np.zeros(5, dtype=bool))
     r = ctl.tick(idle)
     assert r.diagnostics.status == "optimal" and not r.diagnostics.fallback, r.diagnostics.message
     assert r.diagnostics.message == "no UAV under control" and r.assignment == (None,) * 5
     assert np.array_equal(r.accel_enu_mps2, np.zeros((5, 3)))
     assert ctl.counters["no_uav_controlled"] == 1 and ctl.counters["fallbacks"] == 0 and ctl.counters["error"] == 0
-    back = ctl.tick(scenario_snapshot(sin, 0.08, q, p))
+    back = ctl.tick(sin.snapshot(0.08, q, p))
     assert back.diagnostics.status == "optimal" and all(a is not None for a in back.assignment)

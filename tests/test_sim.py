@@ -11,10 +11,11 @@ import sys
 import textwrap
 import time
 
+import msgspec
 import numpy as np
 import pytest
 
-from cduuf_mav.scenario import ScenarioError, load_scenario
+from cduuf_mav.scenario import Event, ScenarioError, load_scenario
 
 SMALL = """
 name = "small"
@@ -91,6 +92,40 @@ def test_assumption1_violated_by_an_event_is_named(tmp_path):
 
 
 # ---- the simulator -------------------------------------------------------------------------
+def test_scenario_snapshot_holds_a_silent_usvs_last_published_state(tmp_path):
+    """Scenario.snapshot: scripted USV states and features; a silent USV unavailable with the rows
+    of the previous snapshot (moving USV 2 on its circle, a feature event while it is silent);
+    back to the script on resume; UAV states copied; overrides of the UAV features and limits."""
+    events = [Event(1.0, 2, "silent"), Event(1.2, 2, "set_features", {"energy_wh": 150.0}), Event(1.5, 2, "resume")]
+    sc = msgspec.structs.replace(load_scenario(write_scenario(tmp_path)), events=events)
+    sc.validate()
+    q, p = sc.uav_initial_states(0)
+    snap = None
+    for k in range(21):
+        t = 0.1 * k
+        snap = sc.snapshot(t, q, p, previous=snap)
+        eta, nu, tau = sc.usv_states(t)
+        silent = 1.0 <= t < 1.5
+        assert list(snap.usv_available) == [True, not silent, True], t
+        usv2 = sc.usv_states(0.1 * 9) if silent else (eta, nu, tau)  # silent: as last published, at t = 0.9
+        got = (snap.usv_position_enu_m, snap.usv_velocity_enu_mps, snap.usv_accel_enu_mps2)
+        for g, scripted, u2 in zip(got, (eta, nu, tau), usv2):
+            np.testing.assert_array_equal(g[[0, 2]], scripted[[0, 2]], err_msg=str(t))
+            np.testing.assert_array_equal(g[1], u2[1], err_msg=str(t))
+        assert snap.usv_features[1, 1] == (150.0 if t >= 1.5 else 200.0), t
+    assert snap.uav_ids == (1, 2) and snap.usv_ids == (1, 2, 3) and snap.uav_controlled.all()
+    np.testing.assert_array_equal(snap.uav_accel_limit_mps2, [10.0, 8.0])
+    np.testing.assert_array_equal(snap.uav_features, sc.uav_feature_matrix())
+    q[0, 0] += 1.0  # the snapshot holds a copy
+    assert snap.uav_position_enu_m[0, 0] == q[0, 0] - 1.0
+    alone = sc.snapshot(1.2, q, p)  # no previous: the silent USV shows its scripted state
+    assert not alone.usv_available[1]
+    np.testing.assert_array_equal(alone.usv_position_enu_m[1], sc.usv_states(1.2)[0][1])
+    other = sc.snapshot(0.0, q, p, uav_features=np.ones((2, 2)), uav_accel_limit_mps2=np.full(2, 3.0))
+    np.testing.assert_array_equal(other.uav_features, np.ones((2, 2)))
+    np.testing.assert_array_equal(other.uav_accel_limit_mps2, [3.0, 3.0])
+
+
 def test_exact_zoh_integration_and_the_snapshots(tmp_path):
     """Each step advances q, p exactly under the held command; the controller sees the scripted
     USV states, the feature event and the silent USV."""
