@@ -52,7 +52,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -64,13 +63,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchkit import spread, stop_group
 from cduuf_mav.commands.gcs import DEFAULT_RATE_HZ
 from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self
 
 
 def stats_ms(x: np.ndarray) -> dict[str, float]:
-    x = np.asarray(x, dtype=float) * 1e3
-    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
+    """Median, p95, max of ``x`` (s) in ms."""
+    return spread(x, 1e3)
 
 
 def _child(argv: list[str], log: Path, cpus: set[int] | None = None) -> subprocess.Popen:
@@ -78,17 +78,6 @@ def _child(argv: list[str], log: Path, cpus: set[int] | None = None) -> subproce
     return subprocess.Popen([sys.executable, "-m", "cduuf_mav.cli", *argv], stdout=fh, stderr=fh,
                             stdin=subprocess.DEVNULL, start_new_session=True,
                             preexec_fn=(lambda: restrict_self(cpus)) if cpus else None)
-
-
-def _stop(p: subprocess.Popen) -> None:
-    for sig, wait in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 2.0)):
-        if p.poll() is not None:
-            break
-        try:
-            os.killpg(p.pid, sig)
-            p.wait(timeout=wait)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            pass
 
 
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
@@ -153,7 +142,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
             recorder.close()
         for p in (usv, sitl):
             if p is not None:
-                _stop(p)
+                stop_group(p, term_wait_s=3.0, kill_wait_s=2.0)
     tm = outcome.timings
     start = np.array([t.start for t in tm])
     sched = np.array([t.scheduled for t in tm])

@@ -18,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from benchkit import spread
+
 
 def _fmt(x: list[float], unit: float, name: str) -> str:
-    a = np.asarray(x) * unit
-    return f"median {np.median(a):.2f}, p95 {np.percentile(a, 95):.2f}, max {a.max():.2f} {name}"
+    s = spread(x, unit)
+    return f"median {s['median']:.2f}, p95 {s['p95']:.2f}, max {s['max']:.2f} {name}"
 
 
 class _Sink:

@@ -21,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from benchkit import spread
+
 
 def _stats_ms(x: list[float]) -> str:
-    a = np.asarray(x, dtype=float) * 1e3
-    return f"median {np.median(a):.2f} ms, p95 {np.percentile(a, 95):.2f} ms, max {a.max():.2f} ms"
+    s = spread(x, 1e3)
+    return f"median {s['median']:.2f} ms, p95 {s['p95']:.2f} ms, max {s['max']:.2f} ms"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,33 +20,23 @@ import time
 
 import numpy as np
 
+from benchkit import spread
 from cduuf_mav.config import load_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import FleetSnapshot
 from cduuf_mav.miqp.safety_qp import cbf_violation, safety_command
 from cduuf_mav.scenario import load_scenario
+from cduuf_mav.sim import simulate
 
 
 def paper_snapshots(seed: int) -> tuple[list[FleetSnapshot], Controller]:
+    """Every tick's snapshot of one closed-loop paper-sinusoid run (``sim.simulate``, gurobi), and
+    a Controller of the same configuration for building their problems."""
     sc = load_scenario("paper-sinusoid")
     cfg = load_config(overrides={**sc.controller, "backend": "gurobi"})
-    n_a, n_s = len(sc.uavs), len(sc.usvs)
-    ctl = Controller(cfg, sc.feature_rules, n_a, n_s)
-    q, p = sc.uav_initial_states(seed)
-    xi = np.array([u.accel_limit_mps2 for u in sc.uavs])
-    snaps = []
-    for k in range(int(round(sc.duration_s / cfg.dt_s)) + 1):
-        t = k * cfg.dt_s
-        eta, nu, tau = sc.usv_states(t)
-        snap = FleetSnapshot(
-            t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
-            uav_features=sc.uav_feature_matrix(), uav_accel_limit_mps2=xi, usv_ids=tuple(range(1, n_s + 1)),
-            usv_position_enu_m=eta, usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau,
-            usv_features=sc.usv_feature_matrix(t), usv_available=~sc.usv_silent(t))
-        snaps.append(snap)
-        u = ctl.tick(snap).accel_enu_mps2
-        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
-    return snaps, ctl
+    snaps: list[FleetSnapshot] = []
+    simulate(sc, cfg, seed=seed, progress=False, on_tick=lambda snap, result: snaps.append(snap))
+    return snaps, Controller(cfg, sc.feature_rules, len(sc.uavs), len(sc.usvs))
 
 
 def packed_snapshots(base: FleetSnapshot, n: int, box: float, speed: float, seed: int) -> list[FleetSnapshot]:
@@ -85,9 +75,10 @@ def report(name: str, paths: dict[str, list[tuple[float, float]]]) -> None:
     for path, t in paths.items():
         if t:
             w, c = np.array(t).T
-            print(f"{name:7s} {path:11s} n={len(w):5d}  wall median {np.median(w):.3f} p95 {np.percentile(w, 95):.3f} "
-                  f"max {w.max():.3f} ms | CPU median {np.median(c):.3f} p95 {np.percentile(c, 95):.3f} "
-                  f"max {c.max():.3f} ms")
+            sw, sc = spread(w), spread(c)
+            print(f"{name:7s} {path:11s} n={len(w):5d}  wall median {sw['median']:.3f} p95 {sw['p95']:.3f} "
+                  f"max {sw['max']:.3f} ms | CPU median {sc['median']:.3f} p95 {sc['p95']:.3f} "
+                  f"max {sc['max']:.3f} ms")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,9 +22,7 @@ import math
 import os
 import random
 import selectors
-import signal
 import socket
-import statistics
 import subprocess
 import sys
 import time
@@ -33,18 +31,7 @@ from typing import cast
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def proc_cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
-
-
-def pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else math.nan
+from benchkit import process_cpu_s, spread, stop_group
 
 
 def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
@@ -103,7 +90,7 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
         now = time.monotonic()
         for i in range(n):
             flip_at[i] = now + 0.5 + rng.random() * 0.5
-        cpu0, wall0 = proc_cpu_s(proc.pid), time.monotonic()
+        cpu0, wall0 = process_cpu_s(proc.pid), time.monotonic()
         t_end = wall0 + seconds
         while True:
             now = time.monotonic()
@@ -139,19 +126,14 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
                         if abs(vx - expected) > 0.005:
                             lat.append(time.monotonic() - flip_sent[i])
                             flip_sent[i] = None
-        cpu = (proc_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0)
+        cpu = (process_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
+        stop_group(proc)
         for s in socks:
             s.close()
         sink.close()
-    return {"n": n, "cpu_cores": cpu, "lat_median_ms": 1e3 * statistics.median(lat) if lat else math.nan,
-            "lat_p95_ms": 1e3 * pct(lat, 0.95), "lat_max_ms": 1e3 * max(lat) if lat else math.nan,
+    st = spread(lat, 1e3)
+    return {"n": n, "cpu_cores": cpu, "lat_median_ms": st["median"], "lat_p95_ms": st["p95"], "lat_max_ms": st["max"],
             "flips": len(lat), "rx_per_s": rx / seconds}
 
 

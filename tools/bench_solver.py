@@ -19,37 +19,25 @@ import sys
 import time
 from typing import Any
 
+import msgspec
 import numpy as np
 
+from benchkit import spread
 from cduuf_mav.config import ControllerConfig, load_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import FleetSnapshot
 from cduuf_mav.scenario import Scenario, load_scenario
+from cduuf_mav.sim import simulate
 
 
 def record(scenario: str, seed: int, profile: str, duration: float | None) -> tuple[list[FleetSnapshot], Scenario, ControllerConfig]:
-    """Fly the scenario once (gurobi) and return every tick's snapshot."""
+    """Fly the scenario once (``sim.simulate``, gurobi) and return every tick's snapshot."""
     sc = load_scenario(scenario)
+    if duration is not None:
+        sc = msgspec.structs.replace(sc, duration_s=duration)
     cfg = load_config(overrides={**sc.controller, "profile": profile, "backend": "gurobi"})
-    n_a, n_s = len(sc.uavs), len(sc.usvs)
-    ctl = Controller(cfg, sc.feature_rules, n_a, n_s)
-    q, p = sc.uav_initial_states(seed)
-    fa = sc.uav_feature_matrix()
-    xi = np.array([u.accel_limit_mps2 for u in sc.uavs])
-    snaps = []
-    steps = int(round((duration or sc.duration_s) / cfg.dt_s))
-    for k in range(steps + 1):
-        t = k * cfg.dt_s
-        eta, nu, tau = sc.usv_states(t)
-        snap = FleetSnapshot(
-            t_s=t, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q.copy(), uav_velocity_enu_mps=p.copy(),
-            uav_features=fa, uav_accel_limit_mps2=xi, usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta,
-            usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau, usv_features=sc.usv_feature_matrix(t),
-            usv_available=~sc.usv_silent(t),
-        )
-        snaps.append(snap)
-        u = ctl.tick(snap).accel_enu_mps2
-        q, p = q + p * cfg.dt_s + 0.5 * u * cfg.dt_s**2, p + u * cfg.dt_s
+    snaps: list[FleetSnapshot] = []
+    simulate(sc, cfg, seed=seed, progress=False, on_tick=lambda snap, result: snaps.append(snap))
     return snaps, sc, cfg
 
 
@@ -84,11 +72,12 @@ def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip
         statuses[r.diagnostics.status] = statuses.get(r.diagnostics.status, 0) + 1
     w, s = np.array(wall) * 1e3, np.array(solver) * 1e3
     ns = w - s  # everything but the solver's own runtime (set-up, model update, check, Python)
+    sw, ss, sns = spread(w), spread(s), spread(ns)
     return dict(backend=ctl.backend_name, ticks=len(wall), stride=stride, first_tick_ms=build[0] * 1e3,
-                median=np.median(w), p95=np.percentile(w, 95), max=w.max(), solver_median=np.median(s),
-                solver_p95=np.percentile(s, 95), outside_share=1.0 - s.sum() / w.sum(),
-                setup_median=np.median(setup) * 1e3, ns_median=np.median(ns), ns_p95=np.percentile(ns, 95),
-                ns_max=ns.max(), statuses=statuses, switches=ctl.counters.get("switches", 0),
+                median=sw["median"], p95=sw["p95"], max=sw["max"], solver_median=ss["median"],
+                solver_p95=ss["p95"], outside_share=1.0 - s.sum() / w.sum(),
+                setup_median=spread(setup, 1e3)["median"], ns_median=sns["median"], ns_p95=sns["p95"],
+                ns_max=sns["max"], statuses=statuses, switches=ctl.counters.get("switches", 0),
                 switch_checks=ctl.counters.get("switch_checks", 0), paths=dict(getattr(ctl._backend, "counts", {})))
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -25,8 +24,7 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
+from benchkit import process_cpu_s, spread, stop_group
 from cduuf_mav.fleet_view import FleetView
 from cduuf_mav.zenoh_config import ZenohOptions, open_session
 
@@ -41,19 +39,6 @@ def scenario_toml(n: int) -> str:
             "features = { size_m = 1.0, energy_wh = 200 }",
         ]
     return "\n".join(lines) + "\n"
-
-
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` (Linux /proc; nan elsewhere)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return float("nan")
-
-
-def pct(a: np.ndarray, q: float) -> float:
-    return float(np.percentile(a, q)) if len(a) else float("nan")
 
 
 def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: int, tmp: Path) -> dict:
@@ -85,7 +70,7 @@ def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: in
             time.sleep(0.05)
         time.sleep(warmup_s)
         c0 = view.counters()
-        cpu0_pub, cpu0_self = cpu_s(proc.pid), time.process_time()
+        cpu0_pub, cpu0_self = process_cpu_s(proc.pid), time.process_time()
         recording.set()
         t0 = time.monotonic()
         snap_t: list[float] = []
@@ -97,32 +82,26 @@ def run_one(n: int, rate_hz: float, duration_s: float, warmup_s: float, port: in
         recording.clear()
         elapsed = time.monotonic() - t0
         c1 = view.counters()
-        cpu_pub = (cpu_s(proc.pid) - cpu0_pub) / elapsed
+        cpu_pub = (process_cpu_s(proc.pid) - cpu0_pub) / elapsed
         cpu_self = (time.process_time() - cpu0_self) / elapsed
     finally:
         view.close()
         session.close()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
+        stop_group(proc)
     accepted = c1["accepted"] - c0["accepted"]
-    la = np.array(lat) * 1e3
-    st = np.array(snap_t) * 1e6
+    la = spread(lat, 1e3)
+    st = spread(snap_t, 1e6)
     return {
         "n": n,
         "offered_hz": n * rate_hz,
         "rate_hz": accepted / elapsed,
         "loss_pct": max(0.0, 100.0 * (1.0 - accepted / (n * rate_hz * elapsed))),
         "rejected": c1["rejected"] - c0["rejected"],
-        "lat_med_ms": pct(la, 50),
-        "lat_p95_ms": pct(la, 95),
-        "lat_max_ms": float(la.max()) if len(la) else float("nan"),
-        "snap_med_us": pct(st, 50),
-        "snap_p95_us": pct(st, 95),
+        "lat_med_ms": la["median"],
+        "lat_p95_ms": la["p95"],
+        "lat_max_ms": la["max"],
+        "snap_med_us": st["median"],
+        "snap_p95_us": st["p95"],
         "cpu_pub_pct": 100.0 * cpu_pub,
         "cpu_sub_pct": 100.0 * cpu_self,
     }
