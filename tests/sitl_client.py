@@ -1,18 +1,22 @@
 """A small plain-pymavlink client for the sitl tests (not a test module).
 
 It listens like a ground station (``udpin`` on the vehicle's API remote port) and offers bounded
-waits: every call takes a timeout and fails the test (AssertionError) when it passes.
+waits: every call takes a timeout and fails the test (AssertionError) when it passes. Beside it,
+what several sitl test files share: the double-integrator check of the telemetry and the
+hostile datagrams of every reject category.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import random
 import socket
 import time
 from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")
+import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ml
 
@@ -121,3 +125,67 @@ class Client:
 
     def heartbeat_mode(self, custom_mode: int, timeout_s: float = 3.0) -> object:
         return self.expect("HEARTBEAT", timeout_s, lambda m: m.custom_mode == custom_mode, f"with mode {custom_mode:#x}")
+
+
+def check_double_integrator(samples, a_ned, t_from_ms):
+    """Pairs of consecutive-ish samples after ``t_from_ms`` obey the integrator; returns count."""
+    ss = [m for m in samples if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= t_from_ms]
+    assert len(ss) >= 20, f"too few LOCAL_POSITION_NED samples: {len(ss)}"
+    checked = 0
+    for m1, m2 in zip(ss, ss[5:]):
+        dt = (m2.time_boot_ms - m1.time_boot_ms) / 1000.0
+        if dt <= 0:
+            continue
+        for k, (p1, v1, p2, v2) in enumerate(((m1.x, m1.vx, m2.x, m2.vx), (m1.y, m1.vy, m2.y, m2.vy),
+                                              (m1.z, m1.vz, m2.z, m2.vz))):
+            assert v2 - v1 == pytest.approx(a_ned[k] * dt, abs=0.05), (k, dt)
+            assert p2 == pytest.approx(p1 + v1 * dt + 0.5 * a_ned[k] * dt * dt, abs=0.1), (k, dt)
+        checked += 1
+    return checked
+
+
+NAN, INF = math.nan, math.inf
+
+
+def hostile_datagrams(rng: random.Random, sysid: int) -> list[tuple[str, bytes]]:
+    """(kind expected to be counted, datagram) for every hostile category."""
+    mav = ml.MAVLink(None, srcSystem=66, srcComponent=1)
+
+    def pk(msg) -> bytes:
+        return bytes(msg.pack(mav))
+
+    def sp(*acc, mask=3135, target=sysid, frame=ml.MAV_FRAME_LOCAL_NED):
+        return pk(mav.set_position_target_local_ned_encode(0, target, 1, frame, mask, 0, 0, 0, 0, 0, 0, *acc, 0, 0))
+
+    good = sp(0.0, 0.0, 0.0)
+    out: list[tuple[str, bytes]] = []
+    for _ in range(1500):  # random bytes without a magic byte
+        n = rng.randint(1, 300)
+        out.append(("garbage", bytes(b if b not in (0xFD, 0xFE) else 0 for b in rng.randbytes(n))))
+    out += [("garbage", b"")] * 100
+    for _ in range(1500):  # truncated frames
+        out.append(("truncated", good[: rng.randint(1, len(good) - 1)]))
+    for _ in range(1500):  # bad CRC
+        b = bytearray(good)
+        b[-1] ^= 0x5A
+        out.append(("bad_crc", bytes(b)))
+    for _ in range(1000):  # unknown message id 60000 (a well-formed v2 header)
+        payload = rng.randbytes(20)
+        hdr = bytes([0xFD, len(payload), 0, 0, 7, 66, 1, 0x60, 0xEA, 0x00])
+        out.append(("unknown_msg", hdr + payload + b"\x00\x00"))
+    for acc in ((NAN, 0.0, 0.0), (0.0, INF, 0.0), (0.0, 0.0, -INF), (1e9, 0.0, 0.0), (0.0, -3e38, 0.0)):
+        out += [("bad_setpoint", sp(*acc))] * 300
+    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, mask=3135 | 512))] * 200  # force bit
+    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, mask=0b111111111))] * 200  # nothing used
+    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, frame=ml.MAV_FRAME_GLOBAL))] * 200
+    out += [("other_target", sp(5.0, 5.0, 5.0, target=sysid + 7))] * 500  # valid, for another vehicle
+    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 400, 0, 5.0, 0, 0, 0, 0, 0, 0)))] * 300
+    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 176, 0, NAN, INF, 0, 0, 0, 0, 0)))] * 300
+    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 512, 0, NAN, 0, 0, 0, 0, 0, 0)))] * 300
+    out += [("unsupported_cmd", pk(mav.command_long_encode(sysid, 1, 31999, 0, 1, 2, 3, 4, 5, 6, 7)))] * 300
+    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"CDUUF_ACC_MAX", NAN, 9)))] * 300
+    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"COM_OF_LOSS_T", -5.0, 9)))] * 300
+    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"NO_SUCH_PARAM", 1.0, 9)))] * 300
+    out += [("bad_param", pk(mav.param_request_read_encode(sysid, 1, b"", 30000)))] * 300
+    rng.shuffle(out)
+    return out

@@ -9,54 +9,13 @@ import msgspec
 import numpy as np
 import pytest
 
+from builders import OBJ_REL, U_TOL, random_assignments, random_snapshot, with_silent_usv_and_lost_uav
 from cduuf_mav.config import default_config, load_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot
 from cduuf_mav.miqp import make_backend
 from cduuf_mav.miqp.bounds import assignment_lower_bounds, refined_lower_bounds, second_best_bound
 from cduuf_mav.scenario import load_scenario
-from tests.test_miqp_backends import random_snapshot
-
-# gurobi's own accuracy on (17) (objective terms from 1e-5 to 1e6): two exact solves of the same
-# tick (MIQP vs the QP of its assignment, cold vs warm simplex) differ by up to ~7e-6 m/s^2 in u
-# and ~5e-7 in (17a) relative (measured on paper-sinusoid); the tests allow 10x that
-U_TOL = 1e-4
-OBJ_REL = 5e-6
-
-
-def _random_assignments(prob, rng, n):
-    """Up to n distinct feasible assignments (controlled UAVs to distinct allowed USVs)."""
-    allowed = np.isfinite(assignment_lower_bounds(prob))
-    rows = np.flatnonzero(prob.controlled)
-    seen = set()
-    for _ in range(20 * n):
-        a = -np.ones(prob.n_a, dtype=int)
-        free = list(range(prob.n_s))
-        ok = True
-        for i in rng.permutation(rows):
-            choices = [j for j in free if allowed[i, j]]
-            if not choices:
-                ok = False
-                break
-            a[i] = rng.choice(choices)
-            free.remove(a[i])
-        if ok and tuple(a) not in seen:
-            seen.add(tuple(a))
-            yield a
-            if len(seen) == n:
-                return
-
-
-def with_silent_usv_and_lost_uav(snap, rng, p: float = 0.4):
-    """``snap``, or with probability ``p`` one USV silent and one UAV lost (its rows off, no
-    assignment; kept controlled when it is the only UAV)."""
-    if rng.random() >= p:
-        return snap
-    n_a, n_s = snap.n_uav, snap.n_usv
-    avail, ctl_mask = np.ones(n_s, dtype=bool), np.ones(n_a, dtype=bool)
-    avail[rng.integers(n_s)] = False
-    ctl_mask[rng.integers(n_a)] = n_a == 1
-    return dataclasses.replace(snap, usv_available=avail, uav_controlled=ctl_mask)
 
 
 @pytest.mark.parametrize("profile", ["default", "literal"])
@@ -72,7 +31,7 @@ def test_lower_bounds_never_exceed_the_qp_of_an_assignment(profile):
             prob = ctl.problem(with_silent_usv_and_lost_uav(snap, rng))
             cheap, refined = assignment_lower_bounds(prob), refined_lower_bounds(prob)
             assert np.all(refined[np.isfinite(cheap)] >= cheap[np.isfinite(cheap)] - 1e-12)
-            for a in _random_assignments(prob, rng, 25):
+            for a in random_assignments(prob, rng, 25):
                 sol = be.solve(prob, fixed_assignment=a)
                 if not sol.ok:
                     continue
@@ -196,7 +155,7 @@ def test_scip_backend_certified_ticks_equal_gurobi():
     assert scip.counts["certified"] >= 0.8 * len(snaps), scip.counts
 
 
-def test_clarabel_fixed_qp_matches_gurobi_on_random_assignments():
+def test_clarabel_fixed_qp_matches_gurobi_onrandom_assignments():
     from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
 
     cfg = load_config(overrides={"backend": "gurobi", "certify_assignment": False})
@@ -206,7 +165,7 @@ def test_clarabel_fixed_qp_matches_gurobi_on_random_assignments():
     checked = 0
     for _ in range(12):
         prob = ctl.problem(random_snapshot(rng, 4, 5, spread=float(rng.uniform(5, 60))))
-        for a in _random_assignments(prob, rng, 6):
+        for a in random_assignments(prob, rng, 6):
             g, c = be.solve(prob, fixed_assignment=a), solve_fixed_qp(prob, a)
             assert g.status == c.status or not (g.ok or c.ok)
             if g.ok and c.ok:

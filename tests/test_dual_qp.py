@@ -8,13 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from builders import OBJ_REL, U_TOL, random_assignments, random_snapshot, with_silent_usv_and_lost_uav
 from cduuf_mav.config import load_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp import make_backend
 from cduuf_mav.miqp.dual_qp import DualQPs, build, solve_assignment_qp
-from tests.test_certify import OBJ_REL, U_TOL, _random_assignments, with_silent_usv_and_lost_uav
-from tests.test_miqp_backends import random_snapshot
 
 
 @pytest.mark.parametrize("profile", ["default", "literal"])
@@ -28,7 +27,7 @@ def test_dual_qp_equals_gurobis_qp_of_the_assignment(profile):
         for _ in range(12):
             snap = random_snapshot(rng, n_a, n_s, spread=float(rng.uniform(3, 60)))
             prob = ctl.problem(with_silent_usv_and_lost_uav(snap, rng))
-            for a in _random_assignments(prob, rng, 8):
+            for a in random_assignments(prob, rng, 8):
                 g, d = grb.solve(prob, fixed_assignment=a), solve_assignment_qp(prob, a)
                 if d is None:
                     none += 1
@@ -59,7 +58,7 @@ def test_layouts_are_kept_and_reused():
     qps = DualQPs(kept=2)
     for _ in range(50):
         prob = ctl.problem(random_snapshot(rng, 3, 4, spread=20.0))
-        found = list(_random_assignments(prob, rng, 4))
+        found = list(random_assignments(prob, rng, 4))
         if len(found) == 4:
             break
     a, others = found[0], found[1:]

@@ -11,7 +11,7 @@ from sitl.mavlink_node import REJECT_KINDS, MavlinkNode
 from sitl.params import ParamStore
 from sitl.px4_modes import FlightMode
 from sitl.vehicle import Vehicle
-from test_sitl_badinput import hostile_datagrams
+from sitl_client import hostile_datagrams
 
 
 class _Link:

@@ -9,33 +9,14 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from builders import random_snapshot
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
-from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot
+from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp import BackendUnavailable, make_backend
 
 REL = 1e-6  # gurobi and cvxpy objectives agree to this relative tolerance
 REL_SCIP = 1e-4  # SCIP stops at a 1e-5 gap (see scip_backend.py)
-
-
-def random_snapshot(rng: np.random.Generator, n_a: int, n_s: int, spread: float = 30.0) -> FleetSnapshot:
-    """Random states like the paper's (UAVs 25-30 m up, USVs on the surface) and random
-    features satisfying Assumption 1 (every UAV has a compatible USV)."""
-    fa = np.column_stack([rng.uniform(0.2, 0.9, n_a), rng.uniform(50, 180, n_a)])
-    fs = np.column_stack([rng.uniform(0.2, 1.1, n_s), rng.uniform(40, 210, n_s)])
-    for i in range(n_a):  # Assumption 1: give each UAV one compatible USV at least
-        j = rng.integers(n_s)
-        fs[j] = np.maximum(fs[j], fa[i])
-    q = np.column_stack([rng.uniform(-spread, spread, (n_a, 2)), rng.uniform(25, 30, n_a)])
-    p = rng.normal(scale=1.0, size=(n_a, 3))
-    eta = np.column_stack([rng.uniform(-spread, spread, (n_s, 2)), np.zeros(n_s)])
-    nu = np.column_stack([rng.normal(scale=1.0, size=(n_s, 2)), np.zeros(n_s)])
-    tau = np.column_stack([rng.normal(scale=0.3, size=(n_s, 2)), np.zeros(n_s)])
-    return FleetSnapshot(
-        t_s=0.0, uav_ids=tuple(range(1, n_a + 1)), uav_position_enu_m=q, uav_velocity_enu_mps=p, uav_features=fa,
-        uav_accel_limit_mps2=np.full(n_a, 10.0), usv_ids=tuple(range(1, n_s + 1)), usv_position_enu_m=eta,
-        usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau, usv_features=fs,
-    )
 
 
 def instances(cfg, sizes, per_size, seed):

@@ -12,11 +12,9 @@ import time
 
 import pytest
 
-from sitl_client import Client
-from test_sitl_pymavlink import check_double_integrator
+from sitl_client import Client, check_double_integrator, hostile_datagrams
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as ml
 
 from sitl.host import UavConfig, start_uavs
 from sitl.px4_modes import FlightMode
@@ -24,53 +22,6 @@ from sitl.px4_modes import FlightMode
 pytestmark = pytest.mark.integration
 
 BASE = 20400  # this file's ports: 20400-20499
-NAN, INF = math.nan, math.inf
-
-
-def hostile_datagrams(rng: random.Random, sysid: int) -> list[tuple[str, bytes]]:
-    """(kind expected to be counted, datagram) for every hostile category."""
-    mav = ml.MAVLink(None, srcSystem=66, srcComponent=1)
-
-    def pk(msg) -> bytes:
-        return bytes(msg.pack(mav))
-
-    def sp(*acc, mask=3135, target=sysid, frame=ml.MAV_FRAME_LOCAL_NED):
-        return pk(mav.set_position_target_local_ned_encode(0, target, 1, frame, mask, 0, 0, 0, 0, 0, 0, *acc, 0, 0))
-
-    good = sp(0.0, 0.0, 0.0)
-    out: list[tuple[str, bytes]] = []
-    for _ in range(1500):  # random bytes without a magic byte
-        n = rng.randint(1, 300)
-        out.append(("garbage", bytes(b if b not in (0xFD, 0xFE) else 0 for b in rng.randbytes(n))))
-    out += [("garbage", b"")] * 100
-    for _ in range(1500):  # truncated frames
-        out.append(("truncated", good[: rng.randint(1, len(good) - 1)]))
-    for _ in range(1500):  # bad CRC
-        b = bytearray(good)
-        b[-1] ^= 0x5A
-        out.append(("bad_crc", bytes(b)))
-    for _ in range(1000):  # unknown message id 60000 (a well-formed v2 header)
-        payload = rng.randbytes(20)
-        hdr = bytes([0xFD, len(payload), 0, 0, 7, 66, 1, 0x60, 0xEA, 0x00])
-        out.append(("unknown_msg", hdr + payload + b"\x00\x00"))
-    for acc in ((NAN, 0.0, 0.0), (0.0, INF, 0.0), (0.0, 0.0, -INF), (1e9, 0.0, 0.0), (0.0, -3e38, 0.0)):
-        out += [("bad_setpoint", sp(*acc))] * 300
-    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, mask=3135 | 512))] * 200  # force bit
-    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, mask=0b111111111))] * 200  # nothing used
-    out += [("bad_setpoint", sp(1.0, 0.0, 0.0, frame=ml.MAV_FRAME_GLOBAL))] * 200
-    out += [("other_target", sp(5.0, 5.0, 5.0, target=sysid + 7))] * 500  # valid, for another vehicle
-    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 400, 0, 5.0, 0, 0, 0, 0, 0, 0)))] * 300
-    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 176, 0, NAN, INF, 0, 0, 0, 0, 0)))] * 300
-    out += [("bad_command", pk(mav.command_long_encode(sysid, 1, 512, 0, NAN, 0, 0, 0, 0, 0, 0)))] * 300
-    out += [("unsupported_cmd", pk(mav.command_long_encode(sysid, 1, 31999, 0, 1, 2, 3, 4, 5, 6, 7)))] * 300
-    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"CDUUF_ACC_MAX", NAN, 9)))] * 300
-    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"COM_OF_LOSS_T", -5.0, 9)))] * 300
-    out += [("bad_param", pk(mav.param_set_encode(sysid, 1, b"NO_SUCH_PARAM", 1.0, 9)))] * 300
-    out += [("bad_param", pk(mav.param_request_read_encode(sysid, 1, b"", 30000)))] * 300
-    rng.shuffle(out)
-    return out
-
-
 def test_vehicle_survives_10000_hostile_datagrams(caplog):
     cfg = UavConfig(instance=0, api_remote_base=BASE + 40, api_local_base=BASE + 80, gcs_port=0,
                     position_enu_m=(0.0, 0.0, 30.0))

@@ -5,8 +5,7 @@ import pytest
 
 from sitl.host import UavConfig, start_uavs
 from sitl.px4_modes import FlightMode
-from sitl_client import Client
-from test_sitl_pymavlink import check_double_integrator
+from sitl_client import Client, check_double_integrator
 
 pytestmark = pytest.mark.integration
 

@@ -16,7 +16,7 @@ import pytest
 from sitl.host import UavConfig, start_uavs
 from sitl.mavlink_node import UID_PREFIX
 from sitl.px4_modes import FlightMode
-from sitl_client import Client
+from sitl_client import Client, check_double_integrator
 
 pytestmark = [pytest.mark.integration, pytest.mark.interop]
 
@@ -35,23 +35,6 @@ def ground_vehicle():
     finally:
         client.close()
         host.stop()
-
-
-def check_double_integrator(samples, a_ned, t_from_ms):
-    """Pairs of consecutive-ish samples after ``t_from_ms`` obey the integrator; returns count."""
-    ss = [m for m in samples if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= t_from_ms]
-    assert len(ss) >= 20, f"too few LOCAL_POSITION_NED samples: {len(ss)}"
-    checked = 0
-    for m1, m2 in zip(ss, ss[5:]):
-        dt = (m2.time_boot_ms - m1.time_boot_ms) / 1000.0
-        if dt <= 0:
-            continue
-        for k, (p1, v1, p2, v2) in enumerate(((m1.x, m1.vx, m2.x, m2.vx), (m1.y, m1.vy, m2.y, m2.vy),
-                                              (m1.z, m1.vz, m2.z, m2.vz))):
-            assert v2 - v1 == pytest.approx(a_ned[k] * dt, abs=0.05), (k, dt)
-            assert p2 == pytest.approx(p1 + v1 * dt + 0.5 * a_ned[k] * dt * dt, abs=0.1), (k, dt)
-        checked += 1
-    return checked
 
 
 def test_pymavlink_flies_offboard_acceleration(ground_vehicle):
