@@ -48,12 +48,8 @@ def main() -> int:
     mav.local_position_ned_send(0, 1.0, 2.0, -25.0, 1.0, 0.0, 0.0)
     frame = mav.file.last
     sc = load_scenario("paper-sinusoid")
-    from cduuf_mav.fleet import FleetSnapshot
-
-    pos, vel, acc = sc.usv_states(1.0)
     q, p = sc.uav_initial_states(0)
-    snap = FleetSnapshot(1.0, tuple(range(1, 6)), q, p, sc.uav_feature_matrix(), np.full(5, 10.0), tuple(range(1, 7)),
-                         pos, vel, acc, sc.usv_feature_matrix(1.0))
+    snap = sc.snapshot(1.0, q, p)
     result = TickResult(np.zeros((5, 3)), (1, 2, 3, 4, 5), TickDiagnostics("optimal", "gurobi", 0.005, 0.004, 1.0))
     payload = (b'{"schema":"cduuf.usv_state.v1","usv_id":1,"t_s":1.0,"stamp_unix_s":1.0,"position_enu_m":[1,2,0],'
                b'"velocity_enu_mps":[1,0,0],"features":{"size_m":1,"energy_wh":200}}')
