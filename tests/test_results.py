@@ -154,3 +154,19 @@ def test_csv_round_trip_property(tmp_path_factory, n_a, n_s, n_t, seed, names):
     assert back.feature_names == tuple(names) and back.ticks is None
     for name in ("t_s", "uav_position_enu_m", "uav_velocity_enu_mps", "assignment", "usv_position_enu_m", "usv_features"):
         np.testing.assert_array_equal(getattr(back, name), getattr(traj, name), err_msg=name)
+
+
+def test_results_is_a_leaf():
+    """results.py imports nothing that imports it back (no files, no plots, no simulator): only
+    the fleet types, the compatibility rule and the statistics."""
+    import ast
+    from pathlib import Path
+
+    import cduuf_mav.results
+
+    tree = ast.parse(Path(cduuf_mav.results.__file__).read_text())
+    project = set()
+    for node in ast.walk(tree):
+        names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+        project |= {n for n in names if n.split(".")[0] == "cduuf_mav"}
+    assert project == {"cduuf_mav.fleet", "cduuf_mav.features", "cduuf_mav.stats"}
