@@ -1,5 +1,6 @@
 """Builders the tests share (not a test module): random fleet snapshots, their variations and
-feasible assignments, and a hand-made trajectory whose every figure is known by construction.
+feasible assignments, a hand-made trajectory whose every figure is known by construction, and
+the probe of what the installed gurobipy licence refuses.
 
 Frames and units as everywhere: ENU metres, m/s, m/s^2, seconds; ids 1-based.
 """
@@ -10,6 +11,7 @@ import dataclasses
 from collections.abc import Iterator
 
 import numpy as np
+import pytest
 
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics
 from cduuf_mav.miqp.bounds import assignment_lower_bounds
@@ -76,6 +78,27 @@ def random_assignments(prob: TickProblem, rng: np.random.Generator, n: int) -> I
             yield a
             if len(seen) == n:
                 return
+
+
+def gurobi_refuses_qp_of(n_vars: int) -> bool:
+    """Does this gurobipy licence refuse a QP of ``n_vars`` variables (the size-limited pip
+    licence refuses more than 200 once the objective is quadratic: error 10010)? Asked of a bare
+    model, not through a backend, so that a test can tell "the licence allows this size" from
+    "the backend never built its model". Skips the test when gurobipy is missing."""
+    gp = pytest.importorskip("gurobipy")
+    with gp.Env(empty=True) as env:
+        env.setParam("OutputFlag", 0)
+        env.start()
+        with gp.Model(env=env) as m:
+            x = m.addVars(n_vars, lb=-1.0, ub=1.0)
+            m.setObjective(gp.quicksum(x[k] * x[k] for k in range(n_vars)))
+            try:
+                m.optimize()
+            except gp.GurobiError as exc:
+                if exc.errno == 10010:  # SIZE_LIMIT_EXCEEDED
+                    return True
+                raise
+    return False
 
 
 SIZE_RULES = (FeatureRule("size_m", "ge"),)

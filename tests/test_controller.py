@@ -9,6 +9,7 @@ import logging
 import numpy as np
 import pytest
 
+from builders import gurobi_refuses_qp_of
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot
@@ -207,8 +208,6 @@ def test_auto_backend_falls_back_to_scip_on_licence_refusal(caplog):
     certificate does not hold (with it, its QPs by the dual method answer without any gurobi
     model and nothing is refused); the scip backend opened by the switch has its own, per the
     configuration. Skipped only when a bare gurobipy QP of that size is accepted."""
-    from tests.test_miqp_backends import gurobi_refuses_qp_of
-
     cfg = default_config(time_limit_s=2.0)
     n = 10
     rng = np.random.default_rng(0)

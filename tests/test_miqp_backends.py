@@ -9,7 +9,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from builders import random_snapshot
+from builders import gurobi_refuses_qp_of, random_snapshot
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
@@ -257,30 +257,9 @@ def test_fixed_assignment_is_the_convex_qp_of_that_assignment():
     assert free.objective == pytest.approx(ref.objective, rel=1e-9)
 
 
-def gurobi_refuses_qp_of(n_vars: int) -> bool:
-    """Does this gurobipy licence refuse a QP of ``n_vars`` variables (the size-limited pip
-    licence refuses more than 200 once the objective is quadratic: error 10010)? Asked of a bare
-    model, not through a backend, so that a test can tell "the licence allows this size" from
-    "the backend never built its model". Skips the test when gurobipy is missing."""
-    gp = pytest.importorskip("gurobipy")
-    with gp.Env(empty=True) as env:
-        env.setParam("OutputFlag", 0)
-        env.start()
-        with gp.Model(env=env) as m:
-            x = m.addVars(n_vars, lb=-1.0, ub=1.0)
-            m.setObjective(gp.quicksum(x[k] * x[k] for k in range(n_vars)))
-            try:
-                m.optimize()
-            except gp.GurobiError as exc:
-                if exc.errno == 10010:  # SIZE_LIMIT_EXCEEDED
-                    return True
-                raise
-    return False
-
-
 def test_gurobi_licence_refusal_is_reported():
-    """A 10 x 10 fleet's MIQP has 240 variables. Under a size-limited licence (the probe above
-    says which) the first solve raises BackendUnavailable naming the licence; under a full one it
+    """A 10 x 10 fleet's MIQP has 240 variables. Under a size-limited licence (the probe
+    gurobi_refuses_qp_of says which) the first solve raises BackendUnavailable naming the licence; under a full one it
     solves to the optimum. certify_assignment off: with it the certified shortcut (its QPs by the
     dual method, no gurobi model) answers this instance and the MIQP is never built."""
     cfg = default_config(certify_assignment=False)

@@ -4,17 +4,17 @@ UAV1 0.3 m and UAV2 0.8 m; USV1 0.5 m; USV2's platform shrinks from 1.0 to 0.1 m
 
 from __future__ import annotations
 
-from builders import hand_made_trajectory
+from builders import hand_made_trajectory as hand_made
 from cduuf_mav.gcs.verdict import mission_verdict
 
 
 def test_a_clean_landing_on_compatible_usvs_succeeds():
-    v = mission_verdict(hand_made_trajectory(), {1: (1, 4.0), 2: (2, 2.5)}, "all down", d_min_m=0.4)
+    v = mission_verdict(hand_made(), {1: (1, 4.0), 2: (2, 2.5)}, "all down", d_min_m=0.4)
     assert v.ok and v.reasons == () and v.line == "mission succeeded"
 
 
 def test_each_failure_is_named():
-    traj = hand_made_trajectory()
+    traj = hand_made()
     v = mission_verdict(traj, {1: (1, 4.0), 2: (2, 3.0)}, "all down", d_min_m=1.0)
     assert not v.ok
     assert v.reasons == ("UAV 2 down on incompatible USV 2 at t = 3.00 s", "two UAVs 0.500 m apart (D_min = 1 m)")
@@ -34,7 +34,7 @@ def test_each_failure_is_named():
 
 def test_a_distance_measured_elsewhere_overrides_the_trajectorys():
     """The emulators' ground truth, when given, is what the D_min check reads."""
-    traj = hand_made_trajectory()
+    traj = hand_made()
     assert mission_verdict(traj, {1: (1, 4.0), 2: (2, 2.5)}, "all down", 1.0, min_distance_m=1.2).ok
     v = mission_verdict(traj, {1: (1, 4.0), 2: (2, 2.5)}, "all down", 0.4, min_distance_m=0.3)
     assert v.reasons == ("two UAVs 0.300 m apart (D_min = 0.4 m)",)
