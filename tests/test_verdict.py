@@ -1,11 +1,11 @@
-"""The mission verdict (cduuf_mav.gcs.verdict) on the hand-made trajectory of test_results:
+"""The mission verdict (cduuf_mav.gcs.verdict) on the hand-made trajectory of tests/builders.py:
 UAV1 0.3 m and UAV2 0.8 m; USV1 0.5 m; USV2's platform shrinks from 1.0 to 0.1 m at t = 3 s; the UAVs come
 0.5 m apart at t = 2 s."""
 
 from __future__ import annotations
 
+from builders import hand_made_trajectory as hand_made
 from cduuf_mav.gcs.verdict import mission_verdict
-from test_results import hand_made
 
 
 def test_a_clean_landing_on_compatible_usvs_succeeds():
