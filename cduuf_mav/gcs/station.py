@@ -238,13 +238,8 @@ class GroundStation:
             smp = ln.latest_sample()
             if smp is not None:
                 q[k] = smp.position_enu_m
-        eta, nu, tau = self.scenario.usv_states(0.0)
-        snap = FleetSnapshot(
-            t_s=0.0, uav_ids=self.uav_ids, uav_position_enu_m=q, uav_velocity_enu_mps=np.zeros((self.n_uav, 3)),
-            uav_features=self.uav_features, uav_accel_limit_mps2=self.uav_limits, usv_ids=self.usv_ids,
-            usv_position_enu_m=eta, usv_velocity_enu_mps=nu, usv_accel_enu_mps2=tau,
-            usv_features=self.scenario.usv_feature_matrix(0.0),
-        )
+        snap = self.scenario.snapshot(0.0, q, np.zeros((self.n_uav, 3)), uav_features=self.uav_features,
+                                      uav_accel_limit_mps2=self.uav_limits)
         self.controller.tick(snap)
 
     # ---- the loop -----------------------------------------------------------------------------
