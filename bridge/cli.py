@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 
+from cduuf_mav.commands.options import add_scenario, positive
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, deprecated, make_parser, run_main
 from cduuf_mav.usv_schema import DEFAULT_FLEET, check_fleet, usv_state_key
 from cduuf_mav.zenoh_config import ZenohConfigError, add_zenoh_arguments, open_session, options_from_args
 
@@ -37,9 +38,9 @@ def parse_features(text: str) -> dict[str, float]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="cduuf bridge",
-        description="Publish a real USV's MAVLink telemetry (ArduPilot Rover / PX4 boat: GLOBAL_POSITION_INT, "
+    p = make_parser(
+        "cduuf bridge",
+        "Publish a real USV's MAVLink telemetry (ArduPilot Rover / PX4 boat: GLOBAL_POSITION_INT, "
         "LOCAL_POSITION_NED, BATTERY_STATUS) as its USV state on cduuf/<fleet>/usv/<id>/state.",
     )
     p.add_argument("--mavlink", required=True, metavar="URL", help="pymavlink URL, e.g. udpin:0.0.0.0:14550, tcp:10.0.0.5:5760, /dev/ttyUSB0,57600")
@@ -48,27 +49,35 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--features", type=parse_features, default={}, metavar="NAME=V,...", help="landing features, e.g. size_m=1,energy_wh=200 (default: the vehicle's LF_<NAME> parameters)")
     p.add_argument("--feature-names", default="size_m,energy_wh", metavar="A,B", help="the fleet's feature names (default: %(default)s)")
     p.add_argument("--datum", type=lambda t: _floats(t, 3, "--datum"), default=None, metavar="LAT,LON,ALT", help="fleet ENU origin (deg, deg, m); default: the scenario's")
-    p.add_argument("--scenario", default=None, help="take the datum (and feature names) from this scenario")
+    add_scenario(p, use=": take the datum and feature names from it")
     p.add_argument("--sysid", type=int, default=None, help="bridge only this MAVLink system id (default: the first boat heard)")
     p.add_argument("--energy-from-battery", action="store_true", help="scale energy_wh by BATTERY_STATUS battery_remaining")
     p.add_argument("--keep-altitude", action="store_true", help="publish the geodetic height as z (default: z = 0, the sea surface)")
     p.add_argument("--local-origin", type=lambda t: _floats(t, 3, "--local-origin"), default=None, metavar="E,N,U", help="ENU position (m) of the EKF origin, for LOCAL_POSITION_NED without a GNSS fix")
-    p.add_argument("--max-rate-hz", type=float, default=50.0, help="publish at most this often (default: %(default)s)")
+    a = p.add_argument("--publish-hz", dest="max_rate_hz", type=positive, default=50.0, metavar="HZ",
+                       help="publish the USV state at most this many times per second (default: %(default)s)")
+    deprecated(p, "--max-rate-hz", a)
     p.add_argument("--epoch", type=float, default=None, metavar="UNIX_S", help="Unix time of mission time 0 (default: now)")
-    p.add_argument("--stream-hz", type=float, default=10.0, help="position message rate asked of the vehicle (default: %(default)s)")
+    p.add_argument("--stream-hz", type=float, default=10.0, metavar="HZ",
+                   help="MAVLink position messages per second asked of the vehicle (default: %(default)s)")
     p.add_argument("--no-request-streams", action="store_true", help="do not send SET_MESSAGE_INTERVAL requests")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing with the fleet's key (mode 0600; docs/security.md): everything sent to the boat "
                         "signed, unsigned or wrongly signed frames from it ignored (PX4's exceptions aside); default off")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log the bridge's status every 5 s (--log-level INFO)")
     add_zenoh_arguments(p)
+    add_log_level(p)
     return p
 
 
 def main(argv: list[str]) -> int:
-    """Entry point; returns the exit status (2 on bad options)."""
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    """Entry point; returns the exit status (2 on bad options, 130 when stopped by a signal)."""
+    return run_main("cduuf bridge", _parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop_request: StopRequest) -> int:
+    if args.verbose:
+        logging.getLogger().setLevel(logging.INFO)
     try:
         check_fleet(args.fleet)
         usv_state_key(args.fleet, args.usv_id)
@@ -85,8 +94,8 @@ def main(argv: list[str]) -> int:
 
             datum = Scenario(name="default").datum
             logging.warning("no --datum or --scenario: using the default datum %s", datum)
-        if not 0 < args.stream_hz <= 1000 or not args.max_rate_hz > 0:
-            raise ValueError("--stream-hz must be in (0, 1000] and --max-rate-hz > 0")
+        if not 0 < args.stream_hz <= 1000:
+            raise ValueError("--stream-hz must be in (0, 1000]")
         opts = options_from_args(args)
         key = None
         if args.signing_key is not None:
@@ -99,8 +108,7 @@ def main(argv: list[str]) -> int:
 
     from bridge.usv_bridge import UsvBridge, open_mavlink
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_request.event
     try:
         conn = open_mavlink(args.mavlink)
     except Exception as exc:  # noqa: BLE001 - bad URL, busy port, missing device

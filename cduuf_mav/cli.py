@@ -1,8 +1,9 @@
 """The ``cduuf`` command: a thin dispatcher to one module per subcommand.
 
-Each subcommand module exposes ``main(argv: list[str]) -> int`` with its own argparse parser
-(``prog="cduuf NAME"``); modules are imported only when their command runs, so ``cduuf sim`` does
-not pay for Zenoh or MAVSDK imports.
+Each subcommand module exposes ``main(argv: list[str]) -> int``: its own parser, run by the one
+skeleton (:mod:`cduuf_mav.commands.skeleton`: exit codes, logging, signals). Modules are
+imported only when their command runs, so ``cduuf sim`` does not pay for Zenoh or MAVSDK
+imports.
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"cduuf: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    from cduuf_mav.commands.skeleton import block_stop_signals
+
+    block_stop_signals()  # before the command's imports start native threads (skeleton)
     module = importlib.import_module(COMMANDS[name][0])
     return int(module.main(args[1:]) or 0)
 

@@ -20,13 +20,14 @@ not positive definite are rejected with a :class:`ConfigError` naming the field.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import msgspec
 import numpy as np
+
+from cduuf_mav import tomlfile
 
 Profile = Literal["literal", "default"]
 Backend = Literal["auto", "gurobi", "scip", "cvxpy"]
@@ -201,10 +202,7 @@ def profile_values(profile: Profile) -> dict[str, Any]:
 
 
 def _convert(raw: Mapping[str, Any], label: str) -> ControllerConfig:
-    try:
-        cfg = msgspec.convert(dict(raw), ControllerConfig)
-    except msgspec.ValidationError as exc:
-        raise ConfigError(f"{label}: {exc}") from exc
+    cfg = tomlfile.convert(dict(raw), ControllerConfig, label, ConfigError)
     try:
         return cfg.validate()
     except ConfigError as exc:
@@ -219,12 +217,7 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     if path is not None:
         p = Path(path)
         label = str(p)
-        try:
-            file_raw = tomllib.loads(p.read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"{label}: no such file") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{label}: not valid TOML: {exc}") from exc
+        file_raw = tomlfile.read_toml(p, ConfigError, "configuration file")
         if set(file_raw) == {"controller"} and isinstance(file_raw["controller"], dict):
             file_raw = file_raw["controller"]
     over = dict(overrides or {})

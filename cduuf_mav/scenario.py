@@ -8,7 +8,6 @@ fleet datum ``datum = [lat_deg, lon_deg, alt_m]``; ids are 1-based in file order
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any, Literal
 import msgspec
 import numpy as np
 
+from cduuf_mav import tomlfile
 from cduuf_mav.fleet import FeatureRule
 from cduuf_mav.paths import UsvPath
 
@@ -148,13 +148,15 @@ class Scenario(_S, frozen=True):
         vel = np.array([u.velocity_mps for u in self.uavs], dtype=float).reshape(-1, 3)
         return pos, vel
 
-    def validate(self) -> None:
-        """Cross-field checks; raises ScenarioError naming the field."""
+    def validate(self, label: str | None = None) -> None:
+        """Cross-field checks; raises ScenarioError naming ``label`` (the file; default
+        ``scenario NAME``) and the field, entries counted from 1."""
+        where = label if label is not None else f"scenario {self.name}"
         names = self.feature_names
         if len(set(names)) != len(names):
-            raise ScenarioError(f"{self.name}: features: duplicate feature name")
+            raise ScenarioError(f"{where}: features: duplicate feature name")
         if not self.uavs or not self.usvs:
-            raise ScenarioError(f"{self.name}: needs at least one entry in `uavs` and in `usvs`")
+            raise ScenarioError(f"{where}: needs at least one entry in `uavs` and in `usvs`")
         groups: tuple[tuple[str, Sequence[UavDecl | UsvDecl]], ...] = (("uavs", self.uavs), ("usvs", self.usvs))
         for kind, decls in groups:
             for k, d in enumerate(decls, start=1):
@@ -162,29 +164,29 @@ class Scenario(_S, frozen=True):
                 extra = set(d.features) - set(names)
                 if missing or extra:
                     raise ScenarioError(
-                        f"{self.name}: {kind}[{k}].features: missing {sorted(missing)} unknown {sorted(extra)}"
+                        f"{where}: {kind}[{k}].features: missing {sorted(missing)} unknown {sorted(extra)}"
                     )
                 if not all(np.isfinite(v) for v in d.features.values()):
-                    raise ScenarioError(f"{self.name}: {kind}[{k}].features: values must be finite")
+                    raise ScenarioError(f"{where}: {kind}[{k}].features: values must be finite")
         for k, u in enumerate(self.uavs, start=1):
             if not (np.isfinite(u.accel_limit_mps2) and u.accel_limit_mps2 > 0):
-                raise ScenarioError(f"{self.name}: uavs[{k}].accel_limit_mps2 must be > 0")
+                raise ScenarioError(f"{where}: uavs[{k}].accel_limit_mps2 must be > 0")
         for k, ev in enumerate(self.events, start=1):
             if not 1 <= ev.usv <= len(self.usvs):
-                raise ScenarioError(f"{self.name}: events[{k}].usv = {ev.usv} is not a USV id 1..{len(self.usvs)}")
+                raise ScenarioError(f"{where}: events[{k}].usv = {ev.usv} is not a USV id 1..{len(self.usvs)}")
             unknown = set(ev.features) - set(names)
             if unknown:
-                raise ScenarioError(f"{self.name}: events[{k}].features: unknown {sorted(unknown)}")
+                raise ScenarioError(f"{where}: events[{k}].features: unknown {sorted(unknown)}")
         if self.duration_s <= 0:
-            raise ScenarioError(f"{self.name}: duration_s must be > 0")
+            raise ScenarioError(f"{where}: duration_s must be > 0")
         st = self.uav_start
         for fld in ("x_m", "y_m", "z_m"):
             a, b = getattr(st, fld)
             if not a <= b:
-                raise ScenarioError(f"{self.name}: uav_start.{fld} must be [low, high]")
-        self._check_assumption1()
+                raise ScenarioError(f"{where}: uav_start.{fld} must be [low, high]")
+        self._check_assumption1(where)
 
-    def _check_assumption1(self) -> None:
+    def _check_assumption1(self, where: str) -> None:
         """Assumption 1 of the paper: at t = 0 and after every ``set_features`` event, every
         UAV has at least one compatible USV (eq. 8)."""
         from cduuf_mav.features import compatibility
@@ -198,7 +200,7 @@ class Scenario(_S, frozen=True):
                 fields = ", ".join(f"uavs[{k}].features" for k in bad)
                 when = "at t = 0" if t == 0.0 else f"from t = {t} s (after events)"
                 raise ScenarioError(
-                    f"{self.name}: Assumption 1 fails {when}: no USV's features (usvs[*].features) are"
+                    f"{where}: Assumption 1 fails {when}: no USV's features (usvs[*].features) are"
                     f" compatible with {fields}"
                 )
 
@@ -209,26 +211,24 @@ def packaged_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load a packaged scenario by name or a scenario file by path; validated."""
+def scenario_file(name_or_path: str | Path) -> Path:
+    """The file of a scenario: ``name_or_path`` itself when it is an existing ``.toml`` file,
+    else the packaged ``cduuf_mav/scenarios/NAME.toml``; raises ScenarioError naming both."""
     p = Path(name_or_path)
     if p.suffix == ".toml" and p.exists():
-        text, label = p.read_text(), str(p)
-    else:
-        res = resources.files("cduuf_mav") / "scenarios" / f"{name_or_path}.toml"
-        if not res.is_file():
-            raise ScenarioError(
-                f"unknown scenario {name_or_path!r}: not a file, and not one of {packaged_scenarios()}"
-            )
-        text, label = res.read_text(), str(name_or_path)
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{label}: not valid TOML: {exc}") from exc
-    try:
-        sc = msgspec.convert(raw, Scenario)
-    except msgspec.ValidationError as exc:
-        raise ScenarioError(f"{label}: {exc}") from exc
-    sc.validate()
-    return sc
+        return p
+    res = resources.files("cduuf_mav") / "scenarios" / f"{name_or_path}.toml"
+    if not res.is_file():
+        hint = "no such file" if p.suffix == ".toml" else f"not a .toml file, and not one of {packaged_scenarios()}"
+        raise ScenarioError(f"{name_or_path}: unknown scenario: {hint}")
+    return Path(str(res))
 
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a packaged scenario by name or a scenario file by path; validated. Every error
+    names the file (``FILE: FIELD: problem``, entries counted from 1)."""
+    path = scenario_file(name_or_path)
+    raw = tomlfile.read_toml(path, ScenarioError, "scenario file")
+    sc = tomlfile.convert(raw, Scenario, path, ScenarioError)
+    sc.validate(str(path))
+    return sc

@@ -1,9 +1,9 @@
 """``cduuf sitl``: run N emulated PX4-flavoured UAV autopilots in one process.
 
-Instance i (0-based, from ``--instance``) has system id 1+i and PX4 SITL's ports: API link from
-``--api-local-base``+i (14580) to ``--api-remote-base``+i (14540), GCS link from
-``--gcs-local-base``+i (18570) to ``--gcs-port`` (14550; 0 disables it). With a ``--scenario`` the
-UAVs take its landing features, acceleration limits and (seeded) start states; a UAV starting
+Instance i (0-based, from ``--instance``) has system id 1+i and PX4 SITL's ports: API link
+from ``--api-local-base``+i (14580) to ``--api-port-base``+i (14540), GCS link from
+``--gcs-local-base``+i (18570; 0: an ephemeral port) to ``--gcs-port`` (14550; 0: off). With a
+``--scenario`` the UAVs take its landing features, acceleration limits and (seeded) start states; a UAV starting
 above the surface is armed and holding position.
 
 ``--signing-key FILE``: MAVLink 2 signing as PX4 with signing on (docs/security.md);
@@ -17,9 +17,10 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 
+from cduuf_mav.commands.options import add_scenario, add_wall_time, port_or_zero, positive
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, deprecated, make_parser, run_main
 from sitl.host import (
     DEFAULT_API_LOCAL_BASE,
     DEFAULT_API_REMOTE_BASE,
@@ -54,49 +55,59 @@ def _vec3(text: str) -> tuple[float, float, float]:
     return parts
 
 
-def _port(text: str) -> int:
-    try:
-        p = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= p <= 65535:
-        raise argparse.ArgumentTypeError(f"port out of range: {p}")
-    return p
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cduuf sitl", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--count", type=int, default=None, help="number of UAVs (default: all of the scenario's, else 1)")
-    ap.add_argument("--instance", type=int, default=0, help="first instance index i (system id 1+i)")
-    ap.add_argument("--scenario", default=None, help="scenario name or .toml path (features, limits, starts)")
-    ap.add_argument("--seed", type=int, default=None, help="seed of the scenario's random starts")
+    ap = make_parser("cduuf sitl", __doc__)
+    ap.add_argument("--count", type=int, default=None, metavar="N",
+                    help="number of UAVs (default: all of the scenario's from --instance on, else 1)")
+    ap.add_argument("--instance", type=int, default=0, metavar="I",
+                    help="first instance index i, 0-based as PX4's (system id 1+i; default 0)")
+    add_scenario(ap, use=": the UAVs' features, limits and starts")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the scenario's random starts (default: the scenario's)")
     ap.add_argument("--start-on-ground", action="store_true", help="put every UAV on the surface (z = 0), disarmed")
-    ap.add_argument("--altitude", type=float, default=0.0,
-                    help="without a scenario: start height (m); above 0 the UAVs start armed and holding")
-    ap.add_argument("--api-remote-base", type=_port, default=DEFAULT_API_REMOTE_BASE)
-    ap.add_argument("--api-local-base", type=_port, default=DEFAULT_API_LOCAL_BASE)
-    ap.add_argument("--gcs-local-base", type=_port, default=DEFAULT_GCS_LOCAL_BASE)
-    ap.add_argument("--gcs-port", type=_port, default=None, help=f"GCS remote port (default {DEFAULT_GCS_PORT}; 0 = off)")
-    ap.add_argument("--bind", default="127.0.0.1", help="local address to bind (default 127.0.0.1)")
-    ap.add_argument("--remote-host", default="127.0.0.1", help="address of the API/GCS peers")
-    ap.add_argument("--physics-hz", type=float, default=100.0, help="integration rate (Hz)")
-    ap.add_argument("--rate", type=_kv, action="append", default=[], metavar="MSG=HZ",
-                    help="API-link telemetry rate override, e.g. ATTITUDE=50 (0 = off)")
-    ap.add_argument("--gcs-rate", type=_kv, action="append", default=[], metavar="MSG=HZ")
-    ap.add_argument("--param", type=_kv, action="append", default=[], metavar="NAME=VALUE",
-                    help="parameter override for every UAV, e.g. COM_OF_LOSS_T=0.5")
-    ap.add_argument("--accel-limit", type=float, default=None, help="override xi (m/s^2) for every UAV")
-    ap.add_argument("--wind", type=_vec3, default=(0.0, 0.0, 0.0), metavar="E,N,U",
-                    help="constant wind disturbance acceleration (m/s^2, ENU)")
-    ap.add_argument("--gust", type=float, default=0.0, help="gust (Gauss-Markov) sigma, m/s^2")
-    ap.add_argument("--noise-pos", type=float, default=0.0, help="position sensor noise sigma, m")
-    ap.add_argument("--noise-vel", type=float, default=0.0, help="velocity sensor noise sigma, m/s")
-    ap.add_argument("--disturbance-seed", type=int, default=0)
-    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--altitude", type=float, default=0.0, metavar="M",
+                    help="without a scenario: start height (m); above 0 the UAVs start armed and holding (default 0)")
+    p = ap.add_argument_group("ports")
+    a = p.add_argument("--api-port-base", dest="api_remote_base", type=port_or_zero, default=DEFAULT_API_REMOTE_BASE,
+                       metavar="PORT", help=f"the ground station's UDP port of instance 0, where its API link sends; "
+                                            f"instance i: + i (default {DEFAULT_API_REMOTE_BASE})")
+    deprecated(p, "--api-remote-base", a)
+    p.add_argument("--api-local-base", type=port_or_zero, default=DEFAULT_API_LOCAL_BASE, metavar="PORT",
+                   help=f"this emulator's UDP port of instance 0's API link; instance i: + i (default {DEFAULT_API_LOCAL_BASE})")
+    p.add_argument("--gcs-local-base", type=port_or_zero, default=DEFAULT_GCS_LOCAL_BASE, metavar="PORT",
+                   help=f"this emulator's UDP port of instance 0's GCS link; instance i: + i (default "
+                        f"{DEFAULT_GCS_LOCAL_BASE}; 0: an ephemeral port per UAV, as cduuf up does)")
+    p.add_argument("--gcs-port", type=port_or_zero, default=None, metavar="PORT",
+                   help=f"where every UAV's GCS link streams, QGroundControl's or MAVProxy's UDP port (default "
+                        f"{DEFAULT_GCS_PORT}; 0: no GCS link)")
+    p.add_argument("--bind", default="127.0.0.1", metavar="HOST", help="local address to bind (default 127.0.0.1)")
+    p.add_argument("--remote-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the API and GCS peers (default 127.0.0.1)")
+    r = ap.add_argument_group("rates")
+    r.add_argument("--physics-hz", type=float, default=100.0, metavar="HZ", help="integration steps per second (default 100)")
+    a = r.add_argument("--stream-hz", dest="rate", type=_kv, action="append", default=[], metavar="MSG=HZ",
+                       help="API-link telemetry rate of one message, e.g. ATTITUDE=50 (0 = off; repeatable)")
+    deprecated(r, "--rate", a)
+    a = r.add_argument("--gcs-stream-hz", dest="gcs_rate", type=_kv, action="append", default=[], metavar="MSG=HZ",
+                       help="GCS-link telemetry rate of one message, e.g. GLOBAL_POSITION_INT=10 (0 = off; repeatable)")
+    deprecated(r, "--gcs-rate", a)
+    v = ap.add_argument_group("vehicles")
+    v.add_argument("--param", type=_kv, action="append", default=[], metavar="NAME=VALUE",
+                   help="parameter override for every UAV, e.g. COM_OF_LOSS_T=0.5 (repeatable)")
+    v.add_argument("--accel-limit", type=float, default=None, metavar="MPS2",
+                   help="override xi, the acceleration limit (m/s^2), for every UAV")
+    v.add_argument("--wind", type=_vec3, default=(0.0, 0.0, 0.0), metavar="E,N,U",
+                   help="constant wind disturbance acceleration (m/s^2, ENU; default 0,0,0)")
+    v.add_argument("--gust", type=float, default=0.0, metavar="MPS2", help="gust (Gauss-Markov) sigma, m/s^2 (default 0)")
+    v.add_argument("--noise-pos", type=float, default=0.0, metavar="M", help="position sensor noise sigma, m (default 0)")
+    v.add_argument("--noise-vel", type=float, default=0.0, metavar="MPS", help="velocity sensor noise sigma, m/s (default 0)")
+    v.add_argument("--disturbance-seed", type=int, default=0, metavar="N",
+                   help="seed of the gusts and sensor noise; UAV i uses N + i (default 0)")
+    add_wall_time(ap)
     ap.add_argument("--truth", default=None, metavar="FILE",
                     help="write every UAV's true position to FILE (CSV, cduuf_mav/truth.py; flushed every second)")
-    ap.add_argument("--truth-rate-hz", type=float, default=50.0, metavar="HZ", help="truth rows per second of vehicle time (default 50)")
+    a = ap.add_argument("--truth-hz", dest="truth_rate_hz", type=positive, default=50.0, metavar="HZ",
+                        help="truth rows per second of vehicle time (default 50)")
+    deprecated(ap, "--truth-rate-hz", a)
     sg = ap.add_argument_group("security (docs/security.md)")
     sg.add_argument("--signing-key", default=None, metavar="FILE",
                     help="MAVLink 2 signing with the fleet's key (mode 0600): every frame sent is signed, only correctly "
@@ -109,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "ground station's own port, PX4 SITL's convention), or HOST (any port of it)")
     ap.add_argument("--stats", default=None, metavar="FILE",
                     help="at exit, write every UAV's input counters (rejects by kind, security) to FILE as JSON")
-    ap.add_argument("--log-level", default="INFO")
+    add_log_level(ap, "INFO")
     return ap
 
 
@@ -147,7 +158,8 @@ def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
                         gcs_port - args.api_remote_base, gcs_port)
             gcs_port = 0
         else:
-            raise ValueError(f"--gcs-port {gcs_port} collides with an API remote port")
+            raise ValueError(f"--gcs-port {gcs_port} is instance {gcs_port - args.api_remote_base}'s --api-port-base "
+                             f"port: move it with --gcs-port or --api-port-base")
     for opt, val in (("--gcs-sysid", args.gcs_sysid), ("--gcs-compid", args.gcs_compid)):
         if val is not None and not 0 <= val <= 255:
             raise ValueError(f"{opt} must be in 0..255, got {val}")
@@ -184,10 +196,12 @@ def configs_from_args(args: argparse.Namespace) -> list[UavConfig]:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cduuf sitl``; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    """Entry point of ``cduuf sitl``; returns the exit status (2 on bad options, 130 when
+    stopped by a signal, 0 at the end of --wall-time)."""
+    return run_main("cduuf sitl", build_parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     try:
         configs = configs_from_args(args)
         host = Host(args.physics_hz)
@@ -219,10 +233,9 @@ def main(argv: list[str]) -> int:
         log.info("UAV instance %d sysid %d: api %s:%d -> %s:%d%s", cfg.instance, 1 + cfg.instance,
                  *lk[0].local, *lk[0].remote,
                  f", gcs {lk[1].local[1]} -> {lk[1].remote[0]}:{lk[1].remote[1]}" if len(lk) > 1 else "")
-    for sig in (signal.SIGTERM, signal.SIGINT):  # SIGINT too: a shell may have left it ignored
-        signal.signal(sig, lambda *_: host.request_stop())
+    stop.on_stop(host.request_stop)
     try:
-        host.run(args.duration)
+        host.run(args.wall_time_s)
     except KeyboardInterrupt:
         pass
     finally:

@@ -52,8 +52,8 @@ DEFAULT_DATUM = (30.5, 114.4, 0.0)
 @dataclass
 class UavConfig:
     """One emulated UAV. Ports follow PX4 SITL: API link local ``api_local_base + i`` -> remote
-    ``api_remote_base + i``; GCS link local ``gcs_local_base + i`` -> ``gcs_port`` (0 = no GCS
-    link). Positions ENU m, velocities m/s, about ``datum``."""
+    ``api_remote_base + i``; GCS link local ``gcs_local_base + i`` (``gcs_local_base`` 0: an
+    ephemeral port) -> ``gcs_port`` (0 = no GCS link). Positions ENU m, velocities m/s, about ``datum``."""
 
     instance: int = 0
     position_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -89,7 +89,8 @@ class UavConfig:
         out = [LinkSpec("api", (self.bind_host, self.api_local_base + i),
                         (self.remote_host, self.api_remote_base + i), rates_with(API_RATES_HZ, self.api_rates_hz))]
         if self.gcs_port:
-            out.append(LinkSpec("gcs", (self.bind_host, self.gcs_local_base + i), (self.remote_host, self.gcs_port),
+            local = self.gcs_local_base + i if self.gcs_local_base else 0  # 0: an ephemeral port
+            out.append(LinkSpec("gcs", (self.bind_host, local), (self.remote_host, self.gcs_port),
                                 rates_with(GCS_RATES_HZ, self.gcs_rates_hz)))
         return out
 

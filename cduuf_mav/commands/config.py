@@ -14,6 +14,7 @@ from pathlib import Path
 
 import tomli_w
 
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, make_parser, run_main
 from cduuf_mav.config import ConfigError, ControllerConfig, load_config, to_toml_dict
 
 _COMMENTS = {
@@ -63,15 +64,25 @@ def render_defaults(cfg: ControllerConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="cduuf config", description="Controller configuration: print defaults or check a file.")
-    sub = ap.add_subparsers(dest="cmd", required=True)
+def build_parser() -> argparse.ArgumentParser:
+    ap = make_parser("cduuf config", "Controller configuration: print defaults or check a file.")
+    add_log_level(ap)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="{defaults,check}")
     d = sub.add_parser("defaults", help="print the default configuration as TOML")
-    d.add_argument("--profile", choices=["default", "literal"], default="default")
-    d.add_argument("--out", type=Path, help="write to this file instead of stdout")
+    d.add_argument("--profile", choices=["default", "literal"], default="default",
+                   help="default (the project's refinements) or literal (the paper as written); default: default")
+    d.add_argument("--out", type=Path, metavar="FILE", help="write to this file instead of stdout")
     c = sub.add_parser("check", help="validate a configuration file")
-    c.add_argument("file", type=Path)
-    args = ap.parse_args(argv)
+    c.add_argument("file", type=Path, metavar="FILE", help="the configuration TOML to check")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``cduuf config``; 0 done, 2 a configuration that does not load."""
+    return run_main("cduuf config", build_parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     if args.cmd == "defaults":
         text = render_defaults(load_config(overrides={"profile": args.profile}))
         if args.out:
@@ -82,7 +93,7 @@ def main(argv: list[str]) -> int:
     try:
         cfg = load_config(args.file)
     except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"cduuf config: {exc}", file=sys.stderr)
         return 2
     print(f"{args.file}: ok (profile {cfg.profile}, backend {cfg.backend})")
     return 0

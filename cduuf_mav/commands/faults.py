@@ -3,8 +3,8 @@
 ``cduuf up --faults FILE`` starts it before the emulators. One selector loop (one thread) serves:
 
 - per UAV i (1-based) a UDP proxy: the emulator sends to ``--listen-base`` + i - 1 (its
-  ``--api-remote-base``), the proxy forwards from an ephemeral loopback port to the ground
-  station's ``--gcs-base`` + i - 1 and relays the answers back;
+  ``--api-port-base``), the proxy forwards from an ephemeral loopback port to the ground
+  station's ``--api-port-base`` + i - 1 and relays the answers back;
 - with ``--zenoh-upstream PORT``, a TCP proxy listening on ``--zenoh-listen`` (0: ephemeral) and
   relaying each connection to the ground station's Zenoh listener on PORT.
 
@@ -20,33 +20,40 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from cduuf_mav.commands.options import port, port_or_zero
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, deprecated, make_parser, run_main
+
 log = logging.getLogger("cduuf.faults")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cduuf_mav.commands.gcs import _port
-
-    ap = argparse.ArgumentParser(prog="cduuf faults", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--profile", required=True, metavar="NAME|FILE", help="fault profile (.toml, or a packaged name)")
+    ap = make_parser("cduuf faults", __doc__)
+    ap.add_argument("--profile", required=True, metavar="PROFILE", help="fault profile (.toml, or a packaged name)")
     ap.add_argument("--seed", type=int, default=None, help="override the profile's seed")
-    ap.add_argument("--uavs", type=int, default=0, help="number of UAV links to proxy")
+    ap.add_argument("--uavs", type=int, default=0, metavar="N", help="number of UAV links to proxy (default 0)")
     ap.add_argument("--host", default="127.0.0.1", help="loopback address of every socket (default 127.0.0.1)")
-    ap.add_argument("--listen-base", type=_port, default=14600, help="UDP port the emulator of UAV 1 sends to")
-    ap.add_argument("--gcs-base", type=_port, default=14540, help="ground-station UDP port of UAV 1")
-    ap.add_argument("--emulator-base", type=_port, default=None,
-                    help="emulator-side UDP port of UAV 1, where to send before the emulator is heard (default: learn it)")
-    ap.add_argument("--zenoh-upstream", type=_port, default=None, help="TCP port of the ground station's Zenoh listener")
-    ap.add_argument("--zenoh-listen", type=_port, default=0, help="TCP port to listen on for the USV emulators (0: ephemeral)")
-    ap.add_argument("--start-unix", type=float, default=None, help="Unix time of t = 0 for profiles on the start clock (default now)")
+    ap.add_argument("--listen-base", type=port, default=14600, metavar="PORT",
+                    help="UDP port the emulator of UAV 1 sends to (default 14600)")
+    a = ap.add_argument("--api-port-base", dest="gcs_base", type=port, default=14540, metavar="PORT",
+                        help="the ground station's UDP port of UAV 1 (default 14540)")
+    deprecated(ap, "--gcs-base", a)
+    a = ap.add_argument("--api-local-base", dest="emulator_base", type=port, default=None, metavar="PORT",
+                        help="the emulator's UDP port of UAV 1, where to send before the emulator is heard (default: learn it)")
+    deprecated(ap, "--emulator-base", a)
+    ap.add_argument("--zenoh-upstream", type=port, default=None, metavar="PORT",
+                    help="TCP port of the ground station's Zenoh listener")
+    ap.add_argument("--zenoh-listen", type=port_or_zero, default=0, metavar="PORT",
+                    help="TCP port to listen on for the USV emulators (0: ephemeral)")
+    ap.add_argument("--start-unix", type=float, default=None, metavar="UNIX_S",
+                    help="Unix time of t = 0 for profiles on the start clock (default now)")
     ap.add_argument("--out", type=Path, default=None, metavar="FILE", help="counters (JSON), rewritten every second")
-    ap.add_argument("--log-level", default="INFO")
+    add_log_level(ap, "INFO")
     return ap
 
 
@@ -89,10 +96,11 @@ def _write_json_locked(path: Path, tmp: Path, doc: dict[str, Any]) -> None:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cduuf faults``; 2 on bad input."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    """Entry point of ``cduuf faults``; 2 on bad input, 130 when stopped by a signal."""
+    return run_main("cduuf faults", build_parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     from cduuf_mav.faults.profile import ProfileError, load_profile
     from cduuf_mav.faults.proxy import ProxyLoop
 
@@ -147,8 +155,7 @@ def main(argv: list[str]) -> int:
                 log.info("mission epoch %.3f: blackouts on the mission clock armed", e)
 
     threading.Thread(target=read_stdin, name="faults-stdin", daemon=True).start()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: loop.request_stop())
+    stop.on_stop(loop.request_stop)
     print(json.dumps({"event": "ready", "mavlink_ports": ports, "zenoh_port": zport, "pid": os.getpid()}), flush=True)
 
     def writer() -> None:

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
-import signal
 import sys
-import threading
 import time
 
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, deprecated, make_parser, run_main
 from cduuf_mav.fleet_view import FleetView, FleetViewSnapshot
 from cduuf_mav.usv_schema import (
     DEFAULT_FLEET,
@@ -24,15 +22,18 @@ from cduuf_mav.zenoh_config import ZenohConfigError, add_zenoh_arguments, open_s
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cduuf fleet", description="Watch the USV fleet view on cduuf/<fleet>/usv/*/state.")
+    p = make_parser("cduuf fleet", "Watch the USV fleet view on cduuf/<fleet>/usv/*/state.")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name (default: %(default)s)")
     p.add_argument("--period", type=float, default=1.0, metavar="S", help="print every S seconds (default: %(default)s)")
-    p.add_argument("--stale-after", type=float, default=1.0, metavar="S", help="floor of the stale limit: a USV is stale after max(S, 5 x its arrival interval) (default: %(default)s)")
+    a = p.add_argument("--usv-stale", dest="stale_after", type=float, default=1.0, metavar="S",
+                       help="floor of the stale limit: a USV is stale after max(S, 5 x its arrival interval) (default: %(default)s)")
+    deprecated(p, "--stale-after", a)
     p.add_argument("--features", default="size_m,energy_wh", metavar="A,B", help="feature columns (default: %(default)s)")
     p.add_argument("--age-basis", choices=("stamp", "receipt"), default="stamp", help="age from the sample's stamp or from its arrival")
     p.add_argument("--count", type=int, default=0, metavar="N", help="print N times, then exit (default: until stopped)")
     p.add_argument("--json", action="store_true", help="print one JSON object per line instead of a table")
     add_zenoh_arguments(p)
+    add_log_level(p)
     return p
 
 
@@ -81,20 +82,21 @@ def snapshot_json(s: FleetViewSnapshot) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point; returns the exit status (2 on bad options)."""
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    """Entry point; returns the exit status (2 on bad options, 130 when stopped by a signal,
+    0 after --count prints)."""
+    return run_main("cduuf fleet", _parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     try:
         check_fleet(args.fleet)
         if not args.period > 0 or not args.stale_after > 0:
-            raise ValueError("--period and --stale-after must be > 0")
+            raise ValueError("--period and --usv-stale must be > 0")
         opts = options_from_args(args)
         session = open_session(opts)
     except (ValueError, ZenohConfigError) as exc:
         print(f"cduuf fleet: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     names = tuple(n.strip() for n in args.features.split(",") if n.strip())
     view = FleetView(session, args.fleet, feature_names=names, stale_after_s=args.stale_after, age_basis=args.age_basis)
     latest: list[GcsAssignment] = []

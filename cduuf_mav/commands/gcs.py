@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -22,40 +21,21 @@ from pathlib import Path
 from typing import Any
 
 from cduuf_mav.commands.common import parse_set
+from cduuf_mav.commands.options import add_mission_time, add_scenario, add_tick_hz, port, positive
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, make_parser, run_main
 
 DEFAULT_RATE_HZ = 25.0
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
-
-
-def _port(text: str) -> int:
-    try:
-        p = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 1 <= p <= 65535:
-        raise argparse.ArgumentTypeError(f"port out of range: {p}")
-    return p
 
 
 def add_link_arguments(ap: argparse.ArgumentParser) -> None:
     """Options shared by ``cduuf gcs`` and ``cduuf up``."""
     ap.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink",
                     help="vehicle-link implementation (default pymavlink)")
-    ap.add_argument("--rate-hz", type=_positive, default=DEFAULT_RATE_HZ, help=f"control rate (default {DEFAULT_RATE_HZ:g} Hz)")
+    add_tick_hz(ap, DEFAULT_RATE_HZ, f"controller ticks per second (default {DEFAULT_RATE_HZ:g})", old="--rate-hz")
     ap.add_argument("--config", type=Path, default=None, metavar="FILE", help="controller configuration TOML")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override one controller configuration key (repeatable)")
-    ap.add_argument("--time-limit", type=_positive, default=None, metavar="S",
-                    help="end the mission at this mission time (default: the scenario's duration_s)")
+    add_mission_time(ap, old="--time-limit")
     ap.add_argument("--fleet", default="default", help="Zenoh fleet name (default: default)")
     ap.add_argument("--no-align", action="store_true",
                     help="do not shift the ticks' phase to just after the UAV telemetry arrives (docs/gcs.md)")
@@ -84,8 +64,8 @@ def _cpu(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from cduuf_mav.zenoh_config import add_zenoh_arguments
 
-    ap = argparse.ArgumentParser(prog="cduuf gcs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", default=None, metavar="NAME|FILE", help="packaged scenario name or .toml file")
+    ap = make_parser("cduuf gcs", __doc__)
+    add_scenario(ap)
     f = ap.add_argument_group("explicit fleet (instead of --scenario)")
     f.add_argument("--uavs", type=int, default=None, metavar="N", help="number of UAVs (features from their LF_* parameters)")
     f.add_argument("--usvs", type=int, default=None, metavar="M", help="number of USVs (ids 1..M on Zenoh)")
@@ -96,31 +76,31 @@ def build_parser() -> argparse.ArgumentParser:
     add_link_arguments(ap)
     g = ap.add_argument_group("vehicles")
     g.add_argument("--host", default="127.0.0.1", help="local address to listen on for the UAVs (default 127.0.0.1)")
-    g.add_argument("--api-port-base", type=_port, default=14540, help="UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
-    g.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S", help="wait for every UAV this long (default 20 s)")
-    g.add_argument("--usv-wait", type=_positive, default=20.0, metavar="S", help="wait for every USV this long (default 20 s)")
+    g.add_argument("--api-port-base", type=port, default=14540, help="UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
+    g.add_argument("--connect-timeout", type=positive, default=20.0, metavar="S", help="wait for every UAV this long (default 20 s)")
+    g.add_argument("--usv-wait", type=positive, default=20.0, metavar="S", help="wait for every USV this long (default 20 s)")
     r = ap.add_argument_group("rules (docs/gcs.md)")
-    r.add_argument("--usv-stale", type=_positive, default=0.5, metavar="S",
+    r.add_argument("--usv-stale", type=positive, default=0.5, metavar="S",
                    help="floor of a USV's stale limit: stale when its newest sample is older than max(this, "
                         "--usv-stale-k x its smoothed arrival interval) (default 0.5 s; docs/zenoh.md)")
-    r.add_argument("--usv-stale-k", type=_positive, default=5.0, metavar="K",
+    r.add_argument("--usv-stale-k", type=positive, default=5.0, metavar="K",
                    help="a USV is stale after K of its smoothed arrival intervals (default 5)")
-    r.add_argument("--usv-accel-max", type=_positive, default=1.0, metavar="MPS2",
+    r.add_argument("--usv-accel-max", type=positive, default=1.0, metavar="MPS2",
                    help="a_max of a USV's error bound 0.5 a_max a^2 at sample age a (default 1 m/s^2)")
-    r.add_argument("--usv-error-bound", type=_positive, default=0.5, metavar="M",
+    r.add_argument("--usv-error-bound", type=positive, default=0.5, metavar="M",
                    help="a USV is used while its error bound is within this (default 0.5 m: 1.0 s of silence)")
-    r.add_argument("--uav-lost", type=_positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
+    r.add_argument("--uav-lost", type=positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
     r.add_argument("--lost-margin-cap", type=float, default=1.0, metavar="M",
                    help="a lost UAV's growing separation margin stops at this (default 1 m; 0 disables)")
-    r.add_argument("--touchdown-error", type=_positive, default=0.1, metavar="M", help="touchdown: landing error under (default 0.1 m)")
-    r.add_argument("--touchdown-speed", type=_positive, default=0.25, metavar="MPS", help="touchdown: relative speed under (default 0.25 m/s)")
+    r.add_argument("--touchdown-error", type=positive, default=0.1, metavar="M", help="touchdown: landing error under (default 0.1 m)")
+    r.add_argument("--touchdown-speed", type=positive, default=0.25, metavar="MPS", help="touchdown: relative speed under (default 0.25 m/s)")
     r.add_argument("--touchdown-hold", type=float, default=0.5, metavar="S", help="touchdown: for this long (default 0.5 s)")
     r.add_argument("--linger", type=float, default=1.0, metavar="S", help="keep tracking this long once all are down (default 1 s)")
     k = ap.add_argument_group("when this process goes silent (docs/gcs.md, Keep-alive and re-take)")
     k.add_argument("--no-keepalive", action="store_true",
                    help="no keep-alive process (default on with the pymavlink link: it brakes the UAVs to a stop and "
                         "holds them when this process stalls, freezes or crashes)")
-    k.add_argument("--keepalive-give-up", type=_positive, default=10.0, metavar="S",
+    k.add_argument("--keepalive-give-up", type=positive, default=10.0, metavar="S",
                    help="the keep-alive leaves the UAVs to their own failsafe after this long without us (default 10 s)")
     k.add_argument("--retake-interval", type=float, default=0.5, metavar="S",
                    help="ask a UAV out of offboard (its failsafe's Hold or Land) for offboard again this often (default 0.5 s; 0: never)")
@@ -135,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--loop-cpu", type=_cpu, default=None, metavar="N",
                     help="pin the control loop's thread to CPU N while the mission runs (default: not pinned; "
                          "cduuf up pins it to the last CPU and keeps the emulators off it)")
+    add_log_level(ap)
     return ap
 
 
@@ -188,7 +169,10 @@ def security_line(security: dict[int, dict[str, int]], key: Any) -> str:
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf gcs``; returns the exit status (2 on bad input, 1 on a failure
     or a failed mission (:mod:`cduuf_mav.gcs.verdict`), 130 when stopped)."""
-    args = build_parser().parse_args(argv)
+    return run_main("cduuf gcs", build_parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.gcs.snapshot import StaleRules
     from cduuf_mav.gcs.station import (
@@ -227,7 +211,7 @@ def main(argv: list[str]) -> int:
             feats = [tuple(x.split(":", 1)) if ":" in x else (x, "ge") for x in args.features.split(",") if x]
             if not feats or any(r not in ("ge", "le") or not n for n, r in feats):
                 raise ValueError(f"--features {args.features!r}: expected NAME:ge|le,...")
-            scenario = explicit_fleet(args.uavs, args.usvs, feats, args.time_limit or 600.0)
+            scenario = explicit_fleet(args.uavs, args.usvs, feats, args.mission_time_s or 600.0)
         config = load_config(args.config, {**scenario.controller, **parse_set(args.sets)})
         check_fleet(args.fleet)
         zopts = options_from_args(args)
@@ -240,8 +224,8 @@ def main(argv: list[str]) -> int:
         return 2
     out = args.out if args.out is not None else Path("runs") / f"gcs-{scenario.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
     settings = GcsSettings(
-        link=args.link, rate_hz=args.rate_hz, host=args.host, api_port_base=args.api_port_base, fleet=args.fleet,
-        zenoh=zopts, time_limit_s=args.time_limit, linger_s=args.linger, usv_stale_s=args.usv_stale,
+        link=args.link, rate_hz=args.tick_hz, host=args.host, api_port_base=args.api_port_base, fleet=args.fleet,
+        zenoh=zopts, time_limit_s=args.mission_time_s, linger_s=args.linger, usv_stale_s=args.usv_stale,
         usv_stale_k=args.usv_stale_k, usv_accel_max_mps2=args.usv_accel_max, usv_error_bound_m=args.usv_error_bound,
         stale=StaleRules(uav_lost_after_s=args.uav_lost, lost_margin_cap_m=args.lost_margin_cap),
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
@@ -260,7 +244,7 @@ def main(argv: list[str]) -> int:
 
         try:
             recorder = Recorder(out / "recording", scenario.name, config, feature_rules=scenario.feature_rules,
-                                source="gcs", extra={"link": args.link, "rate_hz": args.rate_hz,
+                                source="gcs", extra={"link": args.link, "rate_hz": args.tick_hz,
                                                      "api_port_base": args.api_port_base, "fleet": args.fleet,
                                                      "signing": None if signing_key is None else {"key_id": signing_key.key_id}})
         except RecordingError as exc:
@@ -272,13 +256,7 @@ def main(argv: list[str]) -> int:
         print(f"cduuf gcs: {exc}", file=sys.stderr)
         return 2
 
-    def _term(signum: int, frame: object) -> None:
-        if station.stop_event.is_set():
-            raise KeyboardInterrupt  # second signal: stop waiting
-        station.stop_event.set()
-
-    prev_term = signal.signal(signal.SIGTERM, _term)
-    prev_int = signal.signal(signal.SIGINT, _term)
+    stop.on_stop(station.stop_event.set)  # a second signal: KeyboardInterrupt (stop waiting)
     outcome = None
     status = 0
     try:
@@ -291,8 +269,6 @@ def main(argv: list[str]) -> int:
         print("cduuf gcs: interrupted", file=sys.stderr)
         status = 130
     finally:
-        signal.signal(signal.SIGTERM, prev_term)
-        signal.signal(signal.SIGINT, prev_int)
         station.close()
         if recorder is not None:
             recorder.close()
@@ -317,7 +293,7 @@ def main(argv: list[str]) -> int:
         printer({"event": "summary", "out": str(out), "summary_json": str(paths["summary"]), "text": text + "\n" + td_line,
                  "ok": verdict.ok, "verdict": verdict.line})
     else:
-        print(f"scenario {scenario.name}  link {args.link}  rate {args.rate_hz:g} Hz  end: {outcome.reason}")
+        print(f"scenario {scenario.name}  link {args.link}  rate {args.tick_hz:g} Hz  end: {outcome.reason}")
         print(text)
         print(td_line)
         print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))

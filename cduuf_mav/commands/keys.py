@@ -13,22 +13,28 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, make_parser, run_main
+
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cduuf keys", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="what", required=True)
+    ap = make_parser("cduuf keys", __doc__)
+    add_log_level(ap)
+    sub = ap.add_subparsers(dest="what", required=True, metavar="{new,check}")
     n = sub.add_parser("new", help="write a new random signing key to FILE (mode 0600)")
-    n.add_argument("file", metavar="FILE")
+    n.add_argument("file", metavar="FILE", help="the key file to write")
     n.add_argument("--raw", action="store_true", help="write the 32 raw bytes (default: 64 hex digits and a newline)")
     n.add_argument("--force", action="store_true", help="replace FILE if it exists")
     c = sub.add_parser("check", help="check that FILE holds a usable key; print its key id")
-    c.add_argument("file", metavar="FILE")
+    c.add_argument("file", metavar="FILE", help="the key file to check")
     return ap
 
 
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf keys``; 0 done, 2 refused (the reason on stderr)."""
-    args = build_parser().parse_args(argv)
+    return run_main("cduuf keys", build_parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     from cduuf_mav.signing import SigningKeyError, load_key, new_key_file
 
     try:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 from pathlib import Path
 
-from cduuf_mav.commands.common import parse_set, stop_on_signals
+from cduuf_mav.commands.common import parse_set
+from cduuf_mav.commands.options import add_tick_hz
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, make_parser, run_main
 
 DESCRIPTION = """Replay a recording through a fresh controller and compare with what was commanded.
 
@@ -25,8 +26,7 @@ SIGTERM (the ticks replayed so far are written)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cduuf replay", description=DESCRIPTION,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = make_parser("cduuf replay", DESCRIPTION)
     ap.add_argument("recording", metavar="RECORDING", help="recording folder, or a .tlog file with --mapping")
     ap.add_argument("--config", type=Path, default=None, metavar="FILE",
                     help="controller configuration TOML (default: the recording's own)")
@@ -42,8 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="mapping TOML: system id -> UAV/USV member, features, datum (third-party .tlog)")
     ap.add_argument("--make-mapping", type=Path, default=None, metavar="FILE",
                     help="write a mapping template for RECORDING's .tlog (systems by HEARTBEAT type) and exit")
-    ap.add_argument("--tick-hz", type=float, default=None, metavar="HZ",
-                    help="with --mapping: snapshot rate (default: the mapping's tick_hz, else 1/dt_s)")
+    add_tick_hz(ap, None, "with --mapping: controller ticks (rebuilt snapshots) per second (default: the mapping's "
+                          "tick_hz, else 1/dt_s)")
     ap.add_argument("--jobs", type=int, default=1, metavar="N",
                     help="replay in N worker processes, one chunk each, as fast as possible (default 1)")
     ap.add_argument("--warmup", type=int, default=10, metavar="TICKS",
@@ -60,10 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="with --live: sign every frame afresh with the fleet's key as it is sent (docs/security.md; "
                          "default: as recorded, which a signing receiver refuses as replayed)")
+    add_log_level(ap)
     return ap
 
 
-def _live(args: argparse.Namespace, stop: threading.Event) -> int:
+def _live(args: argparse.Namespace, stop: StopRequest) -> int:
     from cduuf_mav.recording.manifest import MANIFEST, TLOG, read_manifest
     from cduuf_mav.recording.tlog import read_tlog
     from cduuf_mav.replay.live import emit_live, parse_hostport
@@ -83,6 +84,10 @@ def _live(args: argparse.Namespace, stop: threading.Event) -> int:
         print(f"cduuf replay: {tlog}: no such .tlog", file=sys.stderr)
         return 2
     tl = read_tlog(tlog)
+    if not tl.frames:
+        print(f"cduuf replay: {tlog}: not a MAVLink recording: no MAVLink frame in its {tl.size_bytes} bytes",
+              file=sys.stderr)
+        return 2
     damaged = tl.truncated or tl.corrupt
     if tl.issues:
         print(f"cduuf replay: {'warning: ' if not damaged else ''}{tl.summary()}", file=sys.stderr)
@@ -90,7 +95,7 @@ def _live(args: argparse.Namespace, stop: threading.Event) -> int:
     print(f"re-emitting {len(tl.frames)} frames ({tl.duration_s:.1f} s) to udp {host}:{port} "
           f"at {'max' if speed <= 0 else f'{speed:g}x'} pace"
           f"{'' if key is None else f', signed afresh (key id {key.key_id})'}", flush=True)
-    st = emit_live(tl, host, port, speed=speed, stop=stop, exclude_sysids=set(args.exclude_sysid), signing_key=key)
+    st = emit_live(tl, host, port, speed=speed, stop=stop.event, exclude_sysids=set(args.exclude_sysid), signing_key=key)
     print(f"sent {st.frames_sent} frames ({st.bytes_sent} bytes) in {st.wall_time_s:.1f} s"
           f"{', interrupted' if st.interrupted else ''}; send errors {st.send_errors}, max lag {st.max_lag_s * 1e3:.1f} ms"
           + ("" if key is None else f"; signed {st.signed}, not signable (MAVLink 1 / unknown message) {st.unsignable}"))
@@ -112,21 +117,27 @@ def _make_mapping(args: argparse.Namespace) -> int:
     if args.make_mapping.exists():
         print(f"cduuf replay: {args.make_mapping} exists; not overwritten", file=sys.stderr)
         return 2
-    args.make_mapping.write_text(mapping_template(read_tlog(tlog)))
+    tl = read_tlog(tlog)
+    if not tl.frames:
+        print(f"cduuf replay: {tlog}: not a MAVLink recording: no MAVLink frame in its {tl.size_bytes} bytes; "
+              "nothing written", file=sys.stderr)
+        return 2
+    text = mapping_template(tl)
+    if "[[uav]]" not in text and "[[usv]]" not in text:
+        print(f"cduuf replay: {tlog}: no vehicle with a position (LOCAL_POSITION_NED or GLOBAL_POSITION_INT) in its "
+              f"{len(tl.frames)} MAVLink frames: nothing to map; nothing written", file=sys.stderr)
+        return 2
+    args.make_mapping.write_text(text)
     print(f"wrote {args.make_mapping}: fill in the feature values, then cduuf replay {tlog} --mapping {args.make_mapping}")
     return 0
 
 
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf replay``; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    # block the signals before numpy (OpenBLAS) and the solvers start native threads: they
-    # inherit the mask, so no thread of theirs takes Ctrl-C
-    with stop_on_signals("cduuf-replay-signals") as stop:
-        return _main(args, stop)
+    return run_main("cduuf replay", build_parser(), _main, argv)
 
 
-def _main(args: argparse.Namespace, interrupted: threading.Event) -> int:
+def _main(args: argparse.Namespace, interrupted: StopRequest) -> int:
     if args.speed is not None and not args.speed > 0:
         print(f"cduuf replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2

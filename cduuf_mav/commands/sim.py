@@ -6,10 +6,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 from pathlib import Path
 
-from cduuf_mav.commands.common import parse_set, stop_on_signals
+from cduuf_mav.commands.common import parse_set
+from cduuf_mav.commands.options import add_mission_time, add_scenario
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, make_parser, run_main
 
 DESCRIPTION = """Fly a scenario through the controller in-process and write its results.
 
@@ -36,34 +37,30 @@ def _unwritable(out: Path) -> str | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cduuf sim", description=DESCRIPTION,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", required=True, metavar="NAME|FILE",
-                    help="a packaged scenario (paper-circles, paper-sinusoid, paper-sinusoid-nocbf) or a .toml file")
+    ap = make_parser("cduuf sim", DESCRIPTION)
+    add_scenario(ap, required=True)
     ap.add_argument("--seed", type=int, default=None, help="seed of the random UAV starts (default: the scenario's)")
     ap.add_argument("--out", type=Path, default=None, metavar="DIR",
                     help="run folder to write (default: runs/sim-<scenario>-seed<S>)")
     ap.add_argument("--config", type=Path, default=None, metavar="FILE", help="controller configuration TOML")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override one controller configuration key (repeatable)")
-    ap.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario's duration_s")
+    add_mission_time(ap, old="--duration")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     ap.add_argument("--record", type=Path, default=None, metavar="DIR",
                     help="also record the run (manifest.json, mavlink.tlog, fleet.mcap) into DIR, for cduuf replay")
+    add_log_level(ap)
     return ap
 
 
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf sim``; returns the exit status (2 on bad input, 130 when stopped
     by Ctrl-C or SIGTERM)."""
-    args = build_parser().parse_args(argv)
-    # block the signals before numpy / the solvers start native threads (they inherit the mask)
-    with stop_on_signals("cduuf-sim-signals") as stop:
-        return _run(args, stop)
+    return run_main("cduuf sim", build_parser(), _run, argv)
 
 
-def _run(args: argparse.Namespace, stop: threading.Event) -> int:
+def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     import msgspec
 
     from cduuf_mav.config import ConfigError, load_config
@@ -73,10 +70,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     try:
         scenario = load_scenario(args.scenario)
-        if args.duration is not None:
-            if not args.duration > 0:
-                raise ScenarioError(f"--duration must be > 0, got {args.duration}")
-            scenario = msgspec.structs.replace(scenario, duration_s=args.duration)
+        if args.mission_time_s is not None:
+            scenario = msgspec.structs.replace(scenario, duration_s=args.mission_time_s)
         overrides = {**scenario.controller, **parse_set(args.sets)}
         config = load_config(args.config, overrides)
     except (ScenarioError, ConfigError, ValueError) as exc:

@@ -46,6 +46,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cduuf_mav.commands.options import add_scenario, port, port_or_zero
+from cduuf_mav.commands.skeleton import StopRequest, add_log_level, child_preexec, deprecated, make_parser, run_main
 from cduuf_mav.cpu_layout import cpus_except, default_loop_cpu, restrict_self
 from cduuf_mav.zenoh_config import LOOPBACK_TRANSPORTS, loopback_endpoints
 
@@ -54,20 +56,25 @@ GRACE_S = 3.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cduuf_mav.commands.gcs import _port, add_link_arguments
+    from cduuf_mav.commands.gcs import add_link_arguments
 
-    ap = argparse.ArgumentParser(prog="cduuf up", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", default="paper-sinusoid", metavar="NAME|FILE",
-                    help="packaged scenario name or .toml file (default paper-sinusoid)")
+    ap = make_parser("cduuf up", __doc__)
+    add_scenario(ap, default="paper-sinusoid")
     ap.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default runs/up-<scenario>-<UTC time>)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the UAV starts (default: the scenario's)")
     add_link_arguments(ap)
     p = ap.add_argument_group("ports (loopback)")
-    p.add_argument("--api-port-base", type=_port, default=14540, help="ground-station UDP port of UAV 1 (default 14540)")
-    p.add_argument("--api-local-base", type=_port, default=14580, help="emulator-side UDP port of UAV 1 (default 14580)")
-    p.add_argument("--qgc-port", type=_port, default=None,
-                   help="also stream each UAV's GCS link to this port (e.g. 14550 for QGroundControl; default off)")
-    p.add_argument("--zenoh-port", type=_port, default=7447,
+    p.add_argument("--api-port-base", type=port, default=14540,
+                   help="the ground station's UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
+    p.add_argument("--api-local-base", type=port, default=14580,
+                   help="the emulator's UDP port of UAV 1; UAV i uses base + i - 1 (default 14580)")
+    gp = p.add_argument("--gcs-port", type=port_or_zero, default=DEFAULT_GCS_PORT, metavar="PORT",
+                        help=f"every UAV's GCS link streams to this UDP port, as PX4 SITL does, for QGroundControl or "
+                             f"MAVProxy (default {DEFAULT_GCS_PORT}; sent to, never bound, so two runs do not clash; "
+                             f"0: off)")
+    deprecated(p, "--qgc-port", gp)
+    p.add_argument("--no-gcs-link", action="store_true", help="no GCS link (the same as --gcs-port 0)")
+    p.add_argument("--zenoh-port", type=port, default=7447,
                    help="loopback port the ground station's Zenoh listens on, TCP and/or UDP (--zenoh-transport; default 7447)")
     # --- Zenoh transport (issue 12 part 3, docs/zenoh.md *Transport and QoS*) ---
     p.add_argument("--zenoh-transport", choices=LOOPBACK_TRANSPORTS, default="tcp+udp",
@@ -88,25 +95,43 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fly unsigned (default: MAVLink 2 signing with a per-run key); needed for --link mavsdk, "
                          "which cannot sign")
     f = ap.add_argument_group("fault injection (docs/faults.md)")
-    f.add_argument("--faults", default=None, metavar="NAME|FILE",
+    f.add_argument("--faults", default=None, metavar="PROFILE",
                    help="fault profile (TOML file, or a packaged name such as loss20-delay50): proxies on every "
                         "MAVLink and Zenoh link, and process faults")
     f.add_argument("--fault-seed", type=int, default=None, metavar="N", help="override the profile's seed")
-    f.add_argument("--fault-port-base", type=_port, default=None, metavar="PORT",
+    f.add_argument("--fault-port-base", type=port, default=None, metavar="PORT",
                    help="UDP port of UAV 1's proxy, where its emulator sends (default: --api-port-base + 60)")
+    add_log_level(ap)
     return ap
 
 
-def _check_free(kind: int, port: int, what: str) -> None:
+DEFAULT_GCS_PORT = 14550
+"""Where every UAV's GCS link streams (QGroundControl's and MAVProxy's port, as PX4 SITL)."""
+
+
+def _check_free(kind: int, port_: int, what: str, option: str) -> None:
+    """Raise ValueError naming the port, what needs it and the ``option`` that moves it."""
     s = socket.socket(socket.AF_INET, kind)
     if kind == socket.SOCK_STREAM:  # ignore TIME_WAIT leftovers; a live listener still fails
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
-        s.bind(("127.0.0.1", port))
+        s.bind(("127.0.0.1", port_))
     except OSError:
-        raise ValueError(f"{what}: port {port} on 127.0.0.1 is already in use") from None
+        raise ValueError(f"{what}: port {port_} on 127.0.0.1 is already in use (another cduuf up, PX4 SITL or "
+                         f"ground station?): move the ports with {option}") from None
     finally:
         s.close()
+
+
+def _check_port_layout(args: argparse.Namespace, n_uav: int, gcs_port: int) -> None:
+    """The GCS port must not be one of the fleet's API ports (PX4 instance 10 and up collide
+    with 14550); raises ValueError naming the options that move them."""
+    if not gcs_port:
+        return
+    for opt, base in (("--api-port-base", args.api_port_base), ("--api-local-base", args.api_local_base)):
+        if base <= gcs_port < base + n_uav:
+            raise ValueError(f"--gcs-port {gcs_port} is UAV {gcs_port - base + 1}'s port under {opt} {base}: move the "
+                             f"ports with {opt} or --gcs-port, or turn the GCS link off (--no-gcs-link)")
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -132,6 +157,7 @@ class Child:
         self.log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
 
         def before_exec() -> None:  # pragma: no cover - runs in the child between fork and exec
+            child_preexec()  # not the blocked signal mask of cduuf up (skeleton)
             _die_with_parent()
             restrict_self(cpus)
 
@@ -429,7 +455,10 @@ def fault_totals(links: dict[str, Any]) -> dict[str, dict[str, float]]:
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf up``; returns the exit status (2 on bad input, 1 on a failure,
     130 when interrupted)."""
-    args = build_parser().parse_args(argv)
+    return run_main("cduuf up", build_parser(), _main, argv)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     t_start_unix = time.time()
     from cduuf_mav.faults.profile import FaultProfile, load_profile
     from cduuf_mav.scenario import ScenarioError, load_scenario
@@ -447,13 +476,16 @@ def main(argv: list[str]) -> int:
             for opt, base in ranges.items():
                 if abs(base - fault_base) < n_uav:
                     raise ValueError(f"--fault-port-base {fault_base}: its {n_uav} ports overlap {opt} {base}")
+        gcs_port = 0 if args.no_gcs_link else args.gcs_port
+        _check_port_layout(args, n_uav, gcs_port)
         for i in range(n_uav):
-            _check_free(socket.SOCK_DGRAM, args.api_port_base + i, f"UAV {i + 1} ground-station port")
-            _check_free(socket.SOCK_DGRAM, args.api_local_base + i, f"UAV {i + 1} emulator port")
+            _check_free(socket.SOCK_DGRAM, args.api_port_base + i, f"UAV {i + 1} ground-station port", "--api-port-base")
+            _check_free(socket.SOCK_DGRAM, args.api_local_base + i, f"UAV {i + 1} emulator port", "--api-local-base")
             if profile is not None:
-                _check_free(socket.SOCK_DGRAM, fault_base + i, f"UAV {i + 1} fault-proxy port")
+                _check_free(socket.SOCK_DGRAM, fault_base + i, f"UAV {i + 1} fault-proxy port", "--fault-port-base")
         for proto in args.zenoh_transport.split("+"):  # --zenoh-transport
-            _check_free(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM, args.zenoh_port, f"Zenoh ({proto})")
+            _check_free(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM, args.zenoh_port, f"Zenoh ({proto})",
+                        "--zenoh-port")
         if profile is not None and "tcp" not in args.zenoh_transport:
             raise ValueError("--faults proxies the USVs' Zenoh link over TCP: use --zenoh-transport tcp+udp or tcp")
         if args.link == "mavsdk" and not args.no_signing:
@@ -488,23 +520,23 @@ def main(argv: list[str]) -> int:
     zen = zen_eps[0]
     sc_arg = ["--scenario", args.scenario]
     seed = [] if args.seed is None else ["--seed", str(args.seed)]
-    sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-remote-base", str(fault_base if profile else args.api_port_base),
-                      "--api-local-base", str(args.api_local_base), "--gcs-port", str(args.qgc_port or 0),
+    sitl_argv = py + ["sitl", *sc_arg, *seed, "--api-port-base", str(fault_base if profile else args.api_port_base),
+                      "--api-local-base", str(args.api_local_base), "--gcs-port", str(gcs_port), "--gcs-local-base", "0",
                       "--truth", str(out / TRUTH_UAV), "--stats", str(out / SITL_STATS),
                       "--gcs-sysid", str(GCS_SYSID), "--gcs-compid", str(GCS_COMPID), "--gcs-address", "remote"]
     faults_argv = py + ["faults", "--profile", str(args.faults), "--uavs", str(n_uav), "--listen-base", str(fault_base),
-                        "--gcs-base", str(args.api_port_base), "--emulator-base", str(args.api_local_base),
+                        "--api-port-base", str(args.api_port_base), "--api-local-base", str(args.api_local_base),
                         "--zenoh-upstream", str(args.zenoh_port), "--out", str(out / FAULTS_JSON),
                         "--start-unix", repr(t_start_unix)]
     if profile is not None:
         faults_argv += ["--seed", str(profile.seed)]
     gcs_argv = py + ["gcs", *sc_arg, "--out", str(out), "--events", "json", "--link", args.link,
-                     "--rate-hz", str(args.rate_hz), "--api-port-base", str(args.api_port_base), "--fleet", args.fleet,
+                     "--tick-hz", str(args.tick_hz), "--api-port-base", str(args.api_port_base), "--fleet", args.fleet,
                      *[x for ep in zen_eps for x in ("--zenoh-listen", ep, "--zenoh-connect", ep)]]
     if key_path is not None:  # the path, never the key: command lines are readable by every local user
         sitl_argv += ["--signing-key", key_path]
         gcs_argv += ["--signing-key", key_path]
-    for opt, val in (("--config", args.config), ("--time-limit", args.time_limit), ("--touchdown-error", args.touchdown_error)):
+    for opt, val in (("--config", args.config), ("--mission-time", args.mission_time_s), ("--touchdown-error", args.touchdown_error)):
         if val is not None:
             gcs_argv += [opt, str(val)]
     for item in args.sets:
@@ -524,12 +556,8 @@ def main(argv: list[str]) -> int:
         gcs_argv += ["--rt-priority", str(args.rt_priority)]
 
     children: list[Child] = []
-    stop_requested: list[int] = []
-
-    def _on_signal(signum: int, frame: object) -> None:
-        stop_requested.append(signum)
-
-    prev = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop.interrupt_on_repeat = False  # the loop below counts the signals: a second one stops waiting
+    stop_requested = stop.signals
     tty = sys.stderr.isatty() and not args.quiet
     status = 1
     summary_text: str | None = None
@@ -560,7 +588,7 @@ def main(argv: list[str]) -> int:
         children.append(gcs)
         procs: dict[str, Child | None] = {"sitl": sitl, "gcs": gcs, "usv": None}
         print(f"cduuf up: {scenario.name}: {n_uav} UAV emulators (pid {sitl.pid}), ground station (pid {gcs.pid}, "
-              f"link {args.link}, {args.rate_hz:g} Hz); run folder {out}", file=sys.stderr)
+              f"link {args.link}, {args.tick_hz:g} Hz); run folder {out}", file=sys.stderr)
         assert gcs.proc.stdout is not None
         sel = selectors.DefaultSelector()
         sel.register(gcs.proc.stdout, selectors.EVENT_READ)
@@ -670,8 +698,6 @@ def main(argv: list[str]) -> int:
                 print(f"cduuf up: stopping {c.name}: {type(exc).__name__}: {exc}", file=sys.stderr)
         for c in children:  # whatever happened above: nothing of ours survives
             c.send_signal(signal.SIGKILL)
-        for s, h in prev.items():
-            signal.signal(s, h)
     final = None
     truth_line = None
     security_text = None
@@ -689,7 +715,7 @@ def main(argv: list[str]) -> int:
             # measured); the run's verdict is its rules on the emulators' truth
             status = 0 if final is not None and final.ok and code in (0, 1) and not died else 1
     if summary_text is not None:
-        print(f"scenario {scenario.name}  link {args.link}  rate {args.rate_hz:g} Hz  (cduuf up: separate processes over loopback)")
+        print(f"scenario {scenario.name}  link {args.link}  rate {args.tick_hz:g} Hz  (cduuf up: separate processes over loopback)")
         print(summary_text)
         if truth_line:
             print(truth_line)

@@ -15,11 +15,12 @@ Precedence for one link direction: ``[mavlink]`` < ``[mavlink.to_gcs]`` < ``[mav
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
+
+from cduuf_mav import tomlfile
 
 Direction = Literal["to_gcs", "from_gcs"]
 DIRECTIONS: tuple[Direction, ...] = ("to_gcs", "from_gcs")
@@ -308,10 +309,7 @@ def load_profile(name_or_path: str | Path) -> FaultProfile:
         packaged = ", ".join(sorted(q.stem for q in profiles_dir().glob("*.toml")))
         raise ProfileError(f"cannot read fault profile {name_or_path}: {exc.strerror or exc} "
                            f"(packaged profiles: {packaged})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProfileError(f"{p}: not valid TOML: {exc}") from None
+    data = tomlfile.parse_toml(text, p, ProfileError)
     try:
         return profile_from_dict(data, name=p.stem)
     except ProfileError as exc:

@@ -266,7 +266,9 @@ class KeepAlive:
 
 def _ignore_interrupts() -> None:
     """In the child: Ctrl-C goes to the whole foreground group; the keep-alive stops on goodbye
-    or when its feed closes, not on the ground station's SIGINT."""
+    or when its feed closes, not on the ground station's SIGINT. The ground station's blocked
+    signal mask (cduuf_mav/commands/skeleton.py) is not inherited: SIGTERM ends it as before."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 

@@ -29,7 +29,6 @@ Recorded commands: SET_POSITION_TARGET_LOCAL_NED to a mapped UAV with accelerati
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -37,6 +36,7 @@ from typing import Literal
 import msgspec
 import numpy as np
 
+from cduuf_mav import tomlfile
 from cduuf_mav.fleet import PAPER_FEATURES, FeatureRule, FleetSnapshot
 from cduuf_mav.frames import geodetic_to_enu, ned_to_enu_scalar
 from cduuf_mav.recording.tlog import TlogFrame, TlogReadResult, decode_frame, read_tlog
@@ -88,16 +88,7 @@ class Mapping(_S, frozen=True):
 def load_mapping(path: str | Path) -> Mapping:
     """Read and check a mapping file."""
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError as exc:
-        raise MappingError(f"{p}: no such mapping file") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise MappingError(f"{p}: not valid TOML: {exc}") from exc
-    try:
-        m = msgspec.convert(raw, Mapping)
-    except msgspec.ValidationError as exc:
-        raise MappingError(f"{p}: {exc}") from exc
+    m = tomlfile.load(p, Mapping, MappingError, "mapping file")
     names = [f.name for f in m.features]
     if not m.uav:
         raise MappingError(f"{p}: needs at least one [[uav]]")
