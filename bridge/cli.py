@@ -37,7 +37,7 @@ def parse_features(text: str) -> dict[str, float]:
     return out
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = make_parser(
         "cduuf bridge",
         "Publish a real USV's MAVLink telemetry (ArduPilot Rover / PX4 boat: GLOBAL_POSITION_INT, "
@@ -72,7 +72,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     """Entry point; returns the exit status (2 on bad options, 130 when stopped by a signal)."""
-    return run_main("cduuf bridge", _parser(), _main, argv)
+    return run_main("cduuf bridge", build_parser(), _main, argv)
 
 
 def _main(args: argparse.Namespace, stop_request: StopRequest) -> int:

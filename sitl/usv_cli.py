@@ -15,7 +15,7 @@ from cduuf_mav.usv_schema import DEFAULT_FLEET, check_fleet, usv_state_selector
 from cduuf_mav.zenoh_config import ZenohConfigError, add_zenoh_arguments, open_session, options_from_args
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = make_parser(
         "cduuf usv",
         "Run a scenario's USVs: each follows its path and publishes its state and landing "
@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     """Entry point; returns the exit status (2 on bad options, 130 when stopped by a signal,
     0 at the end of --wall-time)."""
-    return run_main("cduuf usv", _parser(), _main, argv)
+    return run_main("cduuf usv", build_parser(), _main, argv)
 
 
 def _main(args: argparse.Namespace, stop_request: StopRequest) -> int:

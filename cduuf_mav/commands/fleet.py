@@ -21,7 +21,7 @@ from cduuf_mav.usv_schema import (
 from cduuf_mav.zenoh_config import ZenohConfigError, add_zenoh_arguments, open_session, options_from_args
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = make_parser("cduuf fleet", "Watch the USV fleet view on cduuf/<fleet>/usv/*/state.")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name (default: %(default)s)")
     p.add_argument("--period", type=float, default=1.0, metavar="S", help="print every S seconds (default: %(default)s)")
@@ -84,7 +84,7 @@ def snapshot_json(s: FleetViewSnapshot) -> dict:
 def main(argv: list[str]) -> int:
     """Entry point; returns the exit status (2 on bad options, 130 when stopped by a signal,
     0 after --count prints)."""
-    return run_main("cduuf fleet", _parser(), _main, argv)
+    return run_main("cduuf fleet", build_parser(), _main, argv)
 
 
 def _main(args: argparse.Namespace, stop: StopRequest) -> int:
