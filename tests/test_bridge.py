@@ -274,7 +274,7 @@ def test_bridge_command_publishes_and_stops_on_sigterm() -> None:
             assert s.features[0].tolist() == [0.6, 90.0]
             assert float(np.linalg.norm(s.position_enu_m[0, :2])) == pytest.approx(5.0, abs=POS_TOL_M)
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0
+        assert proc.wait(timeout=10) == 130  # stopped by a signal (the CLI skeleton's exit codes)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -290,5 +290,4 @@ def test_bridge_command_rejects_bad_options() -> None:
 
     assert main(["--mavlink", "udpin:127.0.0.1:21321", "--usv-id", "1", "--fleet", "a/b"]) == 2
     assert main(["--mavlink", "udpin:127.0.0.1:21321", "--usv-id", "0"]) == 2
-    with pytest.raises(SystemExit):
-        main(["--mavlink", "x", "--usv-id", "1", "--features", "size_m"])
+    assert main(["--mavlink", "x", "--usv-id", "1", "--features", "size_m"]) == 2  # argparse's usage error

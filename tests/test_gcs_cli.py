@@ -32,9 +32,8 @@ def test_gcs_bad_input_exits_2_with_a_clear_message(argv, needle, capsys):
 
 
 def test_gcs_rejects_bad_numbers_at_parse_time(capsys):
-    with pytest.raises(SystemExit) as exc:
-        gcs_cmd.main(["--scenario", "paper-sinusoid", "--rate-hz", "-5"])
-    assert exc.value.code == 2 and "must be > 0" in capsys.readouterr().err
+    assert gcs_cmd.main(["--scenario", "paper-sinusoid", "--tick-hz", "-5"]) == 2
+    assert "argument --tick-hz: must be > 0" in capsys.readouterr().err
 
 
 def test_up_refuses_a_busy_port(tmp_path, capsys):

@@ -1,11 +1,13 @@
 """MAVProxy beside ``cduuf up``: the GCS link is on by default and streams every vehicle to the
 GCS port, where MAVProxy (the ``mavproxy`` package, a test extra) listens as it does beside
 PX4 SITL. It must see every vehicle, read the parameters and follow the modes to the landing.
-The run uses ``--gcs-port`` to move the GCS port into this file's block (two test files run at
-once). Ports 30100-30199."""
+The run is signed (the default) with a key MAVProxy also has (its ``signing.keys`` passphrase,
+whose SHA-256 is the fleet's key file), and uses ``--gcs-port`` to move the GCS port into this
+file's block (two test files run at once). Ports 30100-30199."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -49,13 +51,20 @@ def test_mavproxy_follows_the_fleet_of_cduuf_up(tmp_path):
     fleet = "t30mavproxy"
     out = tmp_path / "run"
     sc = load_scenario("paper-sinusoid")
+    mp_dir = tmp_path / "mavproxy"
+    (mp_dir / ".mavproxy").mkdir(parents=True)
+    passphrase = "cduuf-test-fleet"
+    key = tmp_path / "fleet.key"  # MAVProxy's key is SHA-256 of a passphrase: the fleet's key is that digest
+    key.write_text(hashlib.sha256(passphrase.encode()).hexdigest() + "\n")
+    key.chmod(0o600)
+    master = f"udpin:127.0.0.1:{GCS_PORT}"
+    (mp_dir / ".mavproxy" / "signing.keys").write_text(f"{master} {passphrase}\n")
     up_argv = PY + ["up", "--out", str(out), "--api-port-base", "30100", "--api-local-base", "30120",
                     "--zenoh-port", "30140", "--gcs-port", str(GCS_PORT), "--fleet", fleet, "--no-figures", "--quiet",
-                    "--no-signing", "--mission-time", "25"]
-    mp_dir = tmp_path / "mavproxy"
-    mp_dir.mkdir()
-    mp_argv = [sys.executable, MAVPROXY, f"--master=udpin:127.0.0.1:{GCS_PORT}", "--non-interactive", "--nowait",
-               f"--state-basedir={mp_dir}", "--logfile=mav.tlog", "--default-modules=log,param,mode,misc,cmdlong,arm"]
+                    "--signing-key", str(key), "--mission-time", "25"]
+    mp_argv = [sys.executable, MAVPROXY, f"--master={master}", "--non-interactive", "--nowait",
+               f"--state-basedir={mp_dir}", "--logfile=mav.tlog",
+               "--default-modules=signing,log,param,mode,misc,cmdlong,arm"]
     env = {**os.environ, "HOME": str(mp_dir)}
     up = subprocess.Popen(up_argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     mp = subprocess.Popen(mp_argv, cwd=mp_dir, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -93,3 +102,7 @@ def test_mavproxy_follows_the_fleet_of_cduuf_up(tmp_path):
     # the run itself: every UAV down (the GCS link changed nothing of the mission)
     s = json.loads((out / "summary.json").read_text())
     assert s["verdict"]["ok"] and len(s["gcs"]["touchdowns"]) == len(sc.uavs), s["verdict"]
+    # signed end to end: MAVProxy's requests were accepted (signed with the fleet's key), none refused as unsigned
+    sec = s["security"]
+    refused = sec["emulators_refused"]
+    assert sec["signing"] and not refused.get("unsigned") and not refused.get("bad_signature"), refused

@@ -56,7 +56,7 @@ def test_cli_runs_scenario_fleet_and_stops_on_sigterm():
                 seen.add(m.get_srcSystem())
         assert seen == {1, 2, 3, 4, 5}
         p.send_signal(signal.SIGTERM)
-        assert p.wait(10) == 0
+        assert p.wait(10) == 130  # stopped by a signal (the CLI skeleton's exit codes)
     finally:
         _kill(p)
         for c in clients + [gcs]:
@@ -112,7 +112,7 @@ def test_instances_beyond_ten_keep_14540_plus_i_and_drop_a_colliding_gcs_link():
     cfgs = _configs("--count", "12", "--gcs-port", "14450")
     assert all(c.links()[1].remote == ("127.0.0.1", 14450) for c in cfgs)
     assert [c.links()[1].local[1] for c in cfgs] == [18570 + i for i in range(12)]
-    with pytest.raises(ValueError, match="collides"):
+    with pytest.raises(ValueError, match="--gcs-port 14550 is instance 10's --api-port-base port: move it with"):
         _configs("--count", "12", "--gcs-port", "14550")
     cfgs = _configs("--count", "3", "--instance", "4")
     assert [c.instance for c in cfgs] == [4, 5, 6] and cfgs[0].links()[0].local == ("127.0.0.1", 14584)
@@ -137,7 +137,7 @@ def test_cli_stops_cleanly_on_sigint():
     try:
         c.expect("HEARTBEAT", 10.0)
         p.send_signal(signal.SIGINT)
-        assert p.wait(10) == 0
+        assert p.wait(10) == 130
         assert "Traceback" not in p.stderr.read()
     finally:
         _kill(p)

@@ -197,7 +197,7 @@ def test_usv_command_publishes_and_stops_on_sigterm() -> None:
             pos, _, _ = sc.usvs[k].path.state(s.t_s[k])
             np.testing.assert_allclose(s.position_enu_m[k], pos, atol=1e-9)
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0
+        assert proc.wait(timeout=10) == 130  # stopped by a signal (the CLI skeleton's exit codes)
         assert "6 USVs of paper-sinusoid" in proc.stdout.read()
     finally:
         if proc.poll() is None:
