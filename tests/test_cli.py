@@ -201,7 +201,7 @@ def test_the_readme_vocabulary_table_is_the_code_s():
     readme = (ROOT / "README.md").read_text()
     parsers = _parsers()
     for concept, option, _, commands in VOCABULARY:
-        assert f"`{option}`" in readme, option
+        assert f"| {concept} | `{option}` |" in readme, (concept, option)
         flag = option.split()[0]
         if commands == "every command":
             commands = ", ".join(COMMANDS)
