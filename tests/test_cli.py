@@ -313,3 +313,38 @@ def test_up_streams_the_gcs_link_to_14550_by_default():
     assert ap.parse_args([]).gcs_port == 14550
     assert ap.parse_args(["--no-gcs-link"]).no_gcs_link
     assert ap.parse_args(["--gcs-port", "0"]).gcs_port == 0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(150)
+def test_ctrl_c_under_a_closed_pipe_keeps_the_summary_and_figures(tmp_path):
+    """``cduuf up | tee`` and Ctrl-C: tee dies with the same signal, so the summary is printed
+    into a closed pipe. The run still stops cleanly (130), writes summary.json and the figures."""
+    out = tmp_path / "run"
+    r, w = os.pipe()
+    os.close(r)
+    p = subprocess.Popen(PY + ["up", "--out", str(out), "--api-port-base", "30060", "--api-local-base", "30070",
+                               "--zenoh-port", "30079", "--gcs-port", "0", "--fleet", "t30closedpipe", "--no-record"],
+                         stdout=w, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    os.close(w)
+    try:
+        seen = ""
+        deadline = time.monotonic() + 90
+        assert p.stderr is not None
+        while time.monotonic() < deadline and "| assignment {" not in seen:  # a progress line: flying
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen += line
+        assert "| assignment {" in seen, seen
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        _kill(p)
+    err = seen + err
+    assert p.returncode == 130, err[-2000:]
+    assert "BrokenPipe" not in err and "Traceback" not in err, err[-2000:]
+    assert "cduuf up: stdout is closed: the rest of its output is dropped" in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["gcs"]["end_reason"] == "stopped" and s["n_ticks"] > 0
+    assert any(f.suffix == ".png" for f in out.iterdir()), sorted(f.name for f in out.iterdir())
