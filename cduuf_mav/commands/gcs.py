@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_link_arguments(ap)
     g = ap.add_argument_group("vehicles")
     g.add_argument("--host", default="127.0.0.1", help="local address to listen on for the UAVs (default 127.0.0.1)")
-    g.add_argument("--api-port-base", type=port, default=14540, help="UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
+    g.add_argument("--api-port-base", type=port, default=14540, metavar="PORT",
+                   help="this ground station's UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
     g.add_argument("--connect-timeout", type=positive, default=20.0, metavar="S", help="wait for every UAV this long (default 20 s)")
     g.add_argument("--usv-wait", type=positive, default=20.0, metavar="S", help="wait for every USV this long (default 20 s)")
     r = ap.add_argument_group("rules (docs/gcs.md)")
