@@ -3,7 +3,7 @@ all served by one selector loop in one thread (:class:`ProxyLoop`), impaired by 
 ``cduuf_mav.faults.model``.
 
 MAVLink, UAV i (:class:`UdpLink`): the emulator sends to the proxy's *emulator side* socket (its
-``--api-remote-base`` is the proxy's port base); the proxy forwards from its *ground-station side*
+``--api-port-base`` is the proxy's port base); the proxy forwards from its *ground-station side*
 socket (an ephemeral loopback port) to the ground station's port, so the ground station learns
 the proxy's address as the vehicle's (pymavlink and MAVSDK links answer to the address the
 heartbeat came from) and its replies come back to the proxy, which sends them on from the
