@@ -121,7 +121,10 @@ def test_replay_stops_cleanly_on_ctrl_c_and_keeps_what_it_replayed(recording: Pa
             "--speed", "0.5"]
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        time.sleep(3.0)
+        assert p.stderr is not None
+        first = p.stderr.readline()  # said at the first tick (start-up takes seconds under load)
+        assert first.startswith("cduuf replay: replaying"), first
+        time.sleep(1.0)  # a few ticks at half speed
         p.send_signal(signal.SIGINT)
         stdout, stderr = p.communicate(timeout=20)
     finally:

@@ -154,10 +154,20 @@ def _main(args: argparse.Namespace, interrupted: StopRequest) -> int:
     from cduuf_mav.replay.tlog_source import MappingError
 
     speed = None if args.as_fast_as_possible else args.speed
+    started: list[bool] = []
+
+    def stop_polled() -> bool:
+        """The replay's stop poll (before every tick): says once on stderr that ticking began."""
+        if not started:
+            started.append(True)
+            print("cduuf replay: replaying (Ctrl-C or SIGTERM stops and writes what was replayed)", file=sys.stderr,
+                  flush=True)
+        return interrupted.is_set()
+
     try:
         overrides = parse_set(args.sets)
         run = run_replay(args.recording, config_path=args.config, overrides=overrides, mapping_path=args.mapping,
-                         tick_hz=args.tick_hz, speed=speed, setpoint_tol_mps2=args.tol, stop=interrupted.is_set,
+                         tick_hz=args.tick_hz, speed=speed, setpoint_tol_mps2=args.tol, stop=stop_polled,
                          jobs=args.jobs, warmup_ticks=args.warmup)
     except ConfigError as exc:
         hint = "" if args.config else " (the recording's configuration does not load in this version: pass --config FILE)"
