@@ -25,7 +25,12 @@ emulators obey only the ground station (system 245, component 190, from its own 
 MAVSDK link cannot sign: ``--link mavsdk`` needs ``--no-signing``. The emulators' refused
 frames (``sitl_stats.json``) and the ground station's go into summary.json (``security``).
 
-``--faults FILE`` (docs/faults.md) puts the fault-injection proxies (``cduuf faults``) between
+Every UAV's GCS link streams to UDP ``--gcs-port`` (14550, as PX4 SITL), where QGroundControl
+or MAVProxy listen, from an ephemeral port (the emulators never bind the GCS port: two runs at
+once do not clash); ``--no-gcs-link`` turns it off. Under signing a GCS needs the key to be
+answered (docs/security.md).
+
+``--faults PROFILE`` (docs/faults.md) puts the fault-injection proxies (``cduuf faults``) between
 the processes (every UAV's MAVLink link, the USVs' Zenoh connection) and applies the profile's
 process faults (stop, kill, restart at a mission time); their counters go to ``faults.json``.
 """
@@ -64,9 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=None, help="seed of the UAV starts (default: the scenario's)")
     add_link_arguments(ap)
     p = ap.add_argument_group("ports (loopback)")
-    p.add_argument("--api-port-base", type=port, default=14540,
+    p.add_argument("--api-port-base", type=port, default=14540, metavar="PORT",
                    help="the ground station's UDP port of UAV 1; UAV i uses base + i - 1 (default 14540)")
-    p.add_argument("--api-local-base", type=port, default=14580,
+    p.add_argument("--api-local-base", type=port, default=14580, metavar="PORT",
                    help="the emulator's UDP port of UAV 1; UAV i uses base + i - 1 (default 14580)")
     gp = p.add_argument("--gcs-port", type=port_or_zero, default=DEFAULT_GCS_PORT, metavar="PORT",
                         help=f"every UAV's GCS link streams to this UDP port, as PX4 SITL does, for QGroundControl or "
@@ -74,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                              f"0: off)")
     deprecated(p, "--qgc-port", gp)
     p.add_argument("--no-gcs-link", action="store_true", help="no GCS link (the same as --gcs-port 0)")
-    p.add_argument("--zenoh-port", type=port, default=7447,
+    p.add_argument("--zenoh-port", type=port, default=7447, metavar="PORT",
                    help="loopback port the ground station's Zenoh listens on, TCP and/or UDP (--zenoh-transport; default 7447)")
     # --- Zenoh transport (issue 12 part 3, docs/zenoh.md *Transport and QoS*) ---
     p.add_argument("--zenoh-transport", choices=LOOPBACK_TRANSPORTS, default="tcp+udp",
