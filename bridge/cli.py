@@ -40,7 +40,7 @@ def parse_features(text: str) -> dict[str, float]:
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser(
         "cduuf bridge",
-        "Publish a real USV's MAVLink telemetry (ArduPilot Rover / PX4 boat: GLOBAL_POSITION_INT, "
+        "Publish a real USV's MAVLink telemetry (ArduPilot Rover / PX4 boat: GLOBAL_POSITION_INT,\n"
         "LOCAL_POSITION_NED, BATTERY_STATUS) as its USV state on cduuf/<fleet>/usv/<id>/state.",
     )
     p.add_argument("--mavlink", required=True, metavar="URL", help="pymavlink URL, e.g. udpin:0.0.0.0:14550, tcp:10.0.0.5:5760, /dev/ttyUSB0,57600")

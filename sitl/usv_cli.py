@@ -18,9 +18,9 @@ from cduuf_mav.zenoh_config import ZenohConfigError, add_zenoh_arguments, open_s
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser(
         "cduuf usv",
-        "Run a scenario's USVs: each follows its path and publishes its state and landing "
-        "features on cduuf/<fleet>/usv/<id>/state (JSON, schema cduuf.usv_state.v1); scripted events "
-        "(feature changes, silent, resume) apply at their time.",
+        "Run a scenario's USVs: each follows its path and publishes its state and landing\n"
+        "features on cduuf/<fleet>/usv/<id>/state (JSON, schema cduuf.usv_state.v1); scripted\n"
+        "events (feature changes, silent, resume) apply at their time.",
     )
     add_scenario(p, required=True)
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name in the key space (default: %(default)s)")

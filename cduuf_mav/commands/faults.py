@@ -1,6 +1,6 @@
 """``cduuf faults``: the fault-injection proxies of a run, in a process of their own.
 
-``cduuf up --faults FILE`` starts it before the emulators. One selector loop (one thread) serves:
+``cduuf up --faults PROFILE`` starts it before the emulators. One selector loop (one thread) serves:
 
 - per UAV i (1-based) a UDP proxy: the emulator sends to ``--listen-base`` + i - 1 (its
   ``--api-port-base``), the proxy forwards from an ephemeral loopback port to the ground
