@@ -53,8 +53,12 @@ def make_netns(name: str) -> None:
 
 
 def run_suite(py: Path, repo: Path, junit: Path, netns: str | None) -> tuple[int, float]:
-    """One ``python -m pytest -q`` in ``repo``; returns (exit code, wall s)."""
-    argv = [str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--junitxml={junit}"]
+    """One ``python -m pytest -q`` in ``repo``; returns (exit code, wall s). Its temporary
+    folders go under ``junit``'s folder (``--basetemp``): pytest's default, /tmp/pytest-of-<user>,
+    keeps only the newest three sessions' folders, so another suite running beside this one (a
+    second stream, another clone) would delete this one's ``tmp_path`` folders mid-run."""
+    base = junit.with_suffix(".tmp")
+    argv = [str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--junitxml={junit}", f"--basetemp={base}"]
     if netns:
         argv = ["ip", "netns", "exec", netns, *argv]
     t0 = time.monotonic()
