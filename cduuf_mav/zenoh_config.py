@@ -105,6 +105,9 @@ class ZenohOptions:
     listen: tuple[str, ...] | None = None
     multicast_scouting: bool = False
     overrides: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    auth_file: str | None = None
+    """A credentials file (``cduuf_mav.zenoh_auth``: user/password authentication and access
+    control), read when the configuration is built; None: no authentication."""
 
     @classmethod
     def loopback(cls, port: int, *, listen: bool = True, extra_connect: Sequence[int] = ()) -> ZenohOptions:
@@ -186,12 +189,20 @@ def build_config(opts: ZenohOptions | None = None) -> zenoh.Config:
     # started before the one it connects to is linked about a second after that one appears.
     settings.append(("connect/retry", CONNECT_RETRY_JSON5))
     settings.extend(TRANSPORT_SETTINGS)
+    if opts.auth_file is not None:
+        from cduuf_mav.zenoh_auth import ZenohAuthError, auth_settings, load_auth
+
+        try:
+            settings.extend(auth_settings(load_auth(opts.auth_file)))
+        except ZenohAuthError as exc:
+            raise ZenohConfigError(str(exc)) from exc
     settings.extend(opts.overrides)
     for key, value in settings:
         try:
             conf.insert_json5(key, value)
         except Exception as exc:  # zenoh raises ZError with the json5 parse/schema message
-            raise ZenohConfigError(f"bad Zenoh setting {key}:{value}: {exc}") from exc
+            shown = value if key != "transport/auth/usrpwd" else "(credentials)"  # never print a password
+            raise ZenohConfigError(f"bad Zenoh setting {key}:{shown}: {exc}") from exc
     return conf
 
 
@@ -232,6 +243,13 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY:JSON5",
         help="any Zenoh config setting, e.g. 'transport/shared_memory/enabled:false'; repeatable",
     )
+    g.add_argument(
+        "--zenoh-auth",
+        metavar="FILE",
+        default=None,
+        help="Zenoh credentials file (mode 0600; cduuf keys zenoh DIR makes a set): user/password "
+        "authentication, and the access control when the file has one (docs/security.md)",
+    )
 
 
 def parse_cfg_items(items: Sequence[str] | None) -> tuple[tuple[str, str], ...]:
@@ -252,12 +270,21 @@ def options_from_args(ns: argparse.Namespace) -> ZenohOptions:
     listen = tuple(ns.zenoh_listen) if ns.zenoh_listen else None
     for ep in (*(connect or ()), *(listen or ())):
         _check_endpoint(ep)
+    auth_file = getattr(ns, "zenoh_auth", None)
+    if auth_file is not None:  # refuse a bad credentials file at start-up, with its reason
+        from cduuf_mav.zenoh_auth import ZenohAuthError, load_auth
+
+        try:
+            load_auth(auth_file)
+        except ZenohAuthError as exc:
+            raise ZenohConfigError(str(exc)) from exc
     return ZenohOptions(
         mode=ns.zenoh_mode,
         connect=connect,
         listen=listen,
         multicast_scouting=bool(ns.zenoh_multicast),
         overrides=parse_cfg_items(ns.zenoh_cfg),
+        auth_file=auth_file,
     )
 
 
@@ -272,4 +299,6 @@ def options_to_argv(opts: ZenohOptions) -> list[str]:
         argv.append("--zenoh-multicast")
     for key, value in opts.overrides:
         argv += ["--zenoh-cfg", f"{key}:{value}"]
+    if opts.auth_file is not None:  # the path, never the credentials
+        argv += ["--zenoh-auth", str(opts.auth_file)]
     return argv

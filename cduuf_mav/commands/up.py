@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--no-signing", action="store_true",
                     help="fly unsigned (default: MAVLink 2 signing with a per-run key); needed for --link mavsdk, "
                          "which cannot sign")
+    sg.add_argument("--no-zenoh-auth", action="store_true",
+                    help="run Zenoh without authentication and access control (default: per-run credentials, "
+                         "the ground station accepting only the run's USV emulators' USV states)")
     f = ap.add_argument_group("fault injection (docs/faults.md)")
     f.add_argument("--faults", default=None, metavar="NAME|FILE",
                    help="fault profile (TOML file, or a packaged name such as loss20-delay50): proxies on every "
@@ -203,6 +206,9 @@ FAULTS_JSON = "faults.json"
 SITL_STATS = "sitl_stats.json"
 PRIVATE_DIR = "private"
 KEY_FILE = "signing.key"
+ZENOH_DIR = "zenoh"
+"""``<run folder>/private/zenoh/``: the run's Zenoh credentials (``gcs.json``, ``usvs.json``,
+``viewer.json``, ``dictionary.txt``; cduuf_mav.zenoh_auth)."""
 GCS_SYSID, GCS_COMPID = 245, 190
 """The ground station's MAVLink identity (``PymavlinkLink``'s source), which the emulators obey."""
 
@@ -218,7 +224,19 @@ def make_run_key(out: Path) -> Any:
     return new_key_file(priv / KEY_FILE, force=True)
 
 
-def add_security(out: Path, key: Any, signing_requested: bool) -> str:
+def make_run_zenoh_auth(out: Path, fleet: str, usv_ids: list[int]) -> dict[str, Path]:
+    """New Zenoh credentials for this run in ``out/private/zenoh/`` (folder 0700, files 0600):
+    ``gcs`` (the dictionary and the ACL), ``usvs`` (may publish the states of ``usv_ids``) and
+    ``viewer`` (may read, for ``cduuf fleet --zenoh-auth``). Returns {user: path}."""
+    from cduuf_mav.zenoh_auth import write_credentials
+
+    priv = out / PRIVATE_DIR
+    priv.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(priv, 0o700)
+    return write_credentials(priv / ZENOH_DIR, fleet, gcs=("gcs",), usv={"usvs": usv_ids}, viewer=("viewer",))
+
+
+def add_security(out: Path, key: Any, signing_requested: bool, zenoh_auth: bool = False) -> str:
     """summary.json's ``security``: signing, binding, the frames refused by the emulators
     (``sitl_stats.json``) and by the ground station's links, by reason. Returns one line."""
     from cduuf_mav.results import write_summary_json
@@ -246,7 +264,8 @@ def add_security(out: Path, key: Any, signing_requested: bool) -> str:
            "requested": signing_requested,
            "binding": {"gcs_sysid": GCS_SYSID, "gcs_compid": GCS_COMPID, "gcs_address": "remote"},
            "emulators": emu if emus is not None else None, "emulators_refused": emu_refused,
-           "gcs": gcs, "gcs_refused": gcs_refused}
+           "gcs": gcs, "gcs_refused": gcs_refused,
+           "zenoh": {"auth": "usrpwd+acl", "credentials": f"{PRIVATE_DIR}/{ZENOH_DIR}"} if zenoh_auth else None}
     summ["security"] = sec
     write_summary_json(out / "summary.json", summ)
 
@@ -256,6 +275,7 @@ def add_security(out: Path, key: Any, signing_requested: bool) -> str:
         return ", ".join(f"{k} {v}" for k, v in d.items() if v) or "none"
 
     mode = "unsigned" if key is None else f"MAVLink 2 signing on (key id {key.key_id})"
+    mode += "; Zenoh user/password authentication and access control on" if zenoh_auth else "; Zenoh unauthenticated"
     return (f"security: {mode}; frames refused by the emulators: {fmt(emu_refused)}; "
             f"by the ground station: {fmt(gcs_refused)}")
 
@@ -477,6 +497,7 @@ def main(argv: list[str]) -> int:
         logs.mkdir(parents=True, exist_ok=True)
         if key is None and not args.no_signing:
             key = make_run_key(out)
+        zauth = None if args.no_zenoh_auth else make_run_zenoh_auth(out, args.fleet, list(range(1, len(scenario.usvs) + 1)))
     except (OSError, ValueError) as exc:
         print(f"cduuf up: cannot create {out}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
         return 2
@@ -504,6 +525,8 @@ def main(argv: list[str]) -> int:
     if key_path is not None:  # the path, never the key: command lines are readable by every local user
         sitl_argv += ["--signing-key", key_path]
         gcs_argv += ["--signing-key", key_path]
+    if zauth is not None:  # paths only, as for the key
+        gcs_argv += ["--zenoh-auth", str(zauth["gcs"])]
     for opt, val in (("--config", args.config), ("--time-limit", args.time_limit), ("--touchdown-error", args.touchdown_error)):
         if val is not None:
             gcs_argv += [opt, str(val)]
@@ -618,9 +641,14 @@ def main(argv: list[str]) -> int:
                         _tell(faults, {"epoch_unix_s": epoch})
                         if profile is not None and profile.clock == "mission":
                             schedule = _schedule(profile, epoch)
+                    elif zauth is not None:  # only the ground station accepts links (and checks them)
+                        usv_argv += ["--zenoh-cfg", "listen/endpoints:[]"]
+                        usv_argv += [x for ep in zen_eps[1:] for x in ("--zenoh-connect", ep)]  # --zenoh-transport
                     else:
                         usv_argv += ["--zenoh-listen", "tcp/127.0.0.1:0"]
                         usv_argv += [x for ep in zen_eps[1:] for x in ("--zenoh-connect", ep)]  # --zenoh-transport
+                    if zauth is not None:
+                        usv_argv += ["--zenoh-auth", str(zauth["usvs"])]
                     usv = Child("usv", usv_argv, logs / "usv.log", cpus=emulator_cpus)
                     children.append(usv)
                     procs["usv"] = usv
@@ -681,7 +709,7 @@ def main(argv: list[str]) -> int:
         except (OSError, ValueError) as exc:  # an unreadable run folder: the run cannot be judged
             truth_line, final = f"truth: cannot judge the run ({exc})", None
         try:
-            security_text = add_security(out, key, not args.no_signing)
+            security_text = add_security(out, key, not args.no_signing, zauth is not None)
         except (OSError, ValueError) as exc:
             security_text = f"security: cannot report ({exc})"
         if status != 130:
