@@ -37,6 +37,13 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from cduuf_mav.plausibility import (
+    ConflictTracker,
+    PlausibilityLimits,
+    clock_consistent,
+    is_future,
+    jump_reason,
+)
 from cduuf_mav.usv_schema import (
     DEFAULT_FLEET,
     SchemaError,
@@ -61,7 +68,8 @@ USV_ACCEL_MAX_MPS2 = 1.0
 USV_ERROR_BOUND_M = 0.5
 """Default bound on e(a): a USV is available while its propagated state is within 0.5 m (1.0 s)."""
 
-REJECT_REASONS = ("json", "schema", "invalid", "key", "features", "unknown_id", "out_of_order", "internal")
+REJECT_REASONS = ("json", "schema", "invalid", "key", "features", "unknown_id", "future", "out_of_order", "clock",
+                  "jump", "internal")
 SampleListener = Callable[[str, bytes, float, "UsvState | None", "str | None"], None]
 """``listener(key, payload, receipt_unix_s, state_or_None, reject_reason_or_None)``, called for
 every sample (accepted or not) from the Zenoh thread; exceptions it raises are logged and dropped."""
@@ -100,10 +108,19 @@ class FleetViewSnapshot:
     error_m: np.ndarray | None = None
     error_bound_m: float = math.inf
     horizon_s: float = math.inf
+    conflict: np.ndarray | None = None
+    """Per USV: its samples conflict (two sources; cduuf_mav.plausibility): not available."""
 
     @property
     def n_usv(self) -> int:
         return len(self.usv_ids)
+
+    @property
+    def conflict_ids(self) -> tuple[int, ...]:
+        """Ids of USVs whose samples conflict (taken out of the assignment)."""
+        if self.conflict is None:
+            return ()
+        return tuple(i for i, c in zip(self.usv_ids, self.conflict) if c)
 
     @property
     def stale_ids(self) -> tuple[int, ...]:
@@ -167,6 +184,7 @@ class FleetView:
         age_basis: Literal["stamp", "receipt"] = "stamp",
         log_interval_s: float = 5.0,
         clock: Callable[[], float] = time.time,
+        plausibility: PlausibilityLimits | None = None,
     ) -> None:
         if not stale_after_s > 0:
             raise ValueError(f"stale_after_s must be > 0, got {stale_after_s}")
@@ -187,6 +205,8 @@ class FleetView:
         self.horizon_s = math.sqrt(2.0 * self.error_bound_m / self.accel_max_mps2)
         self.age_basis = age_basis
         self._clock = clock
+        self.plausibility = plausibility if plausibility is not None else PlausibilityLimits(accel_max_mps2=self.accel_max_mps2)
+        self._conflicts: dict[int, ConflictTracker] = {}
         self._lock = threading.Lock()
         self._held: dict[int, _Held] = {}
         self._counters: dict[str, int] = {"received": 0, "accepted": 0, "rejected": 0}
@@ -248,11 +268,26 @@ class FleetView:
         missing = [n for n in self.feature_names if n not in state.features]
         if missing:
             return "features", f"usv {uid} lacks features {missing}"
+        lim = self.plausibility
+        if is_future(state.stamp_unix_s, t_rx, lim.clock_skew_s):
+            return "future", f"usv {uid} stamp {state.stamp_unix_s:.3f} is {state.stamp_unix_s - t_rx:.3f} s ahead"
         with self._lock:
             held = self._held.get(uid)
-            if held is not None and state.t_s <= held.state.t_s:
-                if not self._is_stale(held, self._clock()):
-                    return "out_of_order", f"usv {uid} t_s {state.t_s} <= held {held.state.t_s}"
+            if held is not None and not self._is_stale(held, self._clock()):
+                hs = held.state
+                if state.t_s <= hs.t_s:
+                    return "out_of_order", f"usv {uid} t_s {state.t_s} <= held {hs.t_s}"
+                bad = None
+                if not clock_consistent(state.t_s, state.stamp_unix_s, hs.t_s, hs.stamp_unix_s, lim.clock_skew_s):
+                    bad = "clock", f"usv {uid}: its mission clock's epoch moved by more than {lim.clock_skew_s} s"
+                else:
+                    why = jump_reason(state.t_s - hs.t_s, hs.position_enu_m, hs.velocity_enu_mps,
+                                      state.position_enu_m, state.velocity_enu_mps, lim)
+                    if why is not None:
+                        bad = "jump", f"usv {uid}: {why} beyond its limits {state.t_s - hs.t_s:.3f} s after the held sample"
+                if bad is not None:
+                    self._conflicts.setdefault(uid, ConflictTracker(lim)).record(t_rx)
+                    return bad
             interval = math.nan
             if held is not None:
                 interval = self._learn_interval(held, t_rx - held.receipt_unix_s)
@@ -307,12 +342,18 @@ class FleetView:
         with self._lock:
             return dict(self._counters)
 
+    def conflict_episodes(self) -> dict[int, int]:
+        """Per USV id: how many times its samples conflicted (cduuf_mav.plausibility), those > 0."""
+        with self._lock:
+            return {i: c.episodes for i, c in sorted(self._conflicts.items()) if c.episodes}
+
     def snapshot(self, now_unix_s: float | None = None) -> FleetViewSnapshot:
         """The fleet now (``now_unix_s`` defaults to the clock), rows in USV-id order. Thread-safe."""
         with self._lock:
             now = self._clock() if now_unix_s is None else now_unix_s
             held = dict(self._held)
             counters = dict(self._counters)
+            conflicts = {i: c.conflicting(now) for i, c in self._conflicts.items()}
         ids = self.usv_ids if self.usv_ids is not None else tuple(sorted(held))
         n, nf = len(ids), len(self.feature_names)
         names = self.feature_names
@@ -342,7 +383,8 @@ class FleetView:
         limit = np.where(np.isnan(interval), self.stale_after_s, np.maximum(self.stale_after_s, self.stale_k * interval))
         stale = age > limit  # never heard: age inf, stale
         error = 0.5 * self.accel_max_mps2 * age * age  # never heard: inf
-        available = (error <= self.error_bound_m) & np.array(
+        conflict = np.array([conflicts.get(i, False) for i in ids], dtype=bool)
+        available = (error <= self.error_bound_m) & ~conflict & np.array(
             [st != "unavailable" and st != "unheard" for st in status], dtype=bool)
         return FleetViewSnapshot(
             now_unix_s=now,
@@ -364,6 +406,7 @@ class FleetView:
             error_m=error,
             error_bound_m=self.error_bound_m,
             horizon_s=self.horizon_s,
+            conflict=conflict,
         )
 
     # ---- lifetime ------------------------------------------------------------------------

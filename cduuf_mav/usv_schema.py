@@ -130,7 +130,9 @@ class GcsDiagnostics(_Msg, frozen=True, tag=GCS_DIAGNOSTICS_SCHEMA):
     a version change; readers ignore what they do not know): ``overdue_usvs``, USV ids whose
     newest sample is older than their rate-following stale limit (still used while within the
     bound); ``usv_error_m``, per heard USV (decimal id) the bound 0.5 a_max a^2 (m) on the error
-    of its propagated state; ``usv_error_bound_m``, the bound a USV is used within.
+    of its propagated state; ``usv_error_bound_m``, the bound a USV is used within;
+    ``conflict_usvs``, USV ids whose samples conflict (two sources; left out, so also in
+    ``stale_usvs``).
     """
 
     t_s: TimeS
@@ -151,6 +153,7 @@ class GcsDiagnostics(_Msg, frozen=True, tag=GCS_DIAGNOSTICS_SCHEMA):
     overdue_usvs: list[VehicleId] = []
     usv_error_m: dict[str, Annotated[float, msgspec.Meta(ge=0.0, le=1.0e9)]] = {}
     usv_error_bound_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e9)] | None = None
+    conflict_usvs: list[VehicleId] = []
 
 
 Message = UsvState | GcsAssignment | GcsDiagnostics

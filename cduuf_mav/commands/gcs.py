@@ -109,6 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a_max of a USV's error bound 0.5 a_max a^2 at sample age a (default 1 m/s^2)")
     r.add_argument("--usv-error-bound", type=_positive, default=0.5, metavar="M",
                    help="a USV is used while its error bound is within this (default 0.5 m: 1.0 s of silence)")
+    r.add_argument("--clock-skew", type=_positive, default=0.5, metavar="S",
+                   help="plausibility: a USV or UAV sample measured more than this ahead of our clock is refused "
+                        "(default 0.5 s; docs/security.md)")
+    r.add_argument("--usv-speed-max", type=_positive, default=float("inf"), metavar="MPS",
+                   help="plausibility: a USV sample faster than 1.5 x this + 0.5 m/s is refused (default: no bound)")
     r.add_argument("--uav-lost", type=_positive, default=0.5, metavar="S", help="a UAV sample older than this means lost (default 0.5 s)")
     r.add_argument("--lost-margin-cap", type=float, default=1.0, metavar="M",
                    help="a lost UAV's growing separation margin stops at this (default 1 m; 0 disables)")
@@ -243,6 +248,7 @@ def main(argv: list[str]) -> int:
         link=args.link, rate_hz=args.rate_hz, host=args.host, api_port_base=args.api_port_base, fleet=args.fleet,
         zenoh=zopts, time_limit_s=args.time_limit, linger_s=args.linger, usv_stale_s=args.usv_stale,
         usv_stale_k=args.usv_stale_k, usv_accel_max_mps2=args.usv_accel_max, usv_error_bound_m=args.usv_error_bound,
+        clock_skew_s=args.clock_skew, usv_speed_max_mps=args.usv_speed_max,
         stale=StaleRules(uav_lost_after_s=args.uav_lost, lost_margin_cap_m=args.lost_margin_cap),
         touchdown=TouchdownRules(args.touchdown_error, args.touchdown_speed, args.touchdown_hold),
         connect_timeout_s=args.connect_timeout, usv_wait_s=args.usv_wait,

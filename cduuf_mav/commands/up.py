@@ -266,6 +266,11 @@ def add_security(out: Path, key: Any, signing_requested: bool, zenoh_auth: bool 
            "emulators": emu if emus is not None else None, "emulators_refused": emu_refused,
            "gcs": gcs, "gcs_refused": gcs_refused,
            "zenoh": {"auth": "usrpwd+acl", "credentials": f"{PRIVATE_DIR}/{ZENOH_DIR}"} if zenoh_auth else None}
+    sec["plausibility"] = (summ.get("gcs") or {}).get("plausibility")
+    plaus = sec["plausibility"] or {}
+    implausible = {**{f"USV {k}": int(v) for k, v in (plaus.get("usv") or {}).items()},
+                   **{f"UAV {k}": sum(int(d.get(k, 0)) for d in (plaus.get("uav") or {}).values()) for k in ("future", "jump")}}
+    conflicts = ", ".join(f"USV {k} {v} time(s)" for k, v in (plaus.get("usv_conflicts") or {}).items())
     summ["security"] = sec
     write_summary_json(out / "summary.json", summ)
 
@@ -277,7 +282,8 @@ def add_security(out: Path, key: Any, signing_requested: bool, zenoh_auth: bool 
     mode = "unsigned" if key is None else f"MAVLink 2 signing on (key id {key.key_id})"
     mode += "; Zenoh user/password authentication and access control on" if zenoh_auth else "; Zenoh unauthenticated"
     return (f"security: {mode}; frames refused by the emulators: {fmt(emu_refused)}; "
-            f"by the ground station: {fmt(gcs_refused)}")
+            f"by the ground station: {fmt(gcs_refused)}; implausible samples refused: {fmt(implausible)}"
+            + (f"; conflicting USV samples: {conflicts}" if conflicts else ""))
 
 
 def _read_ready(child: Child, timeout_s: float) -> dict[str, Any] | None:

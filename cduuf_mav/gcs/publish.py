@@ -65,6 +65,7 @@ class GcsPublisher:
             overdue: list[int] = []
             errors: dict[str, float] = {}
             bound = None
+            conflict = [] if fleet is None else [int(j) for j in fleet.conflict_ids]
             if fleet is not None and fleet.error_m is not None:
                 overdue = [int(j) for j, st, heard in zip(fleet.usv_ids, fleet.stale, fleet.status) if st and heard != "unheard"]
                 errors = {str(j): round(min(float(e), 1.0e9), 4) for j, e in zip(fleet.usv_ids, fleet.error_m)
@@ -83,7 +84,7 @@ class GcsPublisher:
                 objective=None if d.objective is None or not abs(d.objective) < 1e300 else float(d.objective),
                 stale_usvs=[int(j) for j in stale_usvs], lost_uavs=[int(i) for i in lost_uavs],
                 rejected_samples=dict(rejected), message=str(d.message)[:1024],
-                overdue_usvs=overdue, usv_error_m=errors, usv_error_bound_m=bound,
+                overdue_usvs=overdue, usv_error_m=errors, usv_error_bound_m=bound, conflict_usvs=conflict,
             )
             self._assign.put(encode_unchecked(a))
             self._diag.put(encode_unchecked(g))

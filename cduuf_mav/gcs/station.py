@@ -98,6 +98,10 @@ class GcsSettings:
     usv_accel_max_mps2: float = 1.0
     usv_error_bound_m: float = 0.5
     """A USV is used while 0.5 ``usv_accel_max_mps2`` a^2 <= this, a its newest sample's age (docs/zenoh.md)."""
+    clock_skew_s: float = 0.5
+    """Plausibility: USV and UAV samples measured more than this ahead of our clock are refused."""
+    usv_speed_max_mps: float = math.inf
+    """Plausibility: a USV's speed bound (with ``usv_accel_max_mps2``, the jump rule's limits)."""
     stale: StaleRules = field(default_factory=StaleRules)
     touchdown: TouchdownRules = field(default_factory=TouchdownRules)
     connect_timeout_s: float = 20.0
@@ -202,6 +206,9 @@ class RunOutcome:
     security: dict[int, dict[str, int]] = field(default_factory=dict)
     """per UAV id: frames its link refused (binding, signature; ``security_counters``) and
     accepted signed, up to the end of the mission (landing commands included)."""
+    plausibility: dict[str, Any] = field(default_factory=dict)
+    """the inputs refused as implausible (cduuf_mav.plausibility): ``usv`` the fleet view's
+    ``rejected_<reason>`` counts, ``usv_conflicts`` {usv id: episodes}, ``uav`` {uav id: counts}."""
 
 
 @dataclass
@@ -380,7 +387,7 @@ class GroundStation:
         self.fleet_view = FleetView(
             self.session, s.fleet, usv_ids=self.usv_ids, feature_names=self.scenario.feature_names,
             stale_after_s=s.usv_stale_s, stale_k=s.usv_stale_k, accel_max_mps2=s.usv_accel_max_mps2,
-            error_bound_m=s.usv_error_bound_m,
+            error_bound_m=s.usv_error_bound_m, plausibility=usv_plausibility(s),
         )
         hook = None
         if self.recorder is not None:
@@ -484,6 +491,7 @@ class GroundStation:
             else:
                 src["CDUUF_ACC_MAX"] = (float(self.uav_limits[i]), "scenario")
             ln.accel_limit_mps2 = float(self.uav_limits[i])
+            ln.clock_skew_s = self.settings.clock_skew_s
             self.param_sources[ln.uav_id] = src
         if missing and self.settings.require_vehicle_features:
             raise GcsError("landing features not readable from the vehicles (no scenario to fall back on): " + ", ".join(missing))
@@ -757,7 +765,8 @@ class GroundStation:
                    touchdowns={str(u): {"usv": t.usv_id, "t_s": t.t_s} for u, t in detector.down.items()})
         return RunOutcome(reason, dict(detector.down), recorder, timings, min_dist, self.param_sources,
                           fallback_counts, sorted(lost_ever), len(timings), vehicle_rows,
-                          0 if hub is None else hub.stall_pumps, margin_scale, retakes, self.security_report())
+                          0 if hub is None else hub.stall_pumps, margin_scale, retakes, self.security_report(),
+                          plausibility_report(self.fleet_view, self.links))
 
     def security_report(self) -> dict[int, dict[str, int]]:
         """Per UAV id: its link's refused and accepted frames (pymavlink links; {} otherwise)."""
@@ -913,6 +922,21 @@ def write_vehicles_csv(path: Path, uav_ids: Sequence[int],
     return Path(path)
 
 
+def usv_plausibility(s: GcsSettings) -> Any:
+    """The fleet view's plausibility limits from the settings (cduuf_mav.plausibility)."""
+    from cduuf_mav.plausibility import PlausibilityLimits
+
+    return PlausibilityLimits(accel_max_mps2=s.usv_accel_max_mps2, speed_max_mps=s.usv_speed_max_mps,
+                              clock_skew_s=s.clock_skew_s)
+
+
+def plausibility_report(fleet_view: Any, links: Sequence[VehicleLink]) -> dict[str, Any]:
+    """:attr:`RunOutcome.plausibility` from the fleet view and the UAV links."""
+    from cduuf_mav.gcs.plausibility_report import report
+
+    return report(fleet_view, links)
+
+
 def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence[int]) -> dict[str, Any]:
     """The ground-station facts added to summary.json beside :func:`cduuf_mav.results.summarize`."""
     tds = outcome.touchdowns
@@ -943,6 +967,7 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "stall_pumps": outcome.stall_pumps,
             "signing": None if settings.signing_key is None else {"key_id": settings.signing_key.key_id},
             "security": {str(u): c for u, c in sorted(outcome.security.items())},
+            "plausibility": outcome.plausibility,
             "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
                                 "hold_s": settings.touchdown.hold_s},
         }

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cduuf_mav.plausibility import CLOCK_SKEW_S, PlausibilityLimits, is_future, jump_reason
+
 HOLD_GAIN_PER_S = 1.0
 """Hold setpoint: a = -HOLD_GAIN_PER_S * v (ENU, per axis clipped to the limit): brakes to a stop."""
 
@@ -33,6 +35,16 @@ DEFAULT_STREAM_PERIOD_S = 0.05
 
 LINK_LOST_AFTER_S = 1.5
 """A link is alive while a heartbeat or a state sample arrived within this many seconds."""
+
+UAV_PLAUSIBILITY_MARGIN = 1.0
+"""Relative margin on a UAV's acceleration limit in the jump rule (gusts, free fall when
+disarmed: g < 2 xi for xi >= 5 m/s^2)."""
+UAV_POSITION_MARGIN_M = 1.0
+UAV_VELOCITY_MARGIN_MPS = 5.0
+"""Absolute margins of the UAV jump rule: the surface stops a descent at once (vz to 0)."""
+REANCHOR_AFTER_S = 0.5
+"""A sample arriving this long after the held one is taken whatever the jump rule says (a
+restarted autopilot; an anchor that was itself wrong stops being refreshed)."""
 
 
 class LinkError(RuntimeError):
@@ -99,6 +111,10 @@ class VehicleLink(abc.ABC):
         self._sample: UavSample | None = None
         self._samples_received = 0
         self._arrival_interval_s = math.nan
+        self.clock_skew_s = CLOCK_SKEW_S
+        """Plausibility: a sample measured more than this ahead of the wall clock is refused (s)."""
+        self._plausibility: PlausibilityLimits | None = None
+        self._implausible: dict[str, int] = {"future": 0, "jump": 0}
 
     # ---- lifecycle -----------------------------------------------------------------------
     @abc.abstractmethod
@@ -129,10 +145,47 @@ class VehicleLink(abc.ABC):
         """Smoothed interval between state samples' arrivals (s; nan before two samples)."""
         return self._arrival_interval_s
 
+    @property
+    def plausibility(self) -> PlausibilityLimits:
+        """The jump and future rules' limits, from ``accel_limit_mps2`` (which the ground station
+        sets once it has read the vehicle's parameters)."""
+        lim = self._plausibility
+        a = max(float(self.accel_limit_mps2), 1e-3)
+        if lim is None or lim.accel_max_mps2 != a or lim.clock_skew_s != self.clock_skew_s:
+            lim = self._plausibility = PlausibilityLimits(
+                accel_max_mps2=a, margin=UAV_PLAUSIBILITY_MARGIN, clock_skew_s=self.clock_skew_s,
+                position_margin_m=UAV_POSITION_MARGIN_M, velocity_margin_mps=UAV_VELOCITY_MARGIN_MPS)
+        return lim
+
+    def implausible_counters(self) -> dict[str, int]:
+        """State samples refused as implausible (cduuf_mav.plausibility): ``future`` (measured
+        beyond the clock skew ahead of now, or a boot clock running ahead of the wall clock)
+        and ``jump`` (position or velocity beyond the UAV's limits since the held sample)."""
+        with self._lock:
+            return dict(self._implausible)
+
+    def _refuse_implausible(self, reason: str) -> None:
+        with self._lock:
+            self._implausible[reason] = self._implausible.get(reason, 0) + 1
+            self._samples_received += 1
+
     def _offer_sample(self, sample: UavSample) -> None:
-        """Keep ``sample`` if it is newer (by measurement time) than the one held."""
+        """Keep ``sample`` if it is newer (by measurement time) than the one held and plausible:
+        not in the future beyond the clock skew, and reachable from the held one within the
+        UAV's limits (unless the held one arrived over ``REANCHOR_AFTER_S`` before)."""
+        lim = self.plausibility
+        if is_future(sample.t_meas_unix_s, time.time(), lim.clock_skew_s):
+            self._refuse_implausible("future")
+            return
         with self._lock:
             cur = self._sample
+            if (cur is not None and sample.t_meas_unix_s >= cur.t_meas_unix_s
+                    and sample.t_recv_mono_s - cur.t_recv_mono_s <= REANCHOR_AFTER_S
+                    and jump_reason(sample.t_meas_unix_s - cur.t_meas_unix_s, cur.position_enu_m, cur.velocity_enu_mps,
+                                    sample.position_enu_m, sample.velocity_enu_mps, lim) is not None):
+                self._implausible["jump"] += 1
+                self._samples_received += 1
+                return
             if cur is None or sample.t_meas_unix_s >= cur.t_meas_unix_s:
                 if cur is not None:
                     dt = sample.t_recv_mono_s - cur.t_recv_mono_s

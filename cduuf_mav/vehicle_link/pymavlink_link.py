@@ -310,6 +310,7 @@ class PymavlinkLink(VehicleLink):
         self._next_sync = 0.0
         self._kernel_stamps = False
         self._last_boot_ms = -1
+        self._last_boot_unix_s = 0.0
         self._setpoint: np.ndarray | tuple[float, ...] | None = None  # caller's last accel (ENU); None = hold
         self._setpoint_mono_s = -math.inf
         self._last_send_mono_s = -math.inf
@@ -550,7 +551,14 @@ class PymavlinkLink(VehicleLink):
                 continue
 
     def _local_position(self, boot_ms: int, ned: Sequence[float], t_mono: float, t_unix: float) -> None:
-        """A LOCAL_POSITION_NED of our vehicle: the boot clock mapped to the wall clock, ENU sample."""
+        """A LOCAL_POSITION_NED of our vehicle: the boot clock mapped to the wall clock, ENU sample.
+        A boot clock that ran ahead of the wall clock since the previous sample by more than the
+        clock skew is refused (``future``): it would move the clock mapping for every later sample."""
+        if 0 <= self._last_boot_ms <= boot_ms and \
+                (boot_ms - self._last_boot_ms) / 1000.0 > t_unix - self._last_boot_unix_s + self.plausibility.clock_skew_s:
+            self._refuse_implausible("future")
+            return
+        self._last_boot_unix_s = t_unix
         if boot_ms < self._last_boot_ms:
             self._offset_s = math.inf  # autopilot rebooted
             self._sync.clear()
