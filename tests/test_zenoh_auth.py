@@ -298,3 +298,76 @@ def test_future_stamped_usv_sample_with_valid_credentials_against_cduuf_up(tmp_p
         if f.is_file() and "private" not in f.parts:
             data = f.read_bytes()
             assert not any(pw.encode() in data for pw in secrets_), f
+
+
+# ---- across hosts: a router with TLS, user/password and the access control ---------------------
+ROUTER_PORT = 28070
+
+
+def _openssl_ca_and_router_cert(d: Path) -> None:
+    """A throw-away CA and a router certificate for localhost / 127.0.0.1 (as docs/zenoh.md makes them)."""
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60, cwd=d)
+
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    run("req", "-x509", *ec, "-days", "30", "-subj", "/CN=cduuf-fleet-ca", "-keyout", "ca.key", "-out", "ca.pem")
+    run("req", *ec, "-subj", "/CN=router", "-keyout", "router.key", "-out", "router.csr")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-days", "30",
+        "-extfile", "ext.cnf", "-out", "router.pem")
+
+
+def test_a_tls_router_authenticates_encrypts_and_enforces_the_acl(tmp_path):
+    """docs/zenoh.md's two-host set-up on loopback: a router listening on tls/ with the
+    credentials of ``cduuf keys zenoh --router`` (dictionary + ACL), the ground station and the
+    USVs its clients. USV 1's identity reaches the ground station on its own key only; the
+    viewer, no credentials, and a client that does not trust the router's CA reach nothing."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make the test's certificates")
+    _openssl_ca_and_router_cert(tmp_path)
+    made = write_credentials(tmp_path / "z", "two", gcs=("gcs",), usv={"usv-1": [1], "usv-2": [2]}, viewer=("viewer",),
+                             router=True)
+    ep = f"tls/localhost:{ROUTER_PORT}"
+    srv = (("transport/link/tls/listen_certificate", json.dumps(str(tmp_path / "router.pem"))),
+           ("transport/link/tls/listen_private_key", json.dumps(str(tmp_path / "router.key"))))
+    ca = (("transport/link/tls/root_ca_certificate", json.dumps(str(tmp_path / "ca.pem"))),)
+    router = open_session(ZenohOptions(mode="router", listen=(f"tls/127.0.0.1:{ROUTER_PORT}",), connect=(), overrides=srv,
+                                       auth_file=str(made["router"])))
+    gcs = open_session(ZenohOptions(mode="client", connect=(ep,), overrides=ca, auth_file=str(made["gcs"])))
+    view = FleetView(gcs, "two", usv_ids=[1, 2])
+    opened = []
+
+    def client(auth: Path | None, trust: bool = True):
+        try:
+            s = open_session(ZenohOptions(mode="client", connect=(ep,), overrides=ca if trust else (),
+                                          auth_file=None if auth is None else str(auth)))
+        except ZenohConfigError:
+            return None
+        opened.append(s)
+        return s
+
+    try:
+        assert client(None) is None  # a client's open fails when it cannot connect
+        assert client(made["usv-2"], trust=False) is None
+        v = client(made["viewer"])
+        u1 = client(made["usv-1"])
+        assert v is not None and u1 is not None
+        k = 0
+        while view.counters()["accepted"] < 5 and k < 300:
+            t = 0.02 * k
+            u1.put(usv_state_key("two", 1), _state(1, t))
+            u1.put(usv_state_key("two", 2), _state(2, t, x=6.0))  # not usv-1's to publish
+            v.put(usv_state_key("two", 2), _state(2, t, x=6.0))
+            k += 1
+            time.sleep(0.02)
+        c = view.counters()
+        assert c["accepted"] >= 5 and c["rejected"] == 0, c
+        assert view.latest(2) is None and view.latest(1) is not None
+    finally:
+        view.close()
+        for s in opened:
+            s.close()
+        gcs.close()
+        router.close()

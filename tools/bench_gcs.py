@@ -39,7 +39,8 @@ off by default; needs root or CAP_SYS_NICE).
     python tools/bench_gcs.py --replay-ticks        # plus the controller re-timed in-process on the same ticks
     python tools/bench_gcs.py --signing both        # unsigned, then MAVLink 2 signed, in one run: the difference
 
-``--signing on`` flies with MAVLink 2 signing (a fresh key; the emulators sign and check as
+``--signing on`` flies with MAVLink 2 signing and Zenoh authentication (``--no-zenoh-auth``:
+signing only) (a fresh key and fresh Zenoh credentials; the emulators sign and check as
 PX4 with signing on and obey only the ground station, as ``cduuf up`` runs them); ``both``
 runs unsigned first and signed second, prints each, then the difference of every figure, and
 the per-call costs of the hot path's encoder and decoder with and without signing
@@ -94,7 +95,7 @@ def _stop(p: subprocess.Popen) -> None:
 def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: float | None, record: bool = False,
         align: bool = True, switch_interval_s: float = 0.0005, replay_ticks: bool = False,
         prewarm_gap_s: float | None = None, prewarm: bool = True, tick_trigger: str = "telemetry", replay_gap_s: float = 0.0, rt_priority: int = 0,
-        pin: bool = True, spin: bool | None = None, signing: bool = False) -> dict:
+        pin: bool = True, spin: bool | None = None, signing: bool = False, zenoh_auth: bool = False) -> dict:
     from cduuf_mav.config import load_config
     from cduuf_mav.gcs.station import GcsSettings, GroundStation
     from cduuf_mav.scenario import load_scenario
@@ -116,11 +117,19 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
 
         key = new_key_file(logs / "signing.key")
         sec_args = ["--signing-key", str(key.path), "--gcs-sysid", "245", "--gcs-compid", "190", "--gcs-address", "remote"]
+    zen_auth = None
+    usv_auth: list[str] = ["--zenoh-listen", "tcp/127.0.0.1:0"]
+    if zenoh_auth:  # as cduuf up: per-run credentials, the ground station checking (user/password + ACL)
+        from cduuf_mav.zenoh_auth import write_credentials
+
+        made = write_credentials(logs / "zenoh", fleet, gcs=("gcs",), usv={"usvs": list(range(1, len(sc.usvs) + 1))})
+        zen_auth = str(made["gcs"])
+        usv_auth = ["--zenoh-cfg", "listen/endpoints:[]", "--zenoh-auth", str(made["usvs"])]
     sitl = _child(["sitl", "--scenario", scenario_name, "--api-remote-base", str(port), "--api-local-base", str(port + 20),
                    "--gcs-port", "0", "--log-level", "WARNING", *sec_args], logs / "sitl.log", emulator_cpus)
     usv = None
     settings = GcsSettings(link=link, rate_hz=rate_hz, api_port_base=port, fleet=fleet,
-                           zenoh=ZenohOptions(connect=(zen,), listen=(zen,)), time_limit_s=duration_s,
+                           zenoh=ZenohOptions(connect=(zen,), listen=(zen,), auth_file=zen_auth), time_limit_s=duration_s,
                            linger_s=1e9, align_to_telemetry=align,
                            switch_interval_s=switch_interval_s,
                            prewarm=prewarm, tick_trigger=tick_trigger,
@@ -145,7 +154,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
 
             station.controller.tick = keep
         usv = _child(["usv", "--scenario", scenario_name, "--fleet", fleet, "--epoch", repr(time.time()),
-                      "--zenoh-connect", zen, "--zenoh-listen", "tcp/127.0.0.1:0"], logs / "usv.log", emulator_cpus)
+                      "--zenoh-connect", zen, *usv_auth], logs / "usv.log", emulator_cpus)
         outcome = station.run()
     finally:
         station.close()
@@ -186,7 +195,7 @@ def run(scenario_name: str, rate_hz: float, link: str, port: int, duration_s: fl
         res["replay_solver"] = stats_ms(so)
         res["replay_model"] = stats_ms(np.maximum(w - so, 0.0))
     res.update({
-        "signing": signing, "security": {str(u): c for u, c in outcome.security.items()},
+        "signing": signing, "zenoh_auth": zenoh_auth, "security": {str(u): c for u, c in outcome.security.items()},
         "scenario": scenario_name, "recording": record, "prewarm_on": settings.prewarm, "tick_trigger": tick_trigger if link == "pymavlink" else "clock", "prewarm_gap_s": settings.prewarm_gap_s, "rt_priority": rt_priority, "loop_cpu": loop_cpu, "spin": station.slot_spin, "align": align, "switch_interval_s": switch_interval_s, "n_uav": len(sc.uavs), "n_usv": len(sc.usvs), "link": link, "rate_hz": rate_hz,
         "ticks": len(tm), "backend": str(getattr(station.controller, "backend_name", "?")), "end": outcome.reason,
         "jitter": stats_ms(start - sched),
@@ -322,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="poll without sleeping in the trigger's slot (auto, as the ground station: when the loop is pinned)")
     ap.add_argument("--signing", choices=("off", "on", "both"), default="off",
                     help="MAVLink 2 signing: off (default), on, or both (unsigned then signed, and the difference)")
+    ap.add_argument("--no-zenoh-auth", action="store_true",
+                    help="the signed run without Zenoh authentication (default: signed runs also authenticate Zenoh "
+                         "with user/password and the access control, as cduuf up does)")
     ap.add_argument("--pairs", type=int, default=1, metavar="N",
                     help="with --signing both: N pairs of runs, the order alternating (default 1)")
     ap.add_argument("--json", action="store_true", help="print JSON")
@@ -336,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
         res = run(args.scenario, args.rate_hz, args.link, args.port_base, args.duration, args.record, not args.no_align,
                   args.switch_interval, args.replay_ticks, args.prewarm_gap, not args.no_prewarm, args.tick_trigger,
                   args.replay_gap, args.rt_priority, pin=not args.no_pin,
-                  spin={"auto": None, "on": True, "off": False}[args.trigger_spin], signing=signing)
+                  spin={"auto": None, "on": True, "off": False}[args.trigger_spin], signing=signing,
+                  zenoh_auth=signing and not args.no_zenoh_auth)
         results.append(res)
         if not args.json:
             report(res)
@@ -360,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def report(res: dict) -> None:
     warm = f"gap {res['prewarm_gap_s'] * 1e3:g} ms" if res["prewarm_on"] else "off"
-    print(f"{'SIGNED ' if res['signing'] else ''}{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
+    print(f"{'SIGNED ' if res['signing'] else ''}{'ZENOH-AUTH ' if res.get('zenoh_auth') else ''}{res['scenario']}: {res['n_uav']} UAVs x {res['n_usv']} USVs, link {res['link']}, {res['rate_hz']:g} Hz, "
           f"backend {res['backend']}, recording {'on' if res['recording'] else 'off'}, {res['ticks']} ticks, {res['overruns']} overruns, landed {res['landed']}, "
           f"load {res['load']:.1f} on {res['cpus']} CPUs, align {'on' if res['align'] else 'off'} ({res['phase_shifts']} phase shifts), switch interval {res['switch_interval_s'] * 1e3:g} ms, prewarm {warm}, tick trigger {res['tick_trigger']}, SCHED_FIFO {res['rt_priority'] or 'off'}, "
           f"loop CPU {'not pinned' if res['loop_cpu'] is None else str(res['loop_cpu']) + ' (emulators on the others)'}"
