@@ -94,6 +94,7 @@ def jump_reason(dt_s: float, p0: Vec3, v0: Vec3, p1: Vec3, v1: Vec3,
     """Why a sample (``p1``, ``v1``) measured ``dt_s`` after the accepted (``p0``, ``v0``) is not
     reachable within ``limits``: ``"position"``, ``"velocity"`` or ``"speed"``; None when it is."""
     dt = max(0.0, float(dt_s))
+    p0, v0, p1, v1 = (x.tolist() if isinstance(x, np.ndarray) else x for x in (p0, v0, p1, v1))  # floats index faster
     a_lim = limits.accel_max_mps2 * (1.0 + limits.margin)
     v_lim = limits.speed_max_mps * (1.0 + limits.margin) + limits.velocity_margin_mps
     if _norm3(v1[0], v1[1], v1[2]) > v_lim:

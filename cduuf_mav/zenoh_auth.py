@@ -206,7 +206,9 @@ def write_credentials(directory: str | Path, fleet: str, *, gcs: Sequence[str] =
     password. The ground-station users' files carry the dictionary and the ACL (they listen);
     the others only their own user and password. With ``router``, the router checks instead:
     ``router.json`` (the dictionary and the ACL, for a cduuf process run as the router) and
-    ``zenohd.json5`` (the same as a zenohd configuration file), and the ground-station files
+    ``zenohd.json5`` (the same as a zenohd configuration file, listening on ``tls/0.0.0.0:7447``
+    with ``router.pem`` and ``router.key`` of ``directory``, which you make: docs/zenoh.md), and
+    the ground-station files
     carry only their user and password (a client of the router cannot name it, so an ACL there
     would refuse everything the router forwards). Returns {user or "router"/"zenohd": path}."""
     check_fleet(fleet)
@@ -233,10 +235,13 @@ def write_credentials(directory: str | Path, fleet: str, *, gcs: Sequence[str] =
                "acl": acl.to_json()}
         _write_private(d / "router.json", json.dumps(doc, indent=1) + "\n")
         out["router"] = d / "router.json"
-        zenohd = {"mode": "router", "listen": {"endpoints": ["tcp/0.0.0.0:7447"]},
+        here = d.absolute()
+        zenohd = {"mode": "router", "listen": {"endpoints": ["tls/0.0.0.0:7447"]},
                   "scouting": {"multicast": {"enabled": False}},
                   "transport": {"auth": {"usrpwd": {"user": "router", "password": pw["router"],
-                                                    "dictionary_file": str((d / DICTIONARY_FILE).absolute())}}},
+                                                    "dictionary_file": str(here / DICTIONARY_FILE)}},
+                                "link": {"tls": {"listen_certificate": str(here / "router.pem"),
+                                                 "listen_private_key": str(here / "router.key")}}},
                   "access_control": acl_config(acl)}
         _write_private(d / "zenohd.json5", json.dumps(zenohd, indent=1) + "\n")
         out["zenohd"] = d / "zenohd.json5"

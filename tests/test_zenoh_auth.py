@@ -117,8 +117,8 @@ def test_cduuf_keys_zenoh_and_a_zenohd_configuration(tmp_path):
 class _Pub:
     """A session publishing as ``auth`` (None: no credentials) to the ground-station session."""
 
-    def __init__(self, auth: Path | None, port: int = GCS_PORT) -> None:
-        opts = ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), listen=(),
+    def __init__(self, auth: Path | None, port: int = GCS_PORT, proto: str = "tcp") -> None:
+        opts = ZenohOptions(connect=(f"{proto}/127.0.0.1:{port}",), listen=(),
                             auth_file=None if auth is None else str(auth))
         self.session = open_session(opts)
 
@@ -148,17 +148,18 @@ def test_only_authenticated_rightful_publishers_reach_the_fleet_view(tmp_path):
     wrong = tmp_path / "wrong.json"
     wrong.write_text(json.dumps({**json.loads(made["usv-1"].read_text()), "password": "0" * 64}))
     os.chmod(wrong, 0o600)
-    gcs = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{GCS_PORT}",), connect=(), auth_file=str(made["gcs"])))
+    gcs = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{GCS_PORT}", f"udp/127.0.0.1:{GCS_PORT}"), connect=(),
+                                    auth_file=str(made["gcs"])))
     view = FleetView(gcs, "acl1", usv_ids=[1, 2])
     diags: list[bytes] = []
     sub = gcs.declare_subscriber("cduuf/acl1/gcs/*", lambda s: diags.append(s.payload.to_bytes()))
     pubs: list[_Pub] = []
     try:
-        # no credentials, and a wrong password: no session at all, nothing delivered
-        for auth in (None, wrong):
-            p = _Pub(auth)
+        # no credentials (over TCP and over UDP), and a wrong password: no session, nothing delivered
+        for auth, proto in ((None, "tcp"), (None, "udp"), (wrong, "tcp")):
+            p = _Pub(auth, proto=proto)
             pubs.append(p)
-            assert not p.connected(2.0), auth
+            assert not p.connected(2.0), (auth, proto)
             for k in range(20):
                 p.session.put(usv_state_key("acl1", 1), _state(1, 0.1 * k))
                 time.sleep(0.02)
