@@ -1,17 +1,25 @@
-"""The run's report of inputs refused as implausible (summary.json ``gcs.plausibility``)."""
+"""The ground station's plausibility wiring: the fleet view's limits from its settings, and the
+run's report of inputs refused as implausible (summary.json ``gcs.plausibility``)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from typing import Any
 
+from cduuf_mav.plausibility import PlausibilityLimits
 from cduuf_mav.vehicle_link.base import VehicleLink
 
 USV_REASONS = ("future", "clock", "jump")
 """The fleet view's reject reasons that cduuf_mav.plausibility adds."""
 
 
-def report(fleet_view: Any, links: Sequence[VehicleLink]) -> dict[str, Any]:
+def usv_plausibility(accel_max_mps2: float, speed_max_mps: float, clock_skew_s: float) -> PlausibilityLimits:
+    """The fleet view's limits: ``--usv-accel-max`` (m/s^2), ``--usv-speed-max`` (m/s) and
+    ``--clock-skew`` (s), the other margins at their defaults (cduuf_mav.plausibility)."""
+    return PlausibilityLimits(accel_max_mps2=accel_max_mps2, speed_max_mps=speed_max_mps, clock_skew_s=clock_skew_s)
+
+
+def plausibility_report(fleet_view: Any, links: Sequence[VehicleLink]) -> dict[str, Any]:
     """``usv``: the fleet view's ``future`` / ``clock`` / ``jump`` rejects; ``usv_conflicts``:
     {usv id: times its samples conflicted}; ``uav``: {uav id: {future, jump}} of each link;
     ``total``: all of them. Never raises (a view or link that cannot say gives nothing)."""

@@ -40,6 +40,7 @@ import numpy as np
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.cpu_layout import pin_current_thread, unpin_current_thread
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
+from cduuf_mav.gcs.plausibility_report import plausibility_report, usv_plausibility
 from cduuf_mav.gcs.snapshot import StaleRules, UavInput, build_snapshot, lost_margins_m, mission_epoch_unix_s
 from cduuf_mav.gcs.touchdown import Touchdown, TouchdownDetector, TouchdownRules
 from cduuf_mav.results import TrajectoryRecorder
@@ -387,7 +388,7 @@ class GroundStation:
         self.fleet_view = FleetView(
             self.session, s.fleet, usv_ids=self.usv_ids, feature_names=self.scenario.feature_names,
             stale_after_s=s.usv_stale_s, stale_k=s.usv_stale_k, accel_max_mps2=s.usv_accel_max_mps2,
-            error_bound_m=s.usv_error_bound_m, plausibility=usv_plausibility(s),
+            error_bound_m=s.usv_error_bound_m, plausibility=usv_plausibility(s.usv_accel_max_mps2, s.usv_speed_max_mps, s.clock_skew_s),
         )
         hook = None
         if self.recorder is not None:
@@ -920,21 +921,6 @@ def write_vehicles_csv(path: Path, uav_ids: Sequence[int],
         for t, ctl, m, lm in rows:
             w.writerow([repr(float(t))] + [v for c, x, y in zip(ctl, m, lm) for v in (int(bool(c)), repr(float(x)), repr(float(y)))])
     return Path(path)
-
-
-def usv_plausibility(s: GcsSettings) -> Any:
-    """The fleet view's plausibility limits from the settings (cduuf_mav.plausibility)."""
-    from cduuf_mav.plausibility import PlausibilityLimits
-
-    return PlausibilityLimits(accel_max_mps2=s.usv_accel_max_mps2, speed_max_mps=s.usv_speed_max_mps,
-                              clock_skew_s=s.clock_skew_s)
-
-
-def plausibility_report(fleet_view: Any, links: Sequence[VehicleLink]) -> dict[str, Any]:
-    """:attr:`RunOutcome.plausibility` from the fleet view and the UAV links."""
-    from cduuf_mav.gcs.plausibility_report import report
-
-    return report(fleet_view, links)
 
 
 def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence[int]) -> dict[str, Any]:
