@@ -24,6 +24,11 @@ recording; ``--signing-key FILE`` uses yours, ``--no-signing`` flies unsigned), 
 emulators obey only the ground station (system 245, component 190, from its own ports). The
 MAVSDK link cannot sign: ``--link mavsdk`` needs ``--no-signing``. The emulators' refused
 frames (``sitl_stats.json``) and the ground station's go into summary.json (``security``).
+Zenoh is authenticated by default too: per-run credentials in ``<run folder>/private/zenoh/``
+(user/password; the ground station, the only listener, checks every link and applies the access
+control: only the USV emulators' identity publishes USV states), ``--no-zenoh-auth`` to run it
+open. The samples the ground station refused as implausible (cduuf_mav.plausibility) are
+counted in summary.json (``security.plausibility``) and on the security line.
 
 ``--faults FILE`` (docs/faults.md) puts the fault-injection proxies (``cduuf faults``) between
 the processes (every UAV's MAVLink link, the USVs' Zenoh connection) and applies the profile's
