@@ -24,6 +24,11 @@ recording; ``--signing-key FILE`` uses yours, ``--no-signing`` flies unsigned), 
 emulators obey only the ground station (system 245, component 190, from its own ports). The
 MAVSDK link cannot sign: ``--link mavsdk`` needs ``--no-signing``. The emulators' refused
 frames (``sitl_stats.json``) and the ground station's go into summary.json (``security``).
+Zenoh is authenticated by default too: per-run credentials in ``<run folder>/private/zenoh/``
+(user/password; the ground station, the only listener, checks every link and applies the access
+control: only the USV emulators' identity publishes USV states), ``--no-zenoh-auth`` to run it
+open. The samples the ground station refused as implausible (cduuf_mav.plausibility) are
+counted in summary.json (``security.plausibility``) and on the security line.
 
 Every UAV's GCS link streams to UDP ``--gcs-port`` (14550, as PX4 SITL), where QGroundControl
 or MAVProxy listen, from an ephemeral port (the emulators never bind the GCS port: two runs at
@@ -99,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--no-signing", action="store_true",
                     help="fly unsigned (default: MAVLink 2 signing with a per-run key); needed for --link mavsdk, "
                          "which cannot sign")
+    sg.add_argument("--no-zenoh-auth", action="store_true",
+                    help="run Zenoh without authentication and access control (default: per-run credentials, "
+                         "the ground station accepting only the run's USV emulators' USV states)")
     f = ap.add_argument_group("fault injection (docs/faults.md)")
     f.add_argument("--faults", default=None, metavar="PROFILE",
                    help="fault profile (TOML file, or a packaged name such as loss20-delay50): proxies on every "
@@ -237,6 +245,9 @@ FAULTS_JSON = "faults.json"
 SITL_STATS = "sitl_stats.json"
 PRIVATE_DIR = "private"
 KEY_FILE = "signing.key"
+ZENOH_DIR = "zenoh"
+"""``<run folder>/private/zenoh/``: the run's Zenoh credentials (``gcs.json``, ``usvs.json``,
+``viewer.json``, ``dictionary.txt``; cduuf_mav.zenoh_auth)."""
 GCS_SYSID, GCS_COMPID = 245, 190
 """The ground station's MAVLink identity (``PymavlinkLink``'s source), which the emulators obey."""
 
@@ -252,7 +263,19 @@ def make_run_key(out: Path) -> Any:
     return new_key_file(priv / KEY_FILE, force=True)
 
 
-def add_security(out: Path, key: Any, signing_requested: bool) -> str:
+def make_run_zenoh_auth(out: Path, fleet: str, usv_ids: list[int]) -> dict[str, Path]:
+    """New Zenoh credentials for this run in ``out/private/zenoh/`` (folder 0700, files 0600):
+    ``gcs`` (the dictionary and the ACL), ``usvs`` (may publish the states of ``usv_ids``) and
+    ``viewer`` (may read, for ``cduuf fleet --zenoh-auth``). Returns {user: path}."""
+    from cduuf_mav.zenoh_auth import write_credentials
+
+    priv = out / PRIVATE_DIR
+    priv.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(priv, 0o700)
+    return write_credentials(priv / ZENOH_DIR, fleet, gcs=("gcs",), usv={"usvs": usv_ids}, viewer=("viewer",))
+
+
+def add_security(out: Path, key: Any, signing_requested: bool, zenoh_auth: bool = False) -> str:
     """summary.json's ``security``: signing, binding, the frames refused by the emulators
     (``sitl_stats.json``) and by the ground station's links, by reason. Returns one line."""
     from cduuf_mav.run_folder import write_summary_json
@@ -280,7 +303,13 @@ def add_security(out: Path, key: Any, signing_requested: bool) -> str:
            "requested": signing_requested,
            "binding": {"gcs_sysid": GCS_SYSID, "gcs_compid": GCS_COMPID, "gcs_address": "remote"},
            "emulators": emu if emus is not None else None, "emulators_refused": emu_refused,
-           "gcs": gcs, "gcs_refused": gcs_refused}
+           "gcs": gcs, "gcs_refused": gcs_refused,
+           "zenoh": {"auth": "usrpwd+acl", "credentials": f"{PRIVATE_DIR}/{ZENOH_DIR}"} if zenoh_auth else None}
+    sec["plausibility"] = (summ.get("gcs") or {}).get("plausibility")
+    plaus = sec["plausibility"] or {}
+    implausible = {**{f"USV {k}": int(v) for k, v in (plaus.get("usv") or {}).items()},
+                   **{f"UAV {k}": sum(int(d.get(k, 0)) for d in (plaus.get("uav") or {}).values()) for k in ("future", "jump")}}
+    conflicts = ", ".join(f"USV {k} {v} time(s)" for k, v in (plaus.get("usv_conflicts") or {}).items())
     summ["security"] = sec
     write_summary_json(out / "summary.json", summ)
 
@@ -290,8 +319,10 @@ def add_security(out: Path, key: Any, signing_requested: bool) -> str:
         return ", ".join(f"{k} {v}" for k, v in d.items() if v) or "none"
 
     mode = "unsigned" if key is None else f"MAVLink 2 signing on (key id {key.key_id})"
+    mode += "; Zenoh user/password authentication and access control on" if zenoh_auth else "; Zenoh unauthenticated"
     return (f"security: {mode}; frames refused by the emulators: {fmt(emu_refused)}; "
-            f"by the ground station: {fmt(gcs_refused)}")
+            f"by the ground station: {fmt(gcs_refused)}; implausible samples refused: {fmt(implausible)}"
+            + (f"; conflicting USV samples: {conflicts}" if conflicts else ""))
 
 
 def _read_ready(child: Child, timeout_s: float) -> dict[str, Any] | None:
@@ -522,6 +553,7 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
         logs.mkdir(parents=True, exist_ok=True)
         if key is None and not args.no_signing:
             key = make_run_key(out)
+        zauth = None if args.no_zenoh_auth else make_run_zenoh_auth(out, args.fleet, list(range(1, len(scenario.usvs) + 1)))
     except (OSError, ValueError) as exc:
         print(f"cduuf up: cannot create {out}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
         return 2
@@ -550,6 +582,8 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     if key_path is not None:  # the path, never the key: command lines are readable by every local user
         sitl_argv += ["--signing-key", key_path]
         gcs_argv += ["--signing-key", key_path]
+    if zauth is not None:  # paths only, as for the key
+        gcs_argv += ["--zenoh-auth", str(zauth["gcs"])]
     for opt, val in (("--config", args.config), ("--mission-time", args.mission_time_s), ("--touchdown-error", args.touchdown_error)):
         if val is not None:
             gcs_argv += [opt, str(val)]
@@ -669,9 +703,14 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
                         _tell(faults, {"epoch_unix_s": epoch})
                         if profile is not None and profile.clock == "mission":
                             schedule = _schedule(profile, epoch)
+                    elif zauth is not None:  # only the ground station accepts links (and checks them)
+                        usv_argv += ["--zenoh-cfg", "listen/endpoints:[]"]
+                        usv_argv += [x for ep in zen_eps[1:] for x in ("--zenoh-connect", ep)]  # --zenoh-transport
                     else:
                         usv_argv += ["--zenoh-listen", "tcp/127.0.0.1:0"]
                         usv_argv += [x for ep in zen_eps[1:] for x in ("--zenoh-connect", ep)]  # --zenoh-transport
+                    if zauth is not None:
+                        usv_argv += ["--zenoh-auth", str(zauth["usvs"])]
                     usv = Child("usv", usv_argv, logs / "usv.log", cpus=emulator_cpus)
                     children.append(usv)
                     procs["usv"] = usv
@@ -730,7 +769,7 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
         except (OSError, ValueError) as exc:  # an unreadable run folder: the run cannot be judged
             truth_line, final = f"truth: cannot judge the run ({exc})", None
         try:
-            security_text = add_security(out, key, not args.no_signing)
+            security_text = add_security(out, key, not args.no_signing, zauth is not None)
         except (OSError, ValueError) as exc:
             security_text = f"security: cannot report ({exc})"
         if status != 130:

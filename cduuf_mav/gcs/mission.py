@@ -173,8 +173,8 @@ class Mission:
 
     def outcome(self, reason: str, recorder: TrajectoryRecorder, timings: list[TickTiming],
                 param_sources: dict[int, dict[str, tuple[float, str]]], stall_pumps: int, margin_scale: float,
-                security: dict[int, dict[str, int]]) -> RunOutcome:
+                security: dict[int, dict[str, int]], plausibility: dict[str, Any] | None = None) -> RunOutcome:
         """The run's outcome (what the verdict, summary.json and vehicles.csv read)."""
         return RunOutcome(reason, dict(self.detector.down), recorder, timings, self.min_distance_m, param_sources,
                           self.fallback_counts, sorted(self.lost_ever), len(timings), self.vehicle_rows,
-                          stall_pumps, margin_scale, dict(self.retaker.retakes), security)
+                          stall_pumps, margin_scale, dict(self.retaker.retakes), security, plausibility or {})

@@ -63,6 +63,9 @@ class RunOutcome:
     security: dict[int, dict[str, int]] = field(default_factory=dict)
     """per UAV id: frames its link refused (binding, signature; ``security_counters``) and
     accepted signed, up to the end of the mission (landing commands included)."""
+    plausibility: dict[str, Any] = field(default_factory=dict)
+    """the inputs refused as implausible (cduuf_mav.plausibility): ``usv`` the fleet view's
+    ``rejected_<reason>`` counts, ``usv_conflicts`` {usv id: episodes}, ``uav`` {uav id: counts}."""
 
 
 def write_vehicles_csv(path: Path, uav_ids: Sequence[int],
@@ -108,6 +111,7 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "stall_pumps": outcome.stall_pumps,
             "signing": None if settings.signing_key is None else {"key_id": settings.signing_key.key_id},
             "security": {str(u): c for u, c in sorted(outcome.security.items())},
+            "plausibility": outcome.plausibility,
             "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
                                 "hold_s": settings.touchdown.hold_s},
         }

@@ -5,6 +5,7 @@ Rates in Hz, times in s; frames ENU (docs/gcs.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,10 @@ class GcsSettings:
     usv_accel_max_mps2: float = 1.0
     usv_error_bound_m: float = 0.5
     """A USV is used while 0.5 ``usv_accel_max_mps2`` a^2 <= this, a its newest sample's age (docs/zenoh.md)."""
+    clock_skew_s: float = 0.5
+    """Plausibility: USV and UAV samples measured more than this ahead of our clock are refused."""
+    usv_speed_max_mps: float = math.inf
+    """Plausibility: a USV's speed bound (with ``usv_accel_max_mps2``, the jump rule's limits)."""
     stale: StaleRules = field(default_factory=StaleRules)
     touchdown: TouchdownRules = field(default_factory=TouchdownRules)
     connect_timeout_s: float = 20.0

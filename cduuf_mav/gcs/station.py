@@ -48,6 +48,7 @@ from cduuf_mav.gcs.fleet_io import FleetIO, TickInput
 from cduuf_mav.gcs.links import explicit_fleet, make_link, wait_sample
 from cduuf_mav.gcs.mission import Mission, TickBook
 from cduuf_mav.gcs.outputs import RunOutcome, TickTiming, summary_extras, write_vehicles_csv
+from cduuf_mav.gcs.plausibility_report import plausibility_report, usv_plausibility
 from cduuf_mav.gcs.schedule import TickSchedule, Waiter, make_waiter
 from cduuf_mav.gcs.settings import MAVSDK_NO_SIGNING, GcsError, GcsSettings, check_settings
 from cduuf_mav.gcs.snapshot import mission_epoch_unix_s
@@ -120,6 +121,7 @@ class GroundStation:
             self.session, s.fleet, usv_ids=self.usv_ids, feature_names=self.scenario.feature_names,
             stale_after_s=s.usv_stale_s, stale_k=s.usv_stale_k, accel_max_mps2=s.usv_accel_max_mps2,
             error_bound_m=s.usv_error_bound_m,
+            plausibility=usv_plausibility(s.usv_accel_max_mps2, s.usv_speed_max_mps, s.clock_skew_s),
         )
         hook = None
         if self.recorder is not None:
@@ -223,6 +225,7 @@ class GroundStation:
             else:
                 src["CDUUF_ACC_MAX"] = (float(self.uav_limits[i]), "scenario")
             ln.accel_limit_mps2 = float(self.uav_limits[i])
+            ln.clock_skew_s = self.settings.clock_skew_s
             self.param_sources[ln.uav_id] = src
         if missing and self.settings.require_vehicle_features:
             raise GcsError("landing features not readable from the vehicles (no scenario to fall back on): " + ", ".join(missing))
@@ -346,7 +349,7 @@ class GroundStation:
         self._end_mission()
         self._emit("end", **mission.end_fields(reason, len(timings)))
         return mission.outcome(reason, trajectory, timings, self.param_sources, waiter.stall_pumps, margin_scale,
-                               self.security_report())
+                               self.security_report(), plausibility_report(self.fleet_view, self.links))
 
     def _time_limit_s(self, epoch: float) -> float:
         """The mission's time limit (mission time, s): ``time_limit_s``, else the scenario's
