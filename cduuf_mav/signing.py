@@ -41,7 +41,9 @@ keep-alive, ``cduuf bridge`` and ``cduuf replay --live``:
   PX4's unsigned exceptions are accepted as PX4's C library does.
 - :class:`ClockSigning`: pymavlink's signing state with its timestamp on a :class:`SigningClock`,
   so frames pymavlink packs and frames the hand-written encoders sign share one timestamp.
-- :func:`sign_frame`: sign (or re-sign) one encoded MAVLink 2 frame.
+
+The signature's byte layout, and signing one encoded frame (``sign_frame``), are
+:mod:`cduuf_mav.mavlink_wire.signature`'s.
 """
 
 from __future__ import annotations
@@ -54,12 +56,14 @@ import stat
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
+
+from cduuf_mav.mavlink_wire.frame import IFLAG_SIGNED, MAGIC_V1, MAGIC_V2
 
 MAVLINK_EPOCH_UNIX_S = 1420070400
 """2015-01-01 00:00:00 GMT, the signing timestamps' origin, as Unix time."""
@@ -71,8 +75,6 @@ WINDOW_TICKS = 60 * TICKS_PER_S
 NEW_STREAM_GRACE_S = 5.0
 """A stream first seen may be at most this much older than this receiver's start (s)."""
 KEY_BYTES = 32
-SIGNATURE_BYTES = 13
-IFLAG_SIGNED = 0x01
 PX4_UNSIGNED_OK = frozenset({ml.MAVLINK_MSG_ID_RADIO_STATUS, ml.MAVLINK_MSG_ID_ADSB_VEHICLE,
                              ml.MAVLINK_MSG_ID_COLLISION})
 """What PX4 accepts unsigned when signing is on (``mavlink_sign_control.cpp``)."""
@@ -96,7 +98,6 @@ NOT_REFUSED = ("signed_ok", "unsigned_allowed", "reordered_ok", "before_bind")
 """Counters of the security reports that count frames accepted (or, ``before_bind``, the
 vehicle's own telemetry before its first heartbeat), not refused ones."""
 
-_SIG_HEAD = struct.Struct("<BIH")  # link id, timestamp low 32 bits, high 16 bits
 _TS = struct.Struct("<IH")
 _compare = hmac.compare_digest
 _KEY_ID_DOMAIN = b"cduuf-mav signing key id\x00"
@@ -287,62 +288,6 @@ def install_signing(mav: Any, key: SigningKey | None, clock: SigningClock | None
             mav.signing.allow_unsigned_callback = lambda _mav, msgid: msgid in PX4_UNSIGNED_OK
 
 
-def frame_length(data: bytes | bytearray | memoryview, i: int = 0) -> int:
-    """Length of the MAVLink frame starting at ``data[i]`` (signature included), or -1 when no
-    complete header starts there."""
-    n = len(data) - i
-    b = data[i] if n > 0 else -1
-    if b == 0xFD and n >= 12:
-        return 12 + data[i + 1] + (SIGNATURE_BYTES if data[i + 2] & IFLAG_SIGNED else 0)
-    if b == 0xFE and n >= 8:
-        return 8 + data[i + 1]
-    return -1
-
-
-def iter_frames(data: bytes) -> Iterable[bytes]:
-    """The complete frames in a datagram (bytes that start none are skipped)."""
-    i, n = 0, len(data)
-    while i < n:
-        flen = frame_length(data, i)
-        if flen < 0 or i + flen > n:
-            i += 1
-            continue
-        yield data[i:i + flen]
-        i += flen
-
-
-def crc_extra(msgid: int) -> int | None:
-    """The CRC_EXTRA of a common-dialect message id (None: unknown)."""
-    cls = ml.mavlink_map.get(msgid)
-    return None if cls is None else int(cls.crc_extra)
-
-
-def sign_frame(frame: bytes, key: SigningKey, link_id: int, timestamp: int, extra: int | None = None) -> bytes:
-    """``frame`` (one MAVLink 2 frame, signed or not) signed with ``key``: the flag set, the CRC
-    recomputed (``extra``: the message's CRC_EXTRA; default the common dialect's), the old
-    signature replaced. Raises ValueError for MAVLink 1 or an unknown message id."""
-    from cduuf_mav.vehicle_link.pymavlink_link import mavlink_crc
-
-    if len(frame) < 12 or frame[0] != 0xFD:
-        raise ValueError("only MAVLink 2 frames can be signed")
-    n = frame[1]
-    msgid = frame[7] | frame[8] << 8 | frame[9] << 16
-    if extra is None:
-        extra = crc_extra(msgid)
-        if extra is None:
-            raise ValueError(f"message id {msgid} is not in the dialect: its CRC cannot be recomputed")
-    head = bytes((0xFD, n, frame[2] | IFLAG_SIGNED)) + frame[3:10]
-    body = head + frame[10:10 + n]
-    crc = mavlink_crc(body[1:], extra)
-    body += bytes((crc & 0xFF, crc >> 8)) + _SIG_HEAD.pack(link_id & 0xFF, timestamp & 0xFFFFFFFF, (timestamp >> 32) & 0xFFFF)
-    return body + key.mac(body)
-
-
-def signature_timestamp(frame: bytes | bytearray | memoryview) -> int:
-    """The 48-bit timestamp of a signed frame."""
-    return int.from_bytes(frame[-12:-6], "little")
-
-
 class Verifier:
     """The receiving side of signing (see the module docstring): ``check(frame)`` returns None
     for a frame to accept, else the reason it is refused (one of ``REJECT_KINDS``); ``counts``
@@ -369,7 +314,7 @@ class Verifier:
 
     def check(self, frame: bytes | bytearray | memoryview) -> str | None:
         c = self.counts
-        if frame[0] == 0xFD:
+        if frame[0] == MAGIC_V2:
             n = frame[1]
             if frame[2] & IFLAG_SIGNED:
                 why = self._check_signed(frame, n)
@@ -384,7 +329,7 @@ class Verifier:
                 c[why] += 1
                 return why
             msgid = frame[7] | frame[8] << 8 | frame[9] << 16
-        elif frame[0] == 0xFE:
+        elif frame[0] == MAGIC_V1:
             msgid = frame[5]
         else:
             c["bad_signature"] += 1

@@ -35,16 +35,17 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, cast
+from typing import Any, cast
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import LocalTangentPlane
+from cduuf_mav.mavlink_wire.frame import MAGIC_V1, MAGIC_V2, frame_length
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode, mode_from_do_set_mode
 from cduuf_mav.signing import REJECT_KINDS as SIGNING_REJECTS
 from cduuf_mav.signing import SigningClock, SigningKey, Verifier, install_signing, process_clock
-from sitl.params import INT32, ParamError, ParamStore
-from sitl.px4_modes import FlightMode, mode_from_do_set_mode
+from sitl.params import INT32, ParamError
 from sitl.telemetry import (  # the rates and UID_PREFIX are re-exported (__all__)
     API_RATES_HZ,
     BOAT_RATES_HZ,
@@ -55,7 +56,7 @@ from sitl.telemetry import (  # the rates and UID_PREFIX are re-exported (__all_
     autopilot_version,
     rates_with,
 )
-from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, Setpoint, SetpointError, setpoint_from_ned
+from sitl.vehicle import ACCEPTED, DENIED, UNSUPPORTED, SetpointError, UavLike, VehicleLike, setpoint_from_ned
 
 __all__ = ["API_RATES_HZ", "BOAT_RATES_HZ", "GCS_RATES_HZ", "UID_PREFIX", "REJECT_KINDS", "Link", "LinkSpec",
            "MavlinkNode", "rates_with"]
@@ -104,37 +105,6 @@ def _f2i_bytes(v: float) -> int:
 
 def _i2f_bytes(v: int) -> float:
     return struct.unpack("<f", struct.pack("<i", int(v)))[0]
-
-
-class VehicleLike(Protocol):
-    """What the node needs from a vehicle (``sitl.vehicle.Vehicle`` or ``sitl.boat.Boat``)."""
-
-    params: ParamStore
-    pos: list[float]
-    vel: list[float]
-    acc: list[float]
-    yaw_enu_rad: float
-    armed: bool
-    mode: Any
-    landed_state: int
-    failsafe: bool
-    home: tuple[float, float, float]
-    events: list[tuple[int, str]]
-
-    def step(self, dt_s: float, t_s: float) -> None: ...
-
-
-class UavLike(VehicleLike, Protocol):
-    """What the ``uav`` profile needs on top (``sitl.vehicle.Vehicle``): setpoints and commands."""
-
-    rejected_setpoints: int
-
-    def on_setpoint(self, sp: Setpoint, t_s: float) -> None: ...
-    def arm(self, arm: bool, force: bool, t_s: float) -> int: ...
-    def set_mode(self, mode: FlightMode, t_s: float) -> int: ...
-    def takeoff(self, alt_amsl_m: float, t_s: float) -> int: ...
-    def land(self, t_s: float) -> int: ...
-    def return_to_launch(self, t_s: float) -> int: ...
 
 
 @dataclass
@@ -309,23 +279,14 @@ class MavlinkNode:
         frame_end = 0
         while i < n:
             b = data[i]
-            if b == 0xFD:
-                if n - i < 12:
-                    self._reject("truncated", now)
-                    return
-                flen = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-            elif b == 0xFE:
-                if n - i < 8:
-                    self._reject("truncated", now)
-                    return
-                flen = 8 + data[i + 1]
-            else:
+            if b != MAGIC_V2 and b != MAGIC_V1:
                 if not skipped and i >= frame_end:
                     skipped = True
                     self._reject("garbage", now)
                 i += 1
                 continue
-            if i + flen > n:
+            flen = frame_length(data, i)
+            if flen < 0 or i + flen > n:  # a header or a frame cut short
                 self._reject("truncated", now)
                 return
             frame = data[i:i + flen]

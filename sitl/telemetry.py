@@ -1,6 +1,11 @@
 """Telemetry messages of an emulated vehicle and their default rates (PX4 conventions, NED on
 the wire). Each builder takes the node, the link (whose encoder and sequence it uses) and the
 host's clock ``now`` (s) and returns a pymavlink message; ``SENDERS`` maps stream names to them.
+
+Adding a telemetry message is one builder and its ``SENDERS`` entry here (and a default rate
+in the tables below for it to stream unasked); tests/test_mavlink_wire.py then checks every
+builder's frame through pymavlink's parser. The links read what they handle in
+``cduuf_mav/vehicle_link/pymavlink_link.py`` (``PymavlinkLink.HANDLERS``).
 """
 
 from __future__ import annotations
@@ -8,15 +13,14 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
-from sitl.vehicle import GRAVITY, LANDED_ON_GROUND
-
-if TYPE_CHECKING:
-    from sitl.mavlink_node import Link, MavlinkNode
+from cduuf_mav.frames import LocalTangentPlane
+from cduuf_mav.mavlink_wire.px4_modes import AUTO_MISSION_MODE
+from sitl.vehicle import GRAVITY, LANDED_ON_GROUND, VehicleLike
 
 # PX4 "onboard" defaults on the API link and "normal" defaults on the GCS link (Hz; PX4
 # mavlink_main.cpp). HEARTBEAT is 1 Hz everywhere.
@@ -67,7 +71,31 @@ PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release, as PX4
 UID_PREFIX = 0x4344_5546_0000_0000  # "CDUF": uid = prefix | (instance << 16) | sysid
 
 
-def heartbeat(node: MavlinkNode, link: Link, now: float) -> Any:
+class TelemetryLink(Protocol):
+    """What a builder needs of a link (``sitl.mavlink_node.Link``): its pymavlink encoder
+    ``mav`` (sequence number, signing)."""
+
+    mav: Any
+
+
+class TelemetryNode(Protocol):
+    """What a builder reads of a node (``sitl.mavlink_node.MavlinkNode``)."""
+
+    vehicle: VehicleLike
+    profile: str
+    boat_autopilot: str
+    noise: Callable[[], tuple[list[float], list[float]]] | None
+    ltp: LocalTangentPlane
+    t_boot: float
+    uid: int
+
+    @property
+    def rejects(self) -> int: ...
+
+    def time_boot_ms(self, now: float) -> int: ...
+
+
+def heartbeat(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """HEARTBEAT: quadrotor/PX4 with PX4 custom_mode, or a surface boat (ArduPilot Rover AUTO or PX4)."""
     v = node.vehicle
     base = ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -82,13 +110,13 @@ def heartbeat(node: MavlinkNode, link: Link, now: float) -> Any:
     status = ml.MAV_STATE_ACTIVE
     if node.boat_autopilot == "px4":
         return link.mav.heartbeat_encode(ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_PX4,
-                                         base | ml.MAV_MODE_FLAG_AUTO_ENABLED, (4 << 16) | (4 << 24), status)
+                                         base | ml.MAV_MODE_FLAG_AUTO_ENABLED, AUTO_MISSION_MODE, status)
     # ArduPilot Rover: custom_mode is the mode number, AUTO = 10
     return link.mav.heartbeat_encode(ml.MAV_TYPE_SURFACE_BOAT, ml.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                      base | ml.MAV_MODE_FLAG_AUTO_ENABLED, 10, status)
 
 
-def sys_status(node: MavlinkNode, link: Link, now: float) -> Any:
+def sys_status(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """SYS_STATUS: every sensor present/enabled/healthy, battery, rejects in errors_comm."""
     b = getattr(node.vehicle, "battery", None)
     volt = int(b.voltage_v * 1000) if b else 16000
@@ -98,12 +126,12 @@ def sys_status(node: MavlinkNode, link: Link, now: float) -> Any:
                                       min(node.rejects, 65535), 0, 0, 0, 0)
 
 
-def extended_sys_state(node: MavlinkNode, link: Link, now: float) -> Any:
+def extended_sys_state(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """EXTENDED_SYS_STATE: the landed state (ON_GROUND at the sea surface z = 0)."""
     return link.mav.extended_sys_state_encode(ml.MAV_VTOL_STATE_UNDEFINED, node.vehicle.landed_state)
 
 
-def measured(node: MavlinkNode) -> tuple[list[float], list[float]]:
+def measured(node: TelemetryNode) -> tuple[list[float], list[float]]:
     """(position ENU m, velocity ENU m/s) as the sensors report them (noise applied if enabled)."""
     v = node.vehicle
     if node.noise is None:
@@ -111,13 +139,13 @@ def measured(node: MavlinkNode) -> tuple[list[float], list[float]]:
     return node.noise()
 
 
-def local_position_ned(node: MavlinkNode, link: Link, now: float) -> Any:
+def local_position_ned(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """LOCAL_POSITION_NED: ENU state about the datum, sent as NED."""
     p, vel = measured(node)
     return link.mav.local_position_ned_encode(node.time_boot_ms(now), p[1], p[0], -p[2], vel[1], vel[0], -vel[2])
 
 
-def global_position_int(node: MavlinkNode, link: Link, now: float) -> Any:
+def global_position_int(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """GLOBAL_POSITION_INT: geodetic position (tangent plane about the datum), NED velocity cm/s."""
     p, vel = measured(node)
     lat, lon, alt = node.ltp.to_geodetic(p[0], p[1], p[2])
@@ -128,7 +156,7 @@ def global_position_int(node: MavlinkNode, link: Link, now: float) -> Any:
         int(round(rel * 1000)), _cms(vel[1]), _cms(vel[0]), _cms(-vel[2]), hdg)
 
 
-def gps_raw_int(node: MavlinkNode, link: Link, now: float) -> Any:
+def gps_raw_int(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """GPS_RAW_INT: a healthy 3D fix (12 satellites, eph/epv 0.8 m) at the reported position."""
     p, vel = measured(node)
     lat, lon, alt = node.ltp.to_geodetic(p[0], p[1], p[2])
@@ -139,7 +167,7 @@ def gps_raw_int(node: MavlinkNode, link: Link, now: float) -> Any:
                                        80, 80, min(speed, 65534), cog, 12)
 
 
-def attitude(node: MavlinkNode, link: Link, now: float) -> Any:
+def attitude(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """ATTITUDE: tilt along the commanded acceleration, heading from the vehicle yaw."""
     v = node.vehicle
     yaw_ned = math.pi / 2.0 - v.yaw_enu_rad
@@ -157,7 +185,7 @@ def attitude(node: MavlinkNode, link: Link, now: float) -> Any:
     return link.mav.attitude_encode(node.time_boot_ms(now), roll, pitch, yaw_ned, 0.0, 0.0, 0.0)
 
 
-def battery_status(node: MavlinkNode, link: Link, now: float) -> Any:
+def battery_status(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """BATTERY_STATUS: cell voltages, current, consumed charge and energy, remaining %."""
     b = getattr(node.vehicle, "battery", None)
     cells = [65535] * 10
@@ -173,7 +201,7 @@ def battery_status(node: MavlinkNode, link: Link, now: float) -> Any:
                                           cur_ca, mah, int(used_wh * 36.0), int(round(b.fraction * 100)))
 
 
-def home_position(node: MavlinkNode, link: Link, now: float) -> Any:
+def home_position(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """HOME_POSITION: where the vehicle started (geodetic and local NED)."""
     h = node.vehicle.home
     lat, lon, alt = node.ltp.to_geodetic(h[0], h[1], h[2])
@@ -181,7 +209,7 @@ def home_position(node: MavlinkNode, link: Link, now: float) -> Any:
                                          h[1], h[0], -h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
 
 
-def autopilot_version(node: MavlinkNode, link: Link, now: float) -> Any:
+def autopilot_version(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
     """AUTOPILOT_VERSION: capabilities, PX4 version number, the vehicle's own UID."""
     uid2 = list(node.uid.to_bytes(8, "little")) + [0] * 10
     return link.mav.autopilot_version_encode(CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
@@ -193,7 +221,7 @@ def _cms(v_mps: float) -> int:
     return -32768 if c < -32768 else (32767 if c > 32767 else c)
 
 
-SENDERS: dict[str, Callable[[MavlinkNode, Link, float], Any]] = {
+SENDERS: dict[str, Callable[[TelemetryNode, TelemetryLink, float], Any]] = {
     "HEARTBEAT": heartbeat,
     "SYS_STATUS": sys_status,
     "EXTENDED_SYS_STATE": extended_sys_state,

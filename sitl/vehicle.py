@@ -27,9 +27,10 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from sitl.params import ParamStore
-from sitl.px4_modes import FlightMode
 
 # MAV_LANDED_STATE
 LANDED_UNDEFINED = 0
@@ -109,6 +110,38 @@ def setpoint_from_ned(type_mask: int, pos_ned: tuple[float, float, float],
     if not type_mask & MASK_YAW and math.isfinite(yaw_ned_rad):
         yaw = math.pi / 2.0 - yaw_ned_rad
     return Setpoint(groups[0], groups[1], groups[2], yaw)
+
+
+class VehicleLike(Protocol):
+    """What a MAVLink node and its telemetry need from a vehicle (:class:`Vehicle` or
+    ``sitl.boat.Boat``)."""
+
+    params: ParamStore
+    pos: list[float]
+    vel: list[float]
+    acc: list[float]
+    yaw_enu_rad: float
+    armed: bool
+    mode: Any
+    landed_state: int
+    failsafe: bool
+    home: tuple[float, float, float]
+    events: list[tuple[int, str]]
+
+    def step(self, dt_s: float, t_s: float) -> None: ...
+
+
+class UavLike(VehicleLike, Protocol):
+    """What the ``uav`` profile needs on top (:class:`Vehicle`): setpoints and commands."""
+
+    rejected_setpoints: int
+
+    def on_setpoint(self, sp: Setpoint, t_s: float) -> None: ...
+    def arm(self, arm: bool, force: bool, t_s: float) -> int: ...
+    def set_mode(self, mode: FlightMode, t_s: float) -> int: ...
+    def takeoff(self, alt_amsl_m: float, t_s: float) -> int: ...
+    def land(self, t_s: float) -> int: ...
+    def return_to_launch(self, t_s: float) -> int: ...
 
 
 @dataclass

@@ -6,10 +6,10 @@ import random
 
 from pymavlink.dialects.v20 import common as ml
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from sitl.host import UavConfig
 from sitl.mavlink_node import REJECT_KINDS, MavlinkNode
 from sitl.params import ParamStore
-from sitl.px4_modes import FlightMode
 from sitl.vehicle import Vehicle
 from test_sitl_badinput import hostile_datagrams
 

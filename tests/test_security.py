@@ -1,7 +1,8 @@
 """Issue 13, parts 1 and 2: MAVLink 2 signing on every ground-station <-> vehicle link, and the
 binding of each end to the other (docs/security.md).
 
-- the signed encoder and the signed decode path byte for byte against pymavlink's own signing;
+- the signed decode path against pymavlink's own signing (the signed encoder and signing a frame
+  byte for byte: tests/test_mavlink_wire.py);
 - the receiving rules (signature, per-stream timestamps: a replayed frame, a stale new stream,
   a future frame; PX4's unsigned exceptions), the key files (mode, length, never shown);
 - the emulator as PX4 with signing on, and its binding to one ground station; the ground
@@ -33,6 +34,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ml
 
+from cduuf_mav.mavlink_wire.telemetry import LOCAL_POSITION_NED
 from cduuf_mav.signing import (
     LINK_ID_GCS,
     LINK_ID_KEEPALIVE,
@@ -47,15 +49,8 @@ from cduuf_mav.signing import (
     install_signing,
     load_key,
     new_key_file,
-    sign_frame,
-    signature_timestamp,
 )
-from cduuf_mav.vehicle_link.pymavlink_link import (
-    PymavlinkLink,
-    decode_local_position_ned,
-    encode_accel_setpoint,
-    encode_accel_setpoint_signed,
-)
+from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
 from gcs_procs import PY, describe, reap, start_up, wait_gone
 
 pytestmark = pytest.mark.timeout(240)
@@ -85,38 +80,6 @@ def _udp(port: int) -> socket.socket:
 
 # ---- wire format: byte for byte against pymavlink ------------------------------------------------
 
-def test_signed_setpoint_encoder_is_pymavlinks_bytes():
-    rng = random.Random(13)
-    key = _key(1)
-    for _ in range(200):
-        seq, link_id = rng.randrange(256), rng.randrange(256)
-        ts = rng.randrange(1 << 48)
-        tgt, boot = rng.randrange(1, 255), rng.randrange(1 << 32)
-        n, e, d = (rng.uniform(-20, 20) for _ in range(3))
-        m = _mav(245, 190, key, link_id, ts)
-        m.seq = seq
-        ref = ml.MAVLink_set_position_target_local_ned_message(boot, tgt, 1, ml.MAV_FRAME_LOCAL_NED, 3135, 0, 0, 0, 0, 0, 0,
-                                                               n, e, d, 0, 0).pack(m)
-        ours = encode_accel_setpoint_signed(seq, 245, 190, tgt, 1, boot, n, e, d, key, link_id, ts)
-        assert ours == ref
-        assert ours[2] == 1 and len(ours) == len(encode_accel_setpoint(seq, 245, 190, tgt, 1, boot, n, e, d)) + 13
-        assert signature_timestamp(ours) == ts and ours[-13] == link_id
-        # re-signing an unsigned frame gives the same bytes too (replay --live)
-        assert sign_frame(encode_accel_setpoint(seq, 245, 190, tgt, 1, boot, n, e, d), key, link_id, ts) == ref
-
-
-def test_sign_frame_matches_pymavlink_for_other_messages():
-    key = _key(2)
-    msgs = [ml.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), ml.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),
-            ml.MAVLink_timesync_message(0, 123456789), ml.MAVLink_statustext_message(6, b"hello")]
-    for k, msg in enumerate(msgs):
-        ts = 10**12 + k
-        signed = msg.pack(_mav(7, 1, key, 9, ts))
-        plain = msg.pack(_mav(7, 1))
-        assert sign_frame(plain, key, 9, ts) == signed
-        assert sign_frame(signed, key, 9, ts) == signed  # re-signing replaces the old signature
-
-
 def test_signed_local_position_decode_equals_pymavlinks_parse():
     key = _key(3)
     rng = random.Random(5)
@@ -129,12 +92,11 @@ def test_signed_local_position_decode_equals_pymavlinks_parse():
         m = _mav(3, 1)
         install_signing(m, key, clock, 0)
         frame = ml.MAVLink_local_position_ned_message(boot, *vals).pack(m)
-        assert decode_local_position_ned(frame) is None  # the unsigned fast path refuses it
-        got = decode_local_position_ned(frame, True)
-        ref = ml.MAVLink(None).decode(bytearray(frame))
-        assert got is not None and got[:3] == (3, 1, ref.time_boot_ms)
-        assert got[3] == pytest.approx((ref.x, ref.y, ref.z, ref.vx, ref.vy, ref.vz), abs=0)
         assert Verifier(key, SigningClock()).check(frame) is None
+        assert LOCAL_POSITION_NED.decode(frame) is None  # the unsigned fast path refuses it
+        got = LOCAL_POSITION_NED.decode(frame, True)
+        ref = ml.MAVLink(None).decode(bytearray(frame))
+        assert got is not None and got == (3, 1, (ref.time_boot_ms, ref.x, ref.y, ref.z, ref.vx, ref.vy, ref.vz))
 
 
 def test_frames_signed_here_pass_pymavlinks_check_and_back():

@@ -18,8 +18,8 @@ from test_sitl_pymavlink import check_double_integrator
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from sitl.host import UavConfig, start_uavs
-from sitl.px4_modes import FlightMode
 
 pytestmark = pytest.mark.integration
 

@@ -92,7 +92,7 @@ def _wait(cond, timeout_s: float = 5.0) -> None:
 
 
 def test_late_loop_catches_up_exactly_and_a_stall_jumps_the_clock():
-    from sitl.px4_modes import FlightMode
+    from cduuf_mav.mavlink_wire.px4_modes import FlightMode
     from sitl.vehicle import Setpoint
 
     clock = FakeClock()

@@ -3,8 +3,8 @@ own port: each follows its own acceleration, none hears another's setpoints."""
 
 import pytest
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from sitl.host import UavConfig, start_uavs
-from sitl.px4_modes import FlightMode
 from sitl_client import Client
 from test_sitl_pymavlink import check_double_integrator
 

@@ -13,9 +13,9 @@ import statistics
 
 import pytest
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from sitl.host import UavConfig, start_uavs
 from sitl.mavlink_node import UID_PREFIX
-from sitl.px4_modes import FlightMode
 from sitl_client import Client
 
 pytestmark = [pytest.mark.integration, pytest.mark.interop]

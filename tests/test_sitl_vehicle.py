@@ -5,8 +5,8 @@ import math
 
 import pytest
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode, decode_custom_mode, mode_from_do_set_mode
 from sitl.params import ParamError, ParamStore
-from sitl.px4_modes import FlightMode, decode_custom_mode, mode_from_do_set_mode
 from sitl.vehicle import (
     ACCEPTED,
     DENIED,

@@ -13,16 +13,9 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ml
 
-from cduuf_mav.recording.tlog import (
-    TlogError,
-    TlogWriter,
-    crc_ok,
-    decode_frame,
-    parse_header,
-    read_tlog,
-    split_frames,
-    write_tlog,
-)
+from cduuf_mav.mavlink_wire.crc import crc_ok
+from cduuf_mav.mavlink_wire.frame import parse_header, split_frames
+from cduuf_mav.recording.tlog import TlogError, TlogWriter, decode_frame, read_tlog, write_tlog
 
 T0_US = 1_797_000_000_000_000  # a plausible Unix time in microseconds
 

@@ -180,68 +180,6 @@ def test_no_vehicle_times_out_quickly():
     assert time.monotonic() - t0 < 3.0
 
 
-class _Sink:
-    """A pymavlink output file that keeps the last frame written."""
-
-    last = b""
-
-    def write(self, buf: bytes) -> None:
-        self.last = buf
-
-
-def test_setpoint_encoder_is_pymavlinks_byte_for_byte():
-    """The link's own SET_POSITION_TARGET_LOCAL_NED encoder (no pymavlink message object) gives
-    exactly pymavlink's frame; its C-computed CRC equals pymavlink's x25crc."""
-    import random
-
-    from pymavlink.dialects.v20 import common as ml
-
-    from cduuf_mav.vehicle_link.pymavlink_link import ACCEL_TYPE_MASK, encode_accel_setpoint, mavlink_crc
-
-    rnd = random.Random(5)
-    mav = ml.MAVLink(_Sink(), srcSystem=245, srcComponent=190)
-    for _ in range(200):
-        n, e, d = (rnd.uniform(-20.0, 20.0) for _ in range(3))
-        t, sysid, seq = rnd.randrange(2**32), rnd.randrange(1, 256), mav.seq
-        mav.set_position_target_local_ned_send(t, sysid, 1, ml.MAV_FRAME_LOCAL_NED, ACCEL_TYPE_MASK,
-                                               0, 0, 0, 0, 0, 0, n, e, d, 0, 0)
-        assert encode_accel_setpoint(seq, 245, 190, sysid, 1, t, n, e, d) == mav.file.last
-    for k in range(64):
-        data = bytes(rnd.randrange(256) for _ in range(k))
-        assert mavlink_crc(data) == ml.x25crc(data).crc
-
-
-def test_local_position_decoder_agrees_with_pymavlink():
-    """The fast LOCAL_POSITION_NED decoder reads exactly what pymavlink's parser reads (trimmed
-    zero payloads included) and refuses what pymavlink would not accept (bad CRC, other
-    messages, truncated or signed frames), leaving those to the parser."""
-    import random
-
-    from pymavlink.dialects.v20 import common as ml
-
-    from cduuf_mav.vehicle_link.pymavlink_link import decode_local_position_ned
-
-    rnd = random.Random(8)
-    mav = ml.MAVLink(_Sink(), srcSystem=3, srcComponent=1)
-    parser = ml.MAVLink(None)
-    for k in range(300):
-        vals = [0.0] * 6 if k % 10 == 0 else [rnd.uniform(-50, 50) if rnd.random() > 0.2 else 0.0 for _ in range(6)]
-        t = 0 if k % 25 == 0 else rnd.randrange(2**32)
-        mav.local_position_ned_send(t, *vals)
-        frame = mav.file.last
-        ref = parser.parse_buffer(frame)[0]
-        sysid, compid, boot_ms, ned = decode_local_position_ned(frame)
-        assert (sysid, compid, boot_ms) == (3, 1, ref.time_boot_ms)
-        assert ned == (ref.x, ref.y, ref.z, ref.vx, ref.vy, ref.vz)
-        bad = bytearray(frame)
-        bad[-1] ^= 0x55
-        assert decode_local_position_ned(bytes(bad)) is None
-        assert decode_local_position_ned(frame[:-1]) is None
-        assert decode_local_position_ned(frame + b"x") is None
-    mav.heartbeat_send(2, 12, 0, 0, 0)
-    assert decode_local_position_ned(mav.file.last) is None
-
-
 def test_links_share_one_hub_and_the_loop_can_take_it_over(tmp_path):
     """Two links on one LinkHub: one receiver thread for both (none per link); in loop mode the
     caller's pump_until receives, and when the caller stops pumping the hub's thread keeps the

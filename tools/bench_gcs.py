@@ -229,12 +229,9 @@ def hot_path_costs(n: int = 20000) -> dict[str, float]:
 
     from pymavlink.dialects.v20 import common as ml
 
+    from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
+    from cduuf_mav.mavlink_wire.telemetry import LOCAL_POSITION_NED
     from cduuf_mav.signing import SigningClock, SigningKey, Verifier, install_signing
-    from cduuf_mav.vehicle_link.pymavlink_link import (
-        decode_local_position_ned,
-        encode_accel_setpoint,
-        encode_accel_setpoint_signed,
-    )
 
     key = SigningKey(secrets.token_bytes(32))
     clock = SigningClock()
@@ -248,13 +245,13 @@ def hot_path_costs(n: int = 20000) -> dict[str, float]:
 
     def verify_decode() -> object:
         fr = next(it)
-        return ver.check(fr) or decode_local_position_ned(fr, True)
+        return ver.check(fr) or LOCAL_POSITION_NED.decode(fr, True)
 
     cases = {
         "encode setpoint, unsigned": lambda: encode_accel_setpoint(1, 245, 190, 1, 1, 1000, 0.5, -0.5, 1.0),
         "encode setpoint, signed": lambda: encode_accel_setpoint_signed(1, 245, 190, 1, 1, 1000, 0.5, -0.5, 1.0, key, 1,
                                                                       clock.next()),
-        "decode LOCAL_POSITION_NED, unsigned": lambda: decode_local_position_ned(plain),
+        "decode LOCAL_POSITION_NED, unsigned": lambda: LOCAL_POSITION_NED.decode(plain),
         "verify + decode LOCAL_POSITION_NED, signed": verify_decode,
     }
     out = {}

@@ -33,6 +33,8 @@ from typing import cast
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
+from cduuf_mav.mavlink_wire.frame import msgid
+
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -127,8 +129,8 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
                     except BlockingIOError:
                         break
                     rx += 1
-                    # LOCAL_POSITION_NED (32) only, found in the v2 header without decoding the rest
-                    if len(data) < 12 or data[0] != 0xFD or data[7] != 32 or data[8] or data[9]:
+                    # LOCAL_POSITION_NED only, found in the header without decoding the rest
+                    if msgid(data) != ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                         continue
                     m = mav.decode(bytearray(data))
                     t_boot, vx = m.time_boot_ms / 1000.0, m.vx
@@ -163,8 +165,8 @@ def micro() -> dict[str, float]:
 
     import numpy as np
 
+    from cduuf_mav.mavlink_wire.px4_modes import FlightMode
     from sitl.params import ParamStore
-    from sitl.px4_modes import FlightMode
     from sitl.vehicle import Setpoint, Vehicle
 
     v = Vehicle(ParamStore(1, {"energy_wh": 70.0}), [0.0, 0.0, 20.0])

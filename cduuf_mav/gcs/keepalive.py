@@ -127,8 +127,8 @@ class BrakePlan:
 def _send_all(endpoints: Sequence[Endpoint], socks: dict[int, socket.socket], accel: np.ndarray, seq: int,
               key: SigningKey | None = None, link_id: int = 2) -> int:
     from cduuf_mav.frames import enu_to_ned_scalar  # imported before serving (main): no import delay here
+    from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
     from cduuf_mav.signing import process_clock
-    from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint, encode_accel_setpoint_signed
 
     boot_ms = int(time.monotonic() * 1000.0)
     clock = process_clock()
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("spec", help="JSON: feed fd, silence_s, rate_hz, give_up_s, endpoints")
     args = ap.parse_args(argv)
     import cduuf_mav.frames  # loaded now, not at the first take-over
-    import cduuf_mav.vehicle_link.pymavlink_link  # noqa: F401
+    import cduuf_mav.mavlink_wire.setpoint  # noqa: F401
 
     spec = json.loads(args.spec)
     eps = [Endpoint(int(e["fd"]), (str(e["addr"][0]), int(e["addr"][1])), int(e["sysid"]), int(e["compid"]),

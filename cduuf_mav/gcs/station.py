@@ -817,7 +817,7 @@ class GroundStation:
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.uav_features, self.uav_limits, fv,
                                      self.settings.stale, period, margin_scale, self._lead_s)
             self.controller.prewarm(snap)
-            from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint, encode_accel_setpoint_signed
+            from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
 
             key = self.settings.signing_key
             if key is None:

@@ -26,14 +26,14 @@ from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.frames import LocalTangentPlane, enu_to_ned_scalar
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
+from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint
 from cduuf_mav.recording.recorder import Recorder
 from cduuf_mav.scenario import Scenario
 from cduuf_mav.usv_schema import UsvState
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
-ACCEL_TYPE_MASK = 3135  # MAVSDK's acceleration-only mask (PX4 offboard)
-PX4_OFFBOARD_CUSTOM_MODE = 6 << 16
 
 
 class _Buf:
@@ -60,7 +60,7 @@ class SimRecordingHook:
         self._hb_period = float(heartbeat_period_s)
         self._next_hb: dict[int, float] = {}
         self._uav: dict[int, ml.MAVLink] = {}
-        self._gcs = ml.MAVLink(_Buf(), srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
+        self._gcs_seq = 0
         self._usv_seq: dict[int, int] = {}
         self.ticks = 0
 
@@ -83,7 +83,7 @@ class SimRecordingHook:
                 self._next_hb[sysid] = t + self._hb_period
                 mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_PX4,
                                    ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ml.MAV_MODE_FLAG_SAFETY_ARMED,
-                                   PX4_OFFBOARD_CUSTOM_MODE, ml.MAV_STATE_ACTIVE)
+                                   FlightMode.OFFBOARD.custom_mode, ml.MAV_STATE_ACTIVE)
                 rec.mavlink_in(mav.file.last, sysid, t)
             e, n, u = (float(v) for v in q[k])
             ve, vn, vu = (float(v) for v in p[k])
@@ -119,9 +119,9 @@ class SimRecordingHook:
             if not bool(snap.uav_controlled[k]):
                 continue
             an, ae, ad = enu_to_ned_scalar(*(float(v) for v in acc[k]))
-            self._gcs.set_position_target_local_ned_send(boot_ms, int(uid), 1, ml.MAV_FRAME_LOCAL_NED, ACCEL_TYPE_MASK,
-                                                         0, 0, 0, 0, 0, 0, an, ae, ad, 0, 0)
-            rec.mavlink_out(self._gcs.file.last, int(uid), t)
+            frame = encode_accel_setpoint(self._gcs_seq, GCS_SYSID, GCS_COMPID, int(uid), 1, boot_ms, an, ae, ad)
+            self._gcs_seq = (self._gcs_seq + 1) & 0xFF
+            rec.mavlink_out(frame, int(uid), t)
         self.ticks += 1
 
 

@@ -21,13 +21,19 @@ from pathlib import Path
 from typing import BinaryIO, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
-from pymavlink.generator.mavcrc import x25crc
 
-MAGIC_V1 = 0xFE
-MAGIC_V2 = 0xFD
+from cduuf_mav.mavlink_wire.crc import crc_ok
+from cduuf_mav.mavlink_wire.frame import (
+    MAGIC_V1,
+    MAGIC_V2,
+    V1_OVERHEAD,
+    FrameHeader,
+    frame_length,
+    parse_header,
+    split_frames,
+)
+
 _TS = struct.Struct(">Q")
-_SIGNED = 0x01  # MAVLink 2 incompat flag: 13-byte signature appended
-_MIN_FRAME = 8  # shortest MAVLink 1 frame (6 header + 0 payload + 2 CRC)
 
 IssueKind = Literal[
     "truncated", "corrupt", "bad_crc", "unknown_message", "duplicate", "out_of_order",
@@ -41,83 +47,6 @@ class TlogError(ValueError):
     def __init__(self, message: str, result: TlogReadResult | None = None) -> None:
         super().__init__(message)
         self.result = result
-
-
-def frame_length(buf: bytes | bytearray | memoryview, pos: int = 0) -> int | None:
-    """Length in bytes of the MAVLink frame starting at ``buf[pos]`` from its header, or None
-    when ``buf[pos]`` is not a MAVLink magic byte or the header is incomplete."""
-    if pos >= len(buf):
-        return None
-    magic = buf[pos]
-    if magic == MAGIC_V2:
-        if pos + 3 > len(buf):
-            return None
-        n = 10 + buf[pos + 1] + 2
-        return n + 13 if buf[pos + 2] & _SIGNED else n
-    if magic == MAGIC_V1:
-        if pos + 2 > len(buf):
-            return None
-        return 6 + buf[pos + 1] + 2
-    return None
-
-
-def split_frames(data: bytes | bytearray | memoryview) -> tuple[list[bytes], int]:
-    """Split a datagram into whole MAVLink frames by their headers (no CRC check).
-
-    Returns the frames and the number of bytes that were not part of a frame."""
-    frames: list[bytes] = []
-    pos, junk, n = 0, 0, len(data)
-    while pos < n:
-        length = frame_length(data, pos)
-        if length is None or pos + length > n:
-            nxt = _next_magic(data, pos + 1)
-            junk += nxt - pos
-            pos = nxt
-            continue
-        frames.append(bytes(data[pos : pos + length]))
-        pos += length
-    return frames, junk
-
-
-def _next_magic(data: bytes | bytearray | memoryview, start: int) -> int:
-    n = len(data)
-    for p in range(start, n):
-        if data[p] in (MAGIC_V1, MAGIC_V2):
-            return p
-    return n
-
-
-@dataclass(frozen=True, slots=True)
-class FrameHeader:
-    """The routing fields of one MAVLink frame."""
-
-    version: int
-    seq: int
-    sysid: int
-    compid: int
-    msgid: int
-    payload_len: int
-
-
-def parse_header(frame: bytes | bytearray | memoryview) -> FrameHeader:
-    """Header fields of a whole frame (MAVLink 1 or 2)."""
-    if frame[0] == MAGIC_V2:
-        return FrameHeader(2, frame[4], frame[5], frame[6], frame[7] | frame[8] << 8 | frame[9] << 16, frame[1])
-    return FrameHeader(1, frame[2], frame[3], frame[4], frame[5], frame[1])
-
-
-def crc_ok(frame: bytes | bytearray | memoryview) -> bool | None:
-    """True/False: the frame's CRC (with the message's CRC_EXTRA) matches; None: the message id is
-    not in the ``ardupilotmega`` dialect (a superset of ``common``), so it cannot be checked."""
-    hdr = parse_header(frame)
-    cls = _dialect.mavlink_map.get(hdr.msgid)
-    if cls is None:
-        return None
-    head = 10 if hdr.version == 2 else 6
-    end = head + hdr.payload_len
-    crc = x25crc(bytes(frame[1:end]))
-    crc.accumulate(struct.pack("B", cls.crc_extra))
-    return crc.crc == (frame[end] | frame[end + 1] << 8)
 
 
 # ---- writing -----------------------------------------------------------------------------
@@ -260,7 +189,7 @@ def iter_records(data: bytes) -> Iterator[tuple[int, int, int]]:
     pos, n = 0, len(data)
     while pos + 8 < n:
         length = frame_length(data, pos + 8)
-        if length is None or pos + 8 + length > n:
+        if length < 0 or pos + 8 + length > n:
             return
         yield pos, _TS.unpack_from(data, pos)[0], length
         pos += 8 + length
@@ -325,7 +254,7 @@ def read_tlog(
         if at + 8 >= n:
             return "truncated", 0
         length = frame_length(data, at + 8)
-        if length is None:
+        if length < 0:
             magic_ok = data[at + 8] in (MAGIC_V1, MAGIC_V2)
             return ("truncated", 0) if magic_ok else ("bad", 0)
         if at + 8 + length > n:
@@ -348,7 +277,7 @@ def read_tlog(
 
     def resync(start: int) -> int | None:
         q = start
-        while q + 8 + _MIN_FRAME <= n:
+        while q + 8 + V1_OVERHEAD <= n:  # room for the shortest frame
             if data[q + 8] in (MAGIC_V1, MAGIC_V2) and synced(q):
                 return q
             q += 1

@@ -71,7 +71,10 @@ def emit_live(
     ``exclude_sysids``: frames from these systems are not sent (e.g. the recording ground
     station's own, 245, when another ground station watches). ``signing_key``: a
     :class:`~cduuf_mav.signing.SigningKey` to sign every frame with as it is sent."""
-    from cduuf_mav.signing import LINK_ID_REPLAY, crc_extra, process_clock, sign_frame
+    from cduuf_mav.mavlink_wire.crc import crc_extra
+    from cduuf_mav.mavlink_wire.frame import MAGIC_V2
+    from cduuf_mav.mavlink_wire.signature import sign_frame
+    from cduuf_mav.signing import LINK_ID_REPLAY, process_clock
 
     tl = source if isinstance(source, TlogReadResult) else read_tlog(source)
     st = LiveStats()
@@ -107,7 +110,7 @@ def emit_live(
                 return st
             data = f.data
             if signing_key is not None:
-                extra = crc_extra(f.header.msgid) if data[:1] == b"\xfd" else None
+                extra = crc_extra(f.header.msgid) if data[0] == MAGIC_V2 else None
                 if extra is None:
                     st.unsignable += 1
                     continue

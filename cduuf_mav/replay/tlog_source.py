@@ -39,6 +39,7 @@ import numpy as np
 
 from cduuf_mav.fleet import PAPER_FEATURES, FeatureRule, FleetSnapshot
 from cduuf_mav.frames import geodetic_to_enu, ned_to_enu_scalar
+from cduuf_mav.mavlink_wire.setpoint import ACCEL_IGNORE_BITS
 from cduuf_mav.recording.tlog import TlogFrame, TlogReadResult, decode_frame, read_tlog
 from cduuf_mav.replay.engine import ReplayInput
 
@@ -46,7 +47,6 @@ MSG_HEARTBEAT = 0
 MSG_LOCAL_POSITION_NED = 32
 MSG_GLOBAL_POSITION_INT = 33
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
-_ACCEL_IGNORE_BITS = 0b111 << 6  # type_mask bits 6..8: ignore afx, afy, afz
 
 
 class MappingError(ValueError):
@@ -220,7 +220,7 @@ def inputs_from_tlog(tlog_path: str | Path, mapping: Mapping, *, tick_hz: float 
                 undecodable += 1
                 return
             tgt = uav_by_sys.get(int(msg.target_system))
-            if tgt is not None and not (int(msg.type_mask) & _ACCEL_IGNORE_BITS) and int(msg.coordinate_frame) == 1:
+            if tgt is not None and not (int(msg.type_mask) & ACCEL_IGNORE_BITS) and int(msg.coordinate_frame) == 1:
                 tgt.setpoint = np.array(ned_to_enu_scalar(msg.afx, msg.afy, msg.afz), dtype=float)
                 tgt.t_setpoint = f.t_s
             return

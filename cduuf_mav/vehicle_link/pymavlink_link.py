@@ -21,15 +21,16 @@ Telemetry asked for on connect (MAV_CMD_SET_MESSAGE_INTERVAL): LOCAL_POSITION_NE
 API link, ATTITUDE (100 Hz) and GLOBAL_POSITION_INT (50 Hz), down to ``unused_rate_hz`` (1 Hz;
 None leaves them as they are): less for the autopilot to send and for us to read.
 
-Setpoints are encoded without building a pymavlink message: one struct pack of the
-SET_POSITION_TARGET_LOCAL_NED payload, the MAVLink 2 header and the CRC-16/MCRF4XX computed in C
-(:func:`mavlink_crc`, equal to pymavlink's ``x25crc``; tested byte for byte against pymavlink's
-encoder).
+Setpoints are encoded without building a pymavlink message, and the 50 Hz LOCAL_POSITION_NED
+is decoded without pymavlink's parser (:mod:`cduuf_mav.mavlink_wire`: one struct pack or unpack
+and a CRC computed in C, tested byte for byte against pymavlink). What the link reads is
+``PymavlinkLink.HANDLERS`` (message id -> handler): adding a message is one entry and its
+handler there; any other message is dropped unparsed.
 
 Signing and binding (docs/security.md): given a :class:`~cduuf_mav.signing.SigningKey`, every
 frame this link sends is signed (pymavlink's packer with its timestamp on the process's
 :class:`~cduuf_mav.signing.SigningClock`; the setpoint encoder's signed variant
-:func:`encode_accel_setpoint_signed`), and every frame received is checked
+:func:`~cduuf_mav.mavlink_wire.setpoint.encode_accel_setpoint_signed`), and every frame received is checked
 (:class:`~cduuf_mav.signing.Verifier`: signature, per-stream timestamps) before anything reads
 it, the fast LOCAL_POSITION_NED decoder included. With or without a key, the link binds to the
 vehicle on its first heartbeat from the vehicle's system id: from then on datagrams from any
@@ -39,7 +40,6 @@ other address, and frames from any other system id, are dropped and counted
 
 from __future__ import annotations
 
-import binascii
 import logging
 import math
 import socket
@@ -48,13 +48,18 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping, Sequence
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
+from cduuf_mav.mavlink_wire.frame import frame_length, iter_frames, msgid, single_frame_msgid
+from cduuf_mav.mavlink_wire.px4_modes import MAIN_OFFBOARD, is_offboard, mode_name
+from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
+from cduuf_mav.mavlink_wire.telemetry import LOCAL_POSITION_NED
 from cduuf_mav.signing import (
     LINK_ID_GCS,
     NOT_REFUSED,
@@ -62,9 +67,7 @@ from cduuf_mav.signing import (
     SigningClock,
     SigningKey,
     Verifier,
-    frame_length,
     install_signing,
-    iter_frames,
     process_clock,
 )
 from cduuf_mav.vehicle_link.base import (
@@ -85,9 +88,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-ACCEL_TYPE_MASK = 3135
-"""SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, velocity, yaw, yaw rate (MAVSDK's)."""
-PX4_MAIN_OFFBOARD = 6
 TIMESYNC_PERIOD_S = 1.0
 """A TIMESYNC request this often (5 Hz until three exchanges came back)."""
 TIMESYNC_WINDOW = 8
@@ -95,29 +95,6 @@ TIMESYNC_WINDOW = 8
 TIMESYNC_MAX_RTT_S = 1.0
 HOLD_AFTER_SILENCE_S = 0.3
 """The keep-alive repeats the caller's last acceleration for this long, then falls back to hold."""
-_HANDLED_IDS = frozenset({
-    ml.MAVLINK_MSG_ID_HEARTBEAT, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    ml.MAVLINK_MSG_ID_PARAM_VALUE, ml.MAVLINK_MSG_ID_COMMAND_ACK, ml.MAVLINK_MSG_ID_TIMESYNC,
-})
-
-
-def _unhandled_single_frame(data: bytes) -> bool:
-    """True when ``data`` is exactly one MAVLink 2 frame of a message this link ignores (the
-    emulator streams ATTITUDE at 100 Hz and GLOBAL_POSITION_INT at 50 Hz on the API link): it
-    is then not parsed at all, which keeps the receiver threads off the GIL."""
-    if len(data) < 12 or data[0] != 0xFD:
-        return False
-    n = 12 + data[1] + (13 if data[2] & 0x01 else 0)
-    if len(data) != n:
-        return False
-    return (data[7] | data[8] << 8 | data[9] << 16) not in _HANDLED_IDS
-
-
-_REV8 = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
-_SPT_ID = ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
-_SPT_CRC_EXTRA = ml.MAVLink_set_position_target_local_ned_message.crc_extra
-_SPT_PAYLOAD = struct.Struct("<I11fHBBB")  # time_boot_ms, x y z vx vy vz afx afy afz yaw yaw_rate, mask, sys, comp, frame
-_V2_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
 _RX_BATCH = 256
 """At most this many datagrams are read per socket per hub round (the others on the next)."""
 # Linux kernel receive timestamps (SO_TIMESTAMPNS: struct timespec on CLOCK_REALTIME in an
@@ -125,73 +102,6 @@ _RX_BATCH = 256
 _SO_TIMESTAMPNS = 35
 _TIMESPEC = struct.Struct("@qq")
 _CMSG_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
-
-
-def mavlink_crc(data: bytes, crc_extra: int | None = None) -> int:
-    """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data`` (+ ``crc_extra``), computed in C: the
-    reflected CRC is the CCITT one (``binascii.crc_hqx``) on bit-reversed bytes, bit-reversed."""
-    if crc_extra is not None:
-        data = data + bytes((crc_extra,))
-    r = binascii.crc_hqx(data.translate(_REV8), 0xFFFF)
-    return _REV8[r >> 8] | (_REV8[r & 0xFF] << 8)
-
-
-_LPN_ID = ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-_LPN_CRC_EXTRA = ml.MAVLink_local_position_ned_message.crc_extra
-_LPN_PAYLOAD = struct.Struct("<I6f")  # time_boot_ms, x y z (m), vx vy vz (m/s), NED
-
-
-def decode_local_position_ned(data: bytes, signed: bool = False) -> tuple[int, int, int, tuple[float, ...]] | None:
-    """(system id, component id, time_boot_ms, (x, y, z, vx, vy, vz) NED) when ``data`` is
-    exactly one MAVLink 2 LOCAL_POSITION_NED frame with a valid CRC, unsigned (``signed``
-    False) or signed (``signed`` True: the signature must have been checked already, by a
-    :class:`~cduuf_mav.signing.Verifier`; it is not looked at here); None otherwise (anything
-    else goes to pymavlink's parser). MAVLink 2 trims trailing zero bytes of the payload: they
-    are put back."""
-    if len(data) < 12 or data[0] != 0xFD or data[2] != signed or data[7] != _LPN_ID or data[8] or data[9]:
-        return None
-    n = data[1]
-    if len(data) != 12 + n + (13 if signed else 0) or n > _LPN_PAYLOAD.size:
-        return None
-    if mavlink_crc(data[1:10 + n], _LPN_CRC_EXTRA) != (data[10 + n] | data[11 + n] << 8):
-        return None
-    fields = _LPN_PAYLOAD.unpack(data[10:10 + n] + bytes(_LPN_PAYLOAD.size - n))
-    return data[5], data[6], fields[0], fields[1:]
-
-
-def encode_accel_setpoint(seq: int, src_system: int, src_component: int, target_system: int, target_component: int,
-                          time_boot_ms: int, n: float, e: float, d: float) -> bytes:
-    """One MAVLink 2 SET_POSITION_TARGET_LOCAL_NED frame: MAV_FRAME_LOCAL_NED, type_mask 3135
-    (acceleration only), acceleration (n, e, d) m/s^2 NED. The same bytes pymavlink's encoder
-    gives (its payload truncation never applies: the last payload byte, the frame, is 1)."""
-    payload = _SPT_PAYLOAD.pack(time_boot_ms & 0xFFFFFFFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, e, d, 0.0, 0.0,
-                                ACCEL_TYPE_MASK, target_system, target_component, ml.MAV_FRAME_LOCAL_NED)
-    head = _V2_HEADER.pack(0xFD, len(payload), 0, 0, seq & 0xFF, src_system, src_component, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
-    crc = mavlink_crc(head[1:] + payload, _SPT_CRC_EXTRA)
-    return head + payload + bytes((crc & 0xFF, crc >> 8))
-
-
-_SIG_HEAD = struct.Struct("<BIH")  # link id, signing timestamp (low 32 bits, high 16 bits)
-
-
-def encode_accel_setpoint_signed(seq: int, src_system: int, src_component: int, target_system: int, target_component: int,
-                                 time_boot_ms: int, n: float, e: float, d: float, key: SigningKey, link_id: int,
-                                 timestamp: int) -> bytes:
-    """:func:`encode_accel_setpoint`'s frame, MAVLink 2 signed with ``key`` on ``link_id`` at
-    ``timestamp`` (10 us units since 2015-01-01): the incompatibility flag 0x01 set (so the CRC
-    differs), then link id, 48-bit timestamp and the first 6 bytes of sha256(secret + frame +
-    link id + timestamp). The same bytes pymavlink gives with ``MAVLink.signing`` set so."""
-    payload = _SPT_PAYLOAD.pack(time_boot_ms & 0xFFFFFFFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, e, d, 0.0, 0.0,
-                                ACCEL_TYPE_MASK, target_system, target_component, ml.MAV_FRAME_LOCAL_NED)
-    head = _V2_HEADER.pack(0xFD, len(payload), 1, 0, seq & 0xFF, src_system, src_component, _SPT_ID & 0xFFFF, _SPT_ID >> 16)
-    crc = mavlink_crc(head[1:] + payload, _SPT_CRC_EXTRA)
-    body = head + payload + bytes((crc & 0xFF, crc >> 8)) + _SIG_HEAD.pack(link_id & 0xFF, timestamp & 0xFFFFFFFF,
-                                                                          (timestamp >> 32) & 0xFFFF)
-    return body + key.mac(body)
-
-
-_MAIN_NAMES = {1: "manual", 2: "altctl", 3: "posctl", 4: "auto", 5: "acro", 6: "offboard", 7: "stabilized"}
-_AUTO_SUB = {1: "ready", 2: "takeoff", 3: "hold", 4: "mission", 5: "rtl", 6: "land"}
 
 
 def check_udp_port_free(host: str, port: int) -> None:
@@ -203,15 +113,6 @@ def check_udp_port_free(host: str, port: int) -> None:
         raise LinkError(f"UDP {host}:{port} is already in use ({exc.strerror})") from None
     finally:
         probe.close()
-
-
-def mode_name(custom_mode: int) -> str:
-    """PX4 custom_mode (main << 16 | sub << 24) -> a short mode name."""
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    if main == 4:
-        return _AUTO_SUB.get(sub, f"auto.{sub}")
-    return _MAIN_NAMES.get(main, f"mode.{main}")
 
 
 class _Writer:
@@ -521,24 +422,26 @@ class PymavlinkLink(VehicleLink):
                 self.frame_hook("in", data, self.sysid, t_unix)
             except Exception:  # noqa: BLE001
                 pass
+        mid = single_frame_msgid(data)  # -1: not exactly one MAVLink 2 frame
         if bound is None:  # not bound yet: only the vehicle's heartbeat is read (it binds the link)
-            if data[0] != 0xFD or data[7] or data[8] or data[9]:
+            if data[:1] != b"\xfd" or msgid(data) != ml.MAVLINK_MSG_ID_HEARTBEAT:
                 self.rx_rejects["before_bind"] += 1
                 return
-        elif _unhandled_single_frame(data):
+        elif mid >= 0 and mid not in _HANDLED_IDS:  # a stream we do not read: not parsed at all
             if data[5] == self.sysid:
                 self._touch(t_mono)
             else:
                 self.rx_rejects["other_system"] += 1
             return
-        lpn = decode_local_position_ned(data, signed)  # the 50 Hz state stream, without pymavlink's parser
-        if lpn is not None:
-            if lpn[0] == self.sysid:
-                self.frames_in += 1
-                self._local_position(lpn[2], lpn[3], t_mono, t_unix)
-            else:
-                self.rx_rejects["other_system"] += 1
-            return
+        if mid == _LPN_ID:  # the 50 Hz state stream, without pymavlink's parser
+            lpn = _LPN_DECODE(data, signed)
+            if lpn is not None:
+                if lpn[0] == self.sysid:
+                    self.frames_in += 1
+                    self._local_position(lpn[2], t_mono, t_unix)
+                else:
+                    self.rx_rejects["other_system"] += 1
+                return
         try:
             msgs = self._rx.parse_buffer(data) or []  # type: ignore[union-attr]
         except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never fatal
@@ -549,8 +452,10 @@ class PymavlinkLink(VehicleLink):
             except Exception:  # noqa: BLE001
                 continue
 
-    def _local_position(self, boot_ms: int, ned: Sequence[float], t_mono: float, t_unix: float) -> None:
-        """A LOCAL_POSITION_NED of our vehicle: the boot clock mapped to the wall clock, ENU sample."""
+    def _local_position(self, fields: Sequence[Any], t_mono: float, t_unix: float) -> None:
+        """A LOCAL_POSITION_NED of our vehicle (its fields: time_boot_ms, x, y, z, vx, vy, vz NED):
+        the boot clock mapped to the wall clock, ENU sample."""
+        boot_ms = int(fields[0])
         if boot_ms < self._last_boot_ms:
             self._offset_s = math.inf  # autopilot rebooted
             self._sync.clear()
@@ -559,8 +464,8 @@ class PymavlinkLink(VehicleLink):
         offset = self._sync_offset_s
         if offset is None:
             offset = self._offset_s
-        x, y, z = ned_to_enu_scalar(ned[0], ned[1], ned[2])
-        vx, vy, vz = ned_to_enu_scalar(ned[3], ned[4], ned[5])
+        x, y, z = ned_to_enu_scalar(fields[1], fields[2], fields[3])
+        vx, vy, vz = ned_to_enu_scalar(fields[4], fields[5], fields[6])
         self._offer_sample(UavSample(self.uav_id, boot_ms / 1000.0 + offset, t_mono, np.array((x, y, z)),
                                      np.array((vx, vy, vz))))
         self._touch(t_mono)
@@ -568,6 +473,20 @@ class PymavlinkLink(VehicleLink):
     def _from_vehicle(self, addr: tuple[str, int]) -> bool:
         w = self._writer
         return w is not None and (w.addr is None or w.addr == addr)
+
+    HANDLERS: ClassVar[Mapping[int, tuple[str, bool]]] = MappingProxyType({
+        ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("_on_local_position", True),
+        ml.MAVLINK_MSG_ID_HEARTBEAT: ("_on_heartbeat", False),
+        ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: ("_on_extended_sys_state", False),
+        ml.MAVLINK_MSG_ID_PARAM_VALUE: ("_on_param_value", False),
+        ml.MAVLINK_MSG_ID_TIMESYNC: ("_on_timesync", False),
+        ml.MAVLINK_MSG_ID_COMMAND_ACK: ("_on_command_ack", False),
+    })
+    """What the link reads: message id -> (handler method, True: from any component of the
+    vehicle's system, not only the autopilot's). A handler takes the pymavlink message, the
+    sender's address and the arrival time (perf_counter s, Unix s). Every other message is
+    dropped (a datagram of one such frame unparsed). LOCAL_POSITION_NED also has a fast decoder
+    (:data:`~cduuf_mav.mavlink_wire.telemetry.LOCAL_POSITION_NED`), tried before the parser."""
 
     def _handle(self, msg: ml.MAVLink_message, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
         if msg.get_srcSystem() != self.sysid:
@@ -579,42 +498,51 @@ class PymavlinkLink(VehicleLink):
             self.rx_rejects["before_bind"] += 1
             return
         self.frames_in += 1
-        if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            m = msg
-            self._local_position(int(m.time_boot_ms), (m.x, m.y, m.z, m.vx, m.vy, m.vz), t_mono, t_unix)
+        entry = self.HANDLERS.get(mid)
+        if entry is None:
             return
-        if msg.get_srcComponent() != self.compid:
-            return
-        if mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
-            with self._cond:
-                if self._writer is not None and self._writer.addr is None:
-                    self._writer.addr = addr
-                s = self._status
-                cm = int(msg.custom_mode)
-                self._status = VehicleStatus(
-                    armed=bool(msg.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED),
-                    offboard=((cm >> 16) & 0xFF) == PX4_MAIN_OFFBOARD,
-                    mode=mode_name(cm),
-                    landed_state=s.landed_state,
-                    last_heard_mono_s=t_mono,
-                )
-                self._cond.notify_all()
-        elif mid == ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+        name, any_component = entry
+        if any_component or msg.get_srcComponent() == self.compid:
+            getattr(self, name)(msg, addr, t_mono, t_unix)
+
+    def _on_local_position(self, msg: Any, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        m = msg
+        self._local_position((int(m.time_boot_ms), m.x, m.y, m.z, m.vx, m.vy, m.vz), t_mono, t_unix)
+
+    def _on_heartbeat(self, msg: Any, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        with self._cond:
+            if self._writer is not None and self._writer.addr is None:
+                self._writer.addr = addr
             s = self._status
-            self._status = VehicleStatus(s.armed, s.offboard, s.mode, int(msg.landed_state), max(s.last_heard_mono_s, t_mono))
-        elif mid == ml.MAVLINK_MSG_ID_PARAM_VALUE:
-            pid = msg.param_id
-            if isinstance(pid, bytes):
-                pid = pid.decode("ascii", "replace")
-            with self._cond:
-                self._params[pid.rstrip("\x00")] = float(msg.param_value)
-                self._cond.notify_all()
-        elif mid == ml.MAVLINK_MSG_ID_TIMESYNC:
-            self._timesync_reply(int(msg.tc1), int(msg.ts1), t_unix)
-        elif mid == ml.MAVLINK_MSG_ID_COMMAND_ACK:
-            with self._cond:
-                self._acks[int(msg.command)] = int(msg.result)
-                self._cond.notify_all()
+            cm = int(msg.custom_mode)
+            self._status = VehicleStatus(
+                armed=bool(msg.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED),
+                offboard=is_offboard(cm),
+                mode=mode_name(cm),
+                landed_state=s.landed_state,
+                last_heard_mono_s=t_mono,
+            )
+            self._cond.notify_all()
+
+    def _on_extended_sys_state(self, msg: Any, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        s = self._status
+        self._status = VehicleStatus(s.armed, s.offboard, s.mode, int(msg.landed_state), max(s.last_heard_mono_s, t_mono))
+
+    def _on_param_value(self, msg: Any, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        pid = msg.param_id
+        if isinstance(pid, bytes):
+            pid = pid.decode("ascii", "replace")
+        with self._cond:
+            self._params[pid.rstrip("\x00")] = float(msg.param_value)
+            self._cond.notify_all()
+
+    def _on_timesync(self, msg: Any, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        self._timesync_reply(int(msg.tc1), int(msg.ts1), t_unix)
+
+    def _on_command_ack(self, msg: Any, addr: tuple[str, int], t_mono: float, t_unix: float) -> None:
+        with self._cond:
+            self._acks[int(msg.command)] = int(msg.result)
+            self._cond.notify_all()
 
     def _touch(self, t_mono: float) -> None:
         s = self._status
@@ -794,7 +722,7 @@ class PymavlinkLink(VehicleLink):
         while True:
             r = self._command_wait(
                 ml.MAV_CMD_DO_SET_MODE,
-                (float(ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ml.MAV_MODE_FLAG_SAFETY_ARMED), float(PX4_MAIN_OFFBOARD)),
+                (float(ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ml.MAV_MODE_FLAG_SAFETY_ARMED), float(MAIN_OFFBOARD)),
                 max(0.5, deadline - time.perf_counter()), "offboard mode change",
             )
             if r == ml.MAV_RESULT_ACCEPTED:
@@ -821,7 +749,7 @@ class PymavlinkLink(VehicleLink):
         if not self._streaming or time.perf_counter() - self._setpoint_mono_s > 0.1:
             self.start_hold_stream()  # an old setpoint is not repeated: the hold setpoint streams
         self._command(ml.MAV_CMD_DO_SET_MODE, float(ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ml.MAV_MODE_FLAG_SAFETY_ARMED),
-                      float(PX4_MAIN_OFFBOARD))
+                      float(MAIN_OFFBOARD))
         return True
 
     def _wait_status(self, pred: Callable[[VehicleStatus], bool], timeout_s: float, what: str) -> None:
@@ -857,3 +785,8 @@ class PymavlinkLink(VehicleLink):
         except LinkTimeout:
             return False
         return r == ml.MAV_RESULT_ACCEPTED
+
+
+_HANDLED_IDS = frozenset(PymavlinkLink.HANDLERS)
+_LPN_ID = LOCAL_POSITION_NED.msgid
+_LPN_DECODE = LOCAL_POSITION_NED.decode

@@ -1,7 +1,9 @@
 """PX4's flight modes and their HEARTBEAT ``custom_mode`` encoding.
 
-PX4 packs ``custom_mode = main_mode << 16 | sub_mode << 24`` (px4_custom_mode.h). The emulator's
-mode machine uses the ``FlightMode`` names below; MAVSDK reads them back from the heartbeat.
+PX4 packs ``custom_mode = main_mode << 16 | sub_mode << 24`` (px4_custom_mode.h): the emulator
+sends it, the links read it back, the recording hook writes it. :class:`FlightMode` names the
+modes the emulator's mode machine implements; MAV_CMD_DO_SET_MODE asks for one by
+(base_mode, main_mode, sub_mode) (:func:`mode_from_do_set_mode`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,35 @@ SUB_AUTO_MISSION = 4
 SUB_AUTO_RTL = 5
 SUB_AUTO_LAND = 6
 
+_MAIN_NAMES = {MAIN_MANUAL: "manual", MAIN_ALTCTL: "altctl", MAIN_POSCTL: "posctl", MAIN_AUTO: "auto",
+               MAIN_ACRO: "acro", MAIN_OFFBOARD: "offboard", MAIN_STABILIZED: "stabilized"}
+_AUTO_SUB_NAMES = {SUB_AUTO_READY: "ready", SUB_AUTO_TAKEOFF: "takeoff", SUB_AUTO_LOITER: "hold",
+                   SUB_AUTO_MISSION: "mission", SUB_AUTO_RTL: "rtl", SUB_AUTO_LAND: "land"}
+
+
+def custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """HEARTBEAT.custom_mode for a (main, sub) mode."""
+    return (main_mode << 16) | (sub_mode << 24)
+
+
+def decode_custom_mode(mode: int) -> tuple[int, int]:
+    """(main_mode, sub_mode) from a HEARTBEAT.custom_mode."""
+    return (mode >> 16) & 0xFF, (mode >> 24) & 0xFF
+
+
+def is_offboard(mode: int) -> bool:
+    """A HEARTBEAT.custom_mode in PX4's OFFBOARD main mode."""
+    return ((mode >> 16) & 0xFF) == MAIN_OFFBOARD
+
+
+def mode_name(mode: int) -> str:
+    """A short name of a PX4 custom_mode: the AUTO sub mode's (``hold``, ``land``, ...) or the
+    main mode's (``offboard``, ``posctl``, ...); ``auto.N`` / ``mode.N`` for others."""
+    main, sub = decode_custom_mode(mode)
+    if main == MAIN_AUTO:
+        return _AUTO_SUB_NAMES.get(sub, f"auto.{sub}")
+    return _MAIN_NAMES.get(main, f"mode.{main}")
+
 
 class FlightMode(enum.Enum):
     """The modes the emulator implements; value = (main_mode, sub_mode)."""
@@ -39,17 +70,11 @@ class FlightMode(enum.Enum):
     @property
     def custom_mode(self) -> int:
         main, sub = self.value
-        return (main << 16) | (sub << 24)
+        return custom_mode(main, sub)
 
 
-def encode_custom_mode(mode: FlightMode) -> int:
-    """HEARTBEAT.custom_mode for ``mode``."""
-    return mode.custom_mode
-
-
-def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """(main_mode, sub_mode) from a HEARTBEAT.custom_mode."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+AUTO_MISSION_MODE = custom_mode(MAIN_AUTO, SUB_AUTO_MISSION)
+"""custom_mode of AUTO.MISSION (a PX4 boat following its mission)."""
 
 
 def mode_from_do_set_mode(base_mode: float, main_mode: float, sub_mode: float) -> FlightMode | None:
