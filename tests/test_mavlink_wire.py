@@ -29,7 +29,6 @@ from cduuf_mav.frames import LocalTangentPlane
 from cduuf_mav.mavlink_wire.crc import crc_extra, crc_ok, mavlink_crc
 from cduuf_mav.mavlink_wire.frame import (
     frame_length,
-    iter_frames,
     msgid,
     parse_header,
     single_frame_msgid,
@@ -319,7 +318,6 @@ def test_framing_and_header_agree_with_pymavlink():
     junk = bytes(b if b not in (0xFD, 0xFE) else 0 for b in rng.randbytes(7))
     datagram = junk + b"".join(frames) + junk
     assert split_frames(datagram) == (frames, 2 * len(junk))
-    assert list(iter_frames(datagram)) == frames
     assert crc_ok(bytes((0xFD, 1, 0, 0, 0, 7, 1, 0x40, 0x42, 0x0F, 0, 0, 0))) is None  # not in the dialect
     assert crc_extra(ml.MAVLINK_MSG_ID_HEARTBEAT) == ml.MAVLink_heartbeat_message.crc_extra
     assert crc_extra(0x0F4240) is None and msgid(b"") == -1 and frame_length(b"") == -1

@@ -8,7 +8,6 @@ Nothing here checks a CRC (``crc.py``) or a signature (``cduuf_mav.signing.Verif
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 MAGIC_V1 = 0xFE
@@ -59,18 +58,6 @@ def split_frames(data: Buffer) -> tuple[list[bytes], int]:
         frames.append(bytes(data[pos:pos + length]))
         pos += length
     return frames, junk
-
-
-def iter_frames(data: bytes) -> Iterator[bytes]:
-    """The whole frames in a datagram (a byte that starts none is skipped)."""
-    i, n = 0, len(data)
-    while i < n:
-        flen = frame_length(data, i)
-        if flen < 0 or i + flen > n:
-            i += 1
-            continue
-        yield data[i:i + flen]
-        i += flen
 
 
 @dataclass(frozen=True, slots=True)

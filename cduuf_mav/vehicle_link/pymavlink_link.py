@@ -56,7 +56,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
-from cduuf_mav.mavlink_wire.frame import frame_length, iter_frames, msgid, single_frame_msgid
+from cduuf_mav.mavlink_wire.frame import frame_length, msgid, single_frame_msgid, split_frames
 from cduuf_mav.mavlink_wire.px4_modes import MAIN_OFFBOARD, is_offboard, mode_name
 from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
 from cduuf_mav.mavlink_wire.telemetry import LOCAL_POSITION_NED
@@ -343,7 +343,7 @@ class PymavlinkLink(VehicleLink):
             self._refuse_signature(kind, addr)
             return None
         ok = []
-        for fr in iter_frames(data):
+        for fr in split_frames(data)[0]:
             kind = v.check(fr)
             if kind is None:
                 ok.append(fr)
