@@ -56,7 +56,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import enu_to_ned_scalar, ned_to_enu_scalar
-from cduuf_mav.mavlink_wire.frame import frame_length, msgid, single_frame_msgid, split_frames
+from cduuf_mav.mavlink_wire.frame import MAGIC_V2, frame_length, msgid, single_frame_msgid, split_frames
 from cduuf_mav.mavlink_wire.px4_modes import MAIN_OFFBOARD, is_offboard, mode_name
 from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
 from cduuf_mav.mavlink_wire.telemetry import LOCAL_POSITION_NED
@@ -424,7 +424,7 @@ class PymavlinkLink(VehicleLink):
                 pass
         mid = single_frame_msgid(data)  # -1: not exactly one MAVLink 2 frame
         if bound is None:  # not bound yet: only the vehicle's heartbeat is read (it binds the link)
-            if data[:1] != b"\xfd" or msgid(data) != ml.MAVLINK_MSG_ID_HEARTBEAT:
+            if msgid(data) != ml.MAVLINK_MSG_ID_HEARTBEAT or data[0] != MAGIC_V2:
                 self.rx_rejects["before_bind"] += 1
                 return
         elif mid >= 0 and mid not in _HANDLED_IDS:  # a stream we do not read: not parsed at all
