@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as ml
 
 from cduuf_mav.frames import LocalTangentPlane
 from cduuf_mav.mavlink_wire.px4_modes import AUTO_MISSION_MODE
+from cduuf_mav.mavlink_wire.units import cm_s_int16
 from sitl.vehicle import GRAVITY, LANDED_ON_GROUND, VehicleLike
 
 # PX4 "onboard" defaults on the API link and "normal" defaults on the GCS link (Hz; PX4
@@ -153,7 +154,7 @@ def global_position_int(node: TelemetryNode, link: TelemetryLink, now: float) ->
     rel = p[2] - node.vehicle.home[2]
     return link.mav.global_position_int_encode(
         node.time_boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-        int(round(rel * 1000)), _cms(vel[1]), _cms(vel[0]), _cms(-vel[2]), hdg)
+        int(round(rel * 1000)), cm_s_int16(vel[1]), cm_s_int16(vel[0]), cm_s_int16(-vel[2]), hdg)
 
 
 def gps_raw_int(node: TelemetryNode, link: TelemetryLink, now: float) -> Any:
@@ -214,11 +215,6 @@ def autopilot_version(node: TelemetryNode, link: TelemetryLink, now: float) -> A
     uid2 = list(node.uid.to_bytes(8, "little")) + [0] * 10
     return link.mav.autopilot_version_encode(CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                              0x26AC, 0x11, node.uid, uid2)
-
-
-def _cms(v_mps: float) -> int:
-    c = int(round(v_mps * 100.0))
-    return -32768 if c < -32768 else (32767 if c > 32767 else c)
 
 
 SENDERS: dict[str, Callable[[TelemetryNode, TelemetryLink, float], Any]] = {

@@ -38,6 +38,7 @@ from cduuf_mav.mavlink_wire.px4_modes import FlightMode, decode_custom_mode, is_
 from cduuf_mav.mavlink_wire.setpoint import ACCEL_TYPE_MASK, encode_accel_setpoint, encode_accel_setpoint_signed
 from cduuf_mav.mavlink_wire.signature import sign_frame, signature_timestamp
 from cduuf_mav.mavlink_wire.telemetry import FAST_DECODERS, FastDecoder
+from cduuf_mav.mavlink_wire.units import cm_s_int16
 from cduuf_mav.paths import CirclePath
 from cduuf_mav.signing import SigningClock, SigningKey, install_signing
 from cduuf_mav.vehicle_link.pymavlink_link import PymavlinkLink
@@ -333,3 +334,7 @@ def test_px4_custom_modes_and_their_names():
         assert is_offboard(mode.custom_mode) == (mode is FlightMode.OFFBOARD)
     assert mode_name(4 << 16 | 9 << 24) == "auto.9" and mode_name(12 << 16) == "mode.12"
 
+
+
+def test_speed_in_cm_s_saturates_at_int16():
+    assert [cm_s_int16(v) for v in (0.0, 1.234, -1.236, 400.0, -400.0)] == [0, 123, -124, 32767, -32768]

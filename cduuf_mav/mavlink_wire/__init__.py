@@ -7,7 +7,8 @@
 - :mod:`.signature`: the MAVLink 2 signature's byte layout (keys and rules: ``cduuf_mav.signing``);
 - :mod:`.setpoint`: the ground station's acceleration setpoint encoder, unsigned and signed;
 - :mod:`.telemetry`: fast decoders of the telemetry the links read at rate (``FAST_DECODERS``);
-- :mod:`.px4_modes`: PX4's ``custom_mode`` values and the emulator's flight modes.
+- :mod:`.px4_modes`: PX4's ``custom_mode`` values and the emulator's flight modes;
+- :mod:`.units`: field encodings shared by the encoders (cm/s int16).
 
 pymavlink is the reference: every fast path here is tested byte for byte against pymavlink's
 encoder and parser (tests/test_mavlink_wire.py). Whatever is not here (the emulator's

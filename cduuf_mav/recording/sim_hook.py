@@ -28,6 +28,7 @@ from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.frames import LocalTangentPlane, enu_to_ned_scalar
 from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint
+from cduuf_mav.mavlink_wire.units import cm_s_int16
 from cduuf_mav.recording.recorder import Recorder
 from cduuf_mav.scenario import Scenario
 from cduuf_mav.usv_schema import UsvState
@@ -94,7 +95,7 @@ class SimRecordingHook:
             lat, lon, alt = self.ltp.to_geodetic(e, n, u)
             hdg = 65535
             mav.global_position_int_send(boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                                         int(round(u * 1000)), _cms(vx), _cms(vy), _cms(vz), hdg)
+                                         int(round(u * 1000)), cm_s_int16(vx), cm_s_int16(vy), cm_s_int16(vz), hdg)
             rec.mavlink_in(mav.file.last, sysid, t)
         # USV samples as their Zenoh payloads
         names = self.scenario.feature_names
@@ -127,10 +128,6 @@ class SimRecordingHook:
 
 def _vec3(row: np.ndarray) -> tuple[float, float, float]:
     return float(row[0]), float(row[1]), float(row[2])
-
-
-def _cms(v_mps: float) -> int:
-    return max(-32768, min(32767, int(round(v_mps * 100))))
 
 
 class SimRecording:
