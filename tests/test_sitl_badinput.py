@@ -16,8 +16,8 @@ from sitl_client import Client, check_double_integrator, hostile_datagrams
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from cduuf_mav.mavlink_wire.px4_modes import FlightMode
 from sitl.host import UavConfig, start_uavs
-from sitl.px4_modes import FlightMode
 
 pytestmark = pytest.mark.integration
 

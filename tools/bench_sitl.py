@@ -32,6 +32,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as ml
 
 from benchkit import process_cpu_s, spread, stop_group
+from cduuf_mav.mavlink_wire.frame import msgid
 
 
 def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
@@ -114,8 +115,8 @@ def run_size(n: int, seconds: float, base: int) -> dict[str, float]:
                     except BlockingIOError:
                         break
                     rx += 1
-                    # LOCAL_POSITION_NED (32) only, found in the v2 header without decoding the rest
-                    if len(data) < 12 or data[0] != 0xFD or data[7] != 32 or data[8] or data[9]:
+                    # LOCAL_POSITION_NED only, found in the header without decoding the rest
+                    if msgid(data) != ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                         continue
                     m = mav.decode(bytearray(data))
                     t_boot, vx = m.time_boot_ms / 1000.0, m.vx
@@ -145,8 +146,8 @@ def micro() -> dict[str, float]:
 
     import numpy as np
 
+    from cduuf_mav.mavlink_wire.px4_modes import FlightMode
     from sitl.params import ParamStore
-    from sitl.px4_modes import FlightMode
     from sitl.vehicle import Setpoint, Vehicle
 
     v = Vehicle(ParamStore(1, {"energy_wh": 70.0}), [0.0, 0.0, 20.0])

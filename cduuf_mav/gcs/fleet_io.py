@@ -154,7 +154,7 @@ class FleetIO:
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.features, self.limits, fv,
                                      self.stale, self.period_s, self.margin_scale, self.lead_s)
             warm_controller(snap)
-            from cduuf_mav.vehicle_link.pymavlink_link import encode_accel_setpoint, encode_accel_setpoint_signed
+            from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
 
             key = self.signing_key
             if key is None:
