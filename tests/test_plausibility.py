@@ -216,9 +216,9 @@ def test_uav_link_refuses_future_and_jumping_samples():
         # the boot clock: one LOCAL_POSITION_NED whose time_boot_ms ran 100 s ahead is refused and
         # does not move the boot-to-wall mapping of the samples after it
         t_unix = time.time()
-        ln._local_position(10_000, (0.0, 9.0, -20.0, 0.0, 0.0, 0.0), time.perf_counter(), t_unix)
-        ln._local_position(110_000, (0.0, 9.0, -20.0, 0.0, 0.0, 0.0), time.perf_counter(), t_unix + 0.02)
-        ln._local_position(10_040, (0.0, 9.0, -20.0, 0.0, 0.0, 0.0), time.perf_counter(), t_unix + 0.04)
+        ln._local_position((10_000, 0.0, 9.0, -20.0, 0.0, 0.0, 0.0), time.perf_counter(), t_unix)
+        ln._local_position((110_000, 0.0, 9.0, -20.0, 0.0, 0.0, 0.0), time.perf_counter(), t_unix + 0.02)
+        ln._local_position((10_040, 0.0, 9.0, -20.0, 0.0, 0.0, 0.0), time.perf_counter(), t_unix + 0.04)
         assert ln.implausible_counters()["future"] == 2
         got = ln.latest_sample()
         assert got is not None and got.t_meas_unix_s == pytest.approx(t_unix + 0.04, abs=1e-6)
