@@ -89,8 +89,12 @@ def _live(args: argparse.Namespace, stop: StopRequest) -> int:
         print(f"cduuf replay: {tlog}: no such .tlog", file=sys.stderr)
         return 2
     tl = read_tlog(tlog)
-    if not tl.frames:
+    if not tl.frames and tl.size_bytes > 0:
         print(f"cduuf replay: {tlog}: not a MAVLink recording: no MAVLink frame in its {tl.size_bytes} bytes",
+              file=sys.stderr)
+        return 2
+    if not tl.frames and args.foxglove is None:  # an empty .tlog (e.g. the MAVSDK link's): nothing to re-emit
+        print(f"cduuf replay: {tlog}: no MAVLink frames recorded: nothing to re-emit (--foxglove serves the ticks)",
               file=sys.stderr)
         return 2
     damaged = tl.truncated or tl.corrupt
