@@ -29,7 +29,6 @@ import msgspec
 import numpy as np
 
 Profile = Literal["literal", "default"]
-Backend = Literal["auto", "gurobi", "scip", "cvxpy"]
 W3Form = Literal["linear", "blended"]
 FallbackRule = Literal["brake", "zero", "safety_qp"]
 FallbackAssignment = Literal["keep", "drop"]
@@ -91,7 +90,8 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     surface_gamma_per_s: float = 1.0
     # --- control tick ----------------------------------------------------------------------
     dt_s: float = 0.02
-    backend: Backend = "auto"
+    # one of cduuf_mav/miqp/registry.py's choices(): "auto" or a registered backend's name
+    backend: str = "auto"
     time_limit_s: float = 0.5
     threads: int = 1
     # gurobi: before branch and bound, try to prove the previous optimal assignment still optimal
@@ -146,6 +146,10 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             raise ConfigError(f"kappa must be > 1 (paper: kappa > 1), got {self.kappa!r}")
         if self.threads < 1:
             raise ConfigError(f"threads must be >= 1, got {self.threads!r}")
+        from cduuf_mav.miqp.registry import choices  # the registry imports no solver
+
+        if self.backend not in choices():
+            raise ConfigError(f"backend must be one of {', '.join(choices())}, got {self.backend!r}")
         # the matched slack is at most delta_max / kappa ((17d)); its price must stay below C so
         # that it never competes with the compatibility term (17a)
         if self.matched_slack_weight * (self.delta_max / self.kappa) ** 2 >= self.c_assign:

@@ -41,7 +41,7 @@ from cduuf_mav.config import ControllerConfig
 from cduuf_mav.constraints import cbf_rows, clf_rows
 from cduuf_mav.features import compatibility
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
-from cduuf_mav.miqp import BackendUnavailable, MiqpBackend, make_backend
+from cduuf_mav.miqp import BackendUnavailable, Solver, make_backend, registry
 from cduuf_mav.miqp.problem import Solution, TickProblem
 from cduuf_mav.miqp.safety_qp import safety_command
 
@@ -81,7 +81,7 @@ class Controller:
         self._prev: np.ndarray | None = None  # (n_a,) 0-based USV per UAV, -1 none
         self._m_key: bytes | None = None  # features of the cached M
         self._m_cache: np.ndarray | None = None
-        self._backend: MiqpBackend | None = None
+        self._backend: Solver | None = None
         self._backend_error = ""
         self._open_backend(config.backend)
         cfg = self.config
@@ -111,10 +111,11 @@ class Controller:
         try:
             return self._backend.solve(prob, fixed_assignment=fixed)
         except BackendUnavailable as exc:
-            if self.config.backend == "auto" and self._backend.name != "scip":
-                log.warning("MIQP backend %s refused the model (%s); switching to scip", self._backend.name, exc)
+            nxt = registry.next_in_auto(self._backend.name) if self.config.backend == registry.AUTO else None
+            if nxt is not None:
+                log.warning("MIQP backend %s refused the model (%s); switching to %s", self._backend.name, exc, nxt)
                 self.counters["backend_switches"] += 1
-                self._open_backend("scip")
+                self._open_backend(nxt)
                 return self._solve(prob, fixed)
             return Solution(status="error", message=str(exc))
 
@@ -219,16 +220,15 @@ class Controller:
 
     def prewarm(self, snap: FleetSnapshot) -> None:
         """Run a tick's pure parts once on ``snap`` and discard the result (input check, the
-        rows, the backend's ``prewarm`` if it has one, the solution check), so that their code
+        rows, the solver's ``prewarm``, the solution check), so that their code
         and data are in the CPU caches when the real tick comes. Changes nothing a tick depends
         on: a backend's prewarm may only re-apply the numbers its model already holds. Never
         raises."""
         try:
             self._check(snap)
             prob = self.problem(snap)
-            warm = getattr(self._backend, "prewarm", None)
-            if warm is not None:
-                warm(prob)
+            if self._backend is not None:
+                self._backend.prewarm(prob)
             zero_u = np.zeros((prob.n_a, 3))
             prob.max_violation(zero_u, np.zeros((prob.n_a, prob.n_s)), np.zeros((prob.n_s, prob.n_a)))
         except Exception:  # warming is optional

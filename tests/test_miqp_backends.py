@@ -93,7 +93,7 @@ def test_cvxpy_agrees_with_gurobi_on_random_instances(profile):
         assert prob.max_violation(own.u, own.delta, own.alpha) < 1e-5
         assert _same_or_tied(bb, prob, ref, own)
         sol = cv.solve(prob)
-        assert sol.ok and cv.solver_used == "GUROBI", sol.message
+        assert sol.ok and cv.backend.solver_used == "GUROBI", sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.objective(sol.u, sol.delta, sol.alpha) == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
@@ -112,10 +112,10 @@ def test_cvxpy_on_scip_agrees_with_gurobi(profile):
     cfg = mk(time_limit_s=30.0)
     cases = instances(cfg, BB_SIZES, per_size=1, seed=11 if profile == "default" else 12)
     cv = make_backend(cfg, "cvxpy")
-    cv.solvers = ["SCIP"]
+    cv.backend.solvers = ["SCIP"]
     for prob, ref in cases:
         sol = cv.solve(prob)
-        assert sol.ok and cv.solver_used == "SCIP", sol.message
+        assert sol.ok and cv.backend.solver_used == "SCIP", sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
         assert _same_or_tied(make_backend(cfg, "gurobi"), prob, ref, sol, rel=REL_SCIP)
@@ -129,19 +129,19 @@ def test_cvxpy_on_scip_reports_a_limit_as_timeout():
     cfg = default_config(time_limit_s=30.0)
     (prob, ref), = instances(cfg, [(3, 4)], per_size=1, seed=1)
     cv = make_backend(cfg, "cvxpy")
-    cv.solvers = ["SCIP"]
-    options = cv._options
+    cv.backend.solvers = ["SCIP"]
+    options = cv.backend._options
 
     def one_node(solver):
         out = options(solver)
         out["scip_params"]["limits/nodes"] = 1
         return out
 
-    cv._options = one_node
+    cv.backend._options = one_node
     with pytest.warns(UserWarning, match="inaccurate"):
         sol = cv.solve(prob)
     assert sol.status == "timeout" and sol.message == "cvxpy/SCIP: nodelimit", (sol.status, sol.message)
-    cv._options = options  # without the limit the same instance solves
+    cv.backend._options = options  # without the limit the same instance solves
     sol = cv.solve(prob)
     assert sol.ok and sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
 
@@ -312,7 +312,7 @@ def test_gurobi_licence_refusal_is_reported():
     if gurobi_refuses_qp_of(prob.n_variables()):
         with pytest.raises(BackendUnavailable, match="licence refuses the model: Model too large for size-limited"):
             g.solve(prob)
-        assert g.counts == {"certified": 0, "miqp": 1, "fixed": 0}  # refused by branch and bound's model
+        assert g.counts == {"certified": 0, "enumerated": 0, "miqp": 1, "fixed": 0}  # refused by branch and bound's model
         assert not gurobi_refuses_qp_of(200)  # and the limit is the pip licence's 200 (not some other refusal)
     else:  # a full licence: branch and bound solves it to the certified optimum
         sol = g.solve(prob)

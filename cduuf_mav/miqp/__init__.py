@@ -1,61 +1,47 @@
-"""MIQP (17) backends behind one interface: ``backend.solve(problem, fixed_assignment=None)
--> Solution`` and ``backend.name``. One module per backend:
+"""MIQP (17) backends behind one strategy.
 
-- ``gurobi`` (gurobi_backend.py): gurobipy, model built once, updated in place;
-- ``scip`` (scip_backend.py): PySCIPOpt, licence-free, exact MIQP;
-- ``cvxpy`` (cvxpy_backend.py): a readable cvxpy statement of (17), solved through cvxpy's
-  GUROBI or SCIP interface (the cross-check).
+- ``rows.py``: (17) of a ``TickProblem`` as matrices, stated once;
+- ``strategy.py``: the backend protocol (``solve_qp``, ``solve_miqp``, capabilities) and
+  ``Solver``, which owns certify / enumerate / branch and bound, the fixed-assignment guard, the
+  deadline and the counters;
+- ``registry.py``: the backends by name (``gurobi``, ``scip``, ``cvxpy``; ``auto``), from which
+  the configuration's choice, ``make_backend`` and the docs' list are derived;
+- one module per backend, each translating the rows into its solver.
 
-``make_backend(config)`` picks one; ``auto`` tries gurobi and falls back to scip when gurobipy is
-missing or its licence refuses the model (the reason is logged once).
+``make_backend(config, name)`` returns a ``Solver`` on the named backend; ``auto`` tries the
+registry's ``AUTO_ORDER`` (gurobi, then scip) and logs why it passed one over.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
-from cduuf_mav.config import ControllerConfig
+from cduuf_mav.miqp import registry
 from cduuf_mav.miqp.problem import BackendUnavailable, Solution, TickProblem
+from cduuf_mav.miqp.strategy import Capabilities, MiqpBackend, Solver
 
 if TYPE_CHECKING:
-    import numpy as np
+    from cduuf_mav.config import ControllerConfig
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("gurobi", "scip", "cvxpy")
-
-__all__ = ["BACKENDS", "BackendUnavailable", "MiqpBackend", "Solution", "TickProblem", "make_backend"]
-
-
-class MiqpBackend(Protocol):
-    """The interface every backend implements."""
-
-    name: str
-
-    def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None) -> Solution: ...
+__all__ = ["BackendUnavailable", "Capabilities", "MiqpBackend", "Solution", "Solver", "TickProblem", "make_backend",
+           "registry"]
 
 
-def make_backend(config: ControllerConfig, name: str | None = None) -> MiqpBackend:
-    """Instantiate the backend ``name`` (default: ``config.backend``; ``auto`` = gurobi, else
-    scip). Raises BackendUnavailable when an explicitly named backend cannot run here."""
+def make_backend(config: ControllerConfig, name: str | None = None) -> Solver:
+    """A Solver on the backend ``name`` (default: ``config.backend``; ``auto`` = the first of
+    ``registry.AUTO_ORDER`` available here). Raises BackendUnavailable when an explicitly named
+    backend (or every ``auto`` one) cannot run here, ValueError for an unknown name."""
     name = name or config.backend
-    if name == "gurobi":
-        from cduuf_mav.miqp.gurobi_backend import GurobiBackend
-
-        return GurobiBackend(config)
-    if name == "scip":
-        from cduuf_mav.miqp.scip_backend import ScipBackend
-
-        return ScipBackend(config)
-    if name == "cvxpy":
-        from cduuf_mav.miqp.cvxpy_backend import CvxpyBackend
-
-        return CvxpyBackend(config)
-    if name == "auto":
+    if name != registry.AUTO:
+        return Solver(registry.spec(name).open(config), config)
+    err: BackendUnavailable | None = None
+    for cand in registry.AUTO_ORDER:
         try:
-            return make_backend(config, "gurobi")
+            return make_backend(config, cand)
         except BackendUnavailable as exc:
-            log.warning("MIQP backend: gurobi unavailable (%s); using scip", exc)
-            return make_backend(config, "scip")
-    raise ValueError(f"unknown backend {name!r}; choose one of auto, {', '.join(BACKENDS)}")
+            log.warning("MIQP backend: %s unavailable (%s); trying the next", cand, exc)
+            err = exc
+    raise err or BackendUnavailable("no backend available")

@@ -25,23 +25,19 @@ L[i, j] is the larger of two bounds (theta = 0, 1), each a sum of minima taken s
 
 ``refined_lower_bounds`` tightens L where the cheap one is weak (far from every USV, box active)
 with the dual function of UAV i's whole QP at fixed-point multipliers. On top of the bounds:
-``proves_optimal`` (the test above), ``certification_candidates`` / ``certify`` (the previous
-assignment, then the bounds' own minimiser) and ``best_by_enumeration`` (exact (17) by solving
-QPs in increasing order of their bound). The QPs come from the caller (gurobi or Clarabel).
+``proves_optimal`` (the test above) and ``candidate_assignment`` (the bounds' own minimiser).
+The strategy that uses them (certify, enumerate, branch and bound) is
+cduuf_mav/miqp/strategy.py.
 
 Pure numpy and scipy, no solver; units are those of (17a).
 """
 
 from __future__ import annotations
 
-import itertools
-import time
-from collections.abc import Callable, Iterator
-
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cduuf_mav.miqp.problem import Solution, TickProblem
+from cduuf_mav.miqp.problem import TickProblem
 
 
 def _halfspace_box_dual(b: np.ndarray, rho: np.ndarray, lb: np.ndarray, ub: np.ndarray, c: np.ndarray,
@@ -214,86 +210,3 @@ def candidate_assignment(prob: TickProblem) -> np.ndarray | None:
         return None
     out[rows[ri]] = ci
     return out
-
-
-def certification_candidates(prob: TickProblem, previous: np.ndarray | None) -> Iterator[np.ndarray]:
-    """Assignments to try to prove optimal, in order: the previous optimal one (if still
-    feasible), then the minimiser of the refined lower bounds (if different; computed only
-    when asked for)."""
-    first = None
-    if previous is not None and prob.admits_assignment(previous):
-        first = np.asarray(previous, dtype=int)
-        yield first
-    cand = candidate_assignment(prob)
-    if cand is not None and prob.admits_assignment(cand) and (first is None or not np.array_equal(cand, first)):
-        yield cand
-
-
-def best_by_enumeration(prob: TickProblem, solve_qp: Callable[[np.ndarray], Solution], margin_rel: float,
-                        max_assignments: int = 5000, max_qps: int = 12,
-                        known: dict[tuple[int, ...], Solution] | None = None) -> Solution | None:
-    """Exact (17) by bounded enumeration: every feasible assignment is listed with the sum of
-    its refined lower bounds, and their QPs (``solve_qp(assign)``) are solved in increasing order
-    of that bound until the next bound is >= the best QP value + margin_rel (1 + |value|): no
-    assignment left can be better by more than the margin. None when there are more than
-    ``max_assignments`` assignments or more than ``max_qps`` QPs would be needed (the caller's
-    branch and bound decides then). ``known``: QPs already solved this tick, by assignment."""
-    rows = np.flatnonzero(np.asarray(prob.controlled, dtype=bool))
-    known = dict(known or {})
-    n_c, n_s = rows.size, prob.n_s
-    if n_c == 0 or n_c > n_s:
-        return None
-    count = 1
-    for k in range(n_c):
-        count *= n_s - k
-    if count > max_assignments:
-        return None
-    with np.errstate(all="ignore"):
-        low = refined_lower_bounds(prob)[rows]
-    if np.isnan(low).any():
-        return None
-    perms = np.array(list(itertools.permutations(range(n_s), n_c)), dtype=int).reshape(-1, n_c)
-    sums = low[np.arange(n_c)[None, :], perms].sum(axis=1)
-    order = np.argsort(sums[np.isfinite(sums)], kind="stable")
-    perms, sums = perms[np.isfinite(sums)][order], sums[np.isfinite(sums)][order]
-    best: Solution | None = None
-    best_obj = np.inf  # best.objective once best is set
-    solved = 0
-    for perm, bound in zip(perms, sums):
-        if best is not None and bound >= best_obj + margin_rel * (1.0 + abs(best_obj)):
-            return best  # nothing left can beat it
-        assign = -np.ones(prob.n_a, dtype=int)
-        assign[rows] = perm
-        key = tuple(int(j) for j in assign)
-        sol = known.get(key)
-        if sol is None:
-            if solved >= max_qps:
-                return None
-            sol = solve_qp(assign)
-            solved += 1
-        if sol.ok and sol.objective is not None and (best is None or sol.objective < best_obj):
-            best, best_obj = sol, sol.objective
-    return best  # every assignment's QP is known (or infeasible): best is the optimum, None if none
-
-
-def certify(prob: TickProblem, previous: np.ndarray | None, solve_qp: Callable[[np.ndarray], Solution],
-            margin_rel: float) -> tuple[Solution | None, float, dict[tuple[int, ...], Solution]]:
-    """Try to prove one of ``certification_candidates`` optimal: its QP (``solve_qp(assign)``,
-    a Solution with (17a) ``objective`` at a feasible point) against every other assignment's
-    lower bound. Returns (the proven solution, its ``extra["path"]`` = "certified", or None;
-    seconds spent, the QPs' ``solver_time_s`` included; the QPs solved, by assignment)."""
-    spent = 0.0
-    tried: dict[tuple[int, ...], Solution] = {}
-    for cand in certification_candidates(prob, previous):
-        qp = solve_qp(cand)
-        tried[tuple(int(j) for j in cand)] = qp
-        t0 = time.perf_counter()
-        proved, rest = (False, float("-inf"))
-        if qp.ok and qp.objective is not None:
-            proved, rest = proves_optimal(prob, cand, qp.objective, margin_rel)
-        spent += qp.solver_time_s + time.perf_counter() - t0
-        if proved:
-            qp.solver_time_s = spent
-            qp.extra.update(path="certified", second_bound=rest)
-            return qp, spent, tried
-    return None, spent, tried

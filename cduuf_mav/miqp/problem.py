@@ -5,22 +5,12 @@ Variables (0-based indices; UAV i, USV j):
   delta  (n_a, n_s) CLF slacks, 0 <= delta_ij <= delta_max           (17h)
   alpha  (n_s, n_a) binary assignment, alpha[j, i] = 1: UAV i -> USV j
 
-Objective (17a), with Pi_i and M_i 0/1 diagonals so that C |Pi_i alpha_i|^2 is linear:
-  sum_i  C sum_j pi[j, i] alpha[j, i] + |u_i|^2 + l sum_j m[j, i] delta[i, j]^2
-
-Rows:
-  (17b) b[i, j] @ u_i - delta[i, j] <= clf_rhs[i, j]
-  (17c) g[p] @ (u_i - u_k) <= cbf_rhs[p]                           (if cbf rows are given)
-  (17d) delta[i, m] >= kappa (delta[i, j] - delta_max (1 - alpha[j, i])), m != j;
-        stored scaled by 1/kappa when ``scale_17d`` (same feasible set, coefficients <= delta_max)
-  (17d') delta[i, j] <= cap + delta_max (1 - alpha[j, i])  (refinement; absent when cap = inf)
-  (17d'') delta[i, j] <= s_i + delta_max (1 - alpha[j, i]), 0 <= s_i <= delta_max, with
-        ``w_match`` s_i^2 added to (17a) (refinement: the matched slack priced for every UAV;
-        absent, and no s variables, when w_match = 0)
-  (17e) sum_j alpha[j, i] = 1 for a controlled UAV (0 for an uncontrolled one)
-  (17f) sum_i alpha[j, i] <= 1; alpha[j, :] = 0 for an unavailable USV
-  hard compatibility (refinement): alpha[j, i] = 0 where ``forbid[j, i]`` (every backend
-        honours it, as alpha's upper bounds; ``max_violation`` checks it too)
+The numbers: (17b) b[i, j] @ u_i - delta[i, j] <= clf_rhs[i, j]; (17c) g[p] @ (u_i - u_k) <=
+cbf_rhs[p]; the paper's parameters C, l, kappa, delta_max; the refinements' cap (17d') and
+price w_match (17d''); the box xi (17g) and the surface bound on u_z; which UAVs are controlled
+(17e), which USVs available (17f) and which pairs forbidden (hard compatibility). The rows,
+bounds and objective of (17) built from them are stated once, as matrices, in
+cduuf_mav/miqp/rows.py (``TickProblem.rows``); every backend and ``max_violation`` use them.
 """
 
 from __future__ import annotations
@@ -28,6 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from cduuf_mav.miqp.rows import Rows, build_rows, pack
 
 
 @dataclass
@@ -54,6 +46,7 @@ class TickProblem:
     u_lb_z: np.ndarray | None = None  # (n_a,) lower bound on u_z (surface barrier), None = -xi
     forbid: np.ndarray | None = None  # (n_s, n_a) bool: alpha[j, i] fixed to 0 (hard compatibility)
     _u_bounds: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False, compare=False)
+    _rows: dict[bool, Rows] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def n_a(self) -> int:
@@ -126,40 +119,24 @@ class TickProblem:
 
     # ---- pure evaluation of a candidate point ------------------------------------------
     def objective(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
-        """(17a) at (u, delta, alpha)."""
-        assign = float(self.c_assign * np.sum(self.pi * alpha))
-        effort = float(np.sum(u**2))
-        slack = float(self.l_slack * np.sum(self.m.T * delta**2))
-        if self.has_soft_cap:
-            slack += float(self.w_match * np.sum(self.matched_slack(delta, alpha) ** 2))
-        return assign + effort + slack
+        """(17a) at (u, delta, alpha), s taken as the matched slack (the objective of :meth:`rows`)."""
+        rows = self.rows()
+        return rows.objective(pack(rows, u, delta, alpha))
+
+    def rows(self, scaled: bool | None = None) -> Rows:
+        """(17) as matrices (cduuf_mav/miqp/rows.py), (17d) scaled by 1/kappa when ``scaled``
+        (default ``scale_17d``). Built once per problem and form (shared: do not modify)."""
+        key = bool(self.scale_17d) if scaled is None else bool(scaled)
+        if key not in self._rows:
+            self._rows[key] = build_rows(self, scaled=key)
+        return self._rows[key]
 
     def max_violation(self, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
-        """Largest violation of (17b)-(17h) at the point, in the rows' own units (17d unscaled
-        divided by kappa, i.e. in slack units); alpha must be 0/1 (rounded by the caller)."""
-        lb, ub = self.u_bounds()
-        ctl = self.controlled
-        viol = [0.0, (u - ub).max(), (lb - u).max(), (-delta).max(), (delta - self.delta_max).max()]
-        if ctl.any():  # (17b) of controlled UAVs
-            lhs = np.einsum("ija,ia->ij", self.clf_b, u) - delta
-            viol.append((lhs - self.clf_rhs)[ctl].max())
-        if self.n_pairs:
-            i, k = self.cbf_pairs[:, 0], self.cbf_pairs[:, 1]
-            viol.append((np.einsum("pa,pa->p", self.cbf_g, u[i] - u[k]) - self.cbf_rhs).max())
-        # (17d) in slack units: kappa (delta_ij - dmax (1 - alpha_ji)) - delta_im <= 0, / kappa
-        cap = delta - self.delta_max * (1 - alpha.T)  # (n_a, n_s)
-        if self.n_s > 1:  # every (j, m != j) at once
-            d17 = cap[:, :, None] - delta[:, None, :] / self.kappa  # (n_a, j, m)
-            viol.append(d17[:, ~np.eye(self.n_s, dtype=bool)].max())
-        if self.has_cap:
-            viol.append((cap - self.matched_slack_cap).max())
-        viol.append(np.abs(alpha.sum(axis=0) - ctl).max())
-        viol.append((alpha.sum(axis=1) - 1).max())
-        if not self.available.all():
-            viol.append(alpha[~self.available].max())
-        if self.forbid is not None and self.forbid.any():
-            viol.append(alpha[self.forbid].max())
-        return float(max(viol))
+        """Largest violation of (17b)-(17h), the availability and ``forbid`` bounds at the point
+        (the rows of :meth:`rows`, (17d) scaled by 1/kappa, i.e. in slack units; s taken as the
+        matched slack); alpha must be 0/1 (rounded by the caller)."""
+        rows = self.rows(scaled=True)
+        return rows.max_violation(pack(rows, u, delta, alpha))
 
 
 @dataclass
