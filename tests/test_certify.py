@@ -218,8 +218,8 @@ def test_clarabel_fixed_qp_matches_gurobi_on_random_assignments():
 
 @pytest.mark.parametrize("profile", ["default", "literal"])
 def test_bounded_enumeration_finds_the_miqp_optimum(profile):
-    from cduuf_mav.miqp.strategy import best_by_enumeration
     from cduuf_mav.miqp.fixed_qp import solve_fixed_qp
+    from cduuf_mav.miqp.strategy import best_by_enumeration
 
     cfg = load_config(overrides={"profile": profile, "backend": "gurobi", "certify_assignment": False})
     rng = np.random.default_rng(17)

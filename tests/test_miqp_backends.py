@@ -160,7 +160,7 @@ def test_scip_agrees_with_gurobi_on_random_instances():
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
         assert _same_or_tied(sc, prob, ref, sol, rel=REL_SCIP)
     assert sc.counts == {"certified": len(cases), "enumerated": 0, "miqp": 0, "fixed": 0}
-    assert sc.builds == len(BB_SIZES)  # one model per fleet shape, updated in place in between
+    assert sc.builds == 0  # every answer certified: SCIP's model is built only for its branch and bound
 
 
 def exhaustive_optimum(qp_backend, prob):
@@ -218,6 +218,7 @@ def test_scip_branch_and_bound_equals_brute_force(profile):
             assert g.objective == pytest.approx(best.objective, rel=REL, abs=1e-7)
             assert _same_or_tied(ref, prob, best, g)
     assert sc.counts == {"certified": 0, "enumerated": 0, "miqp": 3 * len(BB_SIZES), "fixed": 0}
+    assert sc.builds == len(BB_SIZES)  # one model per fleet shape, updated in place in between
     assert infeasible == (5 if profile == "default" else 0)  # the literal profile has no hard compatibility
 
 
@@ -251,7 +252,7 @@ def test_reformulations_equal_the_literal_model():
 
 
 def test_gurobi_updates_in_place():
-    cfg = default_config()
+    cfg = default_config(certify_assignment=False)  # branch and bound every time: its model is used
     g = make_backend(cfg, "gurobi")
     cases = instances(cfg, [(5, 6)], per_size=5, seed=6)
     for prob, ref in cases:

@@ -63,7 +63,7 @@ def bench(backend: str, snaps: list[FleetSnapshot], sc, cfg, max_ticks: int, mip
     ctl = Controller(cfg_b, sc.feature_rules, snaps[0].n_uav, snaps[0].n_usv)
     stride = max(1, int(np.ceil(len(snaps) / max_ticks)))
     chosen = snaps[::stride][:max_ticks]
-    solver_backend: Any = ctl._backend
+    solver_backend: Any = getattr(ctl._backend, "backend", ctl._backend)  # the backend under the strategy
     if hasattr(solver_backend, "mip_start"):
         solver_backend.mip_start = mip_start
     ctl.tick(chosen[0])  # the first tick builds the model: reported apart

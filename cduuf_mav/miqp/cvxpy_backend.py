@@ -5,7 +5,7 @@ The translation, with cvxpy Parameters (DPP) so that each tick only sets paramet
 is one continuous vector with the alpha columns taken from a boolean vector; each block's
 rows are ``R @ (v * (S @ x)) <= rhs`` with S selecting every entry's column, v the entries'
 values and R summing them per row; bounds lb <= x <= ub; the objective
-``sum_squares(sqrt(p) * x) + c @ x``. The QP of one assignment adds alpha == its constants.
+``sum_squares(sqrt(p) * x) + c @ x`` (squares only on the columns that can carry one). The QP of one assignment adds alpha == its constants.
 cvxpy needs a MIQP-capable solver: GUROBI is tried first, SCIP (through cvxpy's own interface)
 when gurobipy is missing or its size-limited licence refuses the canonicalised model (cvxpy adds
 variables of its own); on SCIP (17d) is taken in its 1/kappa-scaled form.
@@ -74,7 +74,13 @@ class CvxpyBackend:
         place_a = sp.csr_matrix((np.ones(al_cols.size), (al_cols, np.arange(al_cols.size))), shape=(n, al_cols.size))
         x = place_y @ y + place_a @ alpha
         self.lb, self.ub = cp.Parameter(n, name="lb"), cp.Parameter(n, name="ub")
-        self.sqrt_p = cp.Parameter(n, nonneg=True, name="sqrt_p")
+        # the squares: only the columns that can carry one (u, delta, s; never alpha), so that
+        # cvxpy adds no auxiliary variables for the others (the size-limited licence counts them)
+        self.quad = np.flatnonzero(rows.quad_unit > 0)
+        pos = -np.ones(n, dtype=int)
+        pos[other] = np.arange(other.size)
+        assert np.all(pos[self.quad] >= 0)
+        self.sqrt_p = cp.Parameter(self.quad.size, nonneg=True, name="sqrt_p")
         self.c = cp.Parameter(n, name="c")
         cons = [x >= self.lb, x <= self.ub]
         self.vals: dict[str, cp.Parameter] = {}
@@ -90,7 +96,7 @@ class CvxpyBackend:
             lhs = per_row @ cp.multiply(v, sel @ x)
             cons.append(lhs == r if b.equal else lhs <= r)
             self.vals[b.name], self.rhs[b.name] = v, r
-        objective = cp.sum_squares(cp.multiply(self.sqrt_p, x)) + self.c @ x
+        objective = cp.sum_squares(cp.multiply(self.sqrt_p, y[pos[self.quad]])) + self.c @ x
         self.main = cp.Problem(cp.Minimize(objective), cons)
         self.fix = cp.Parameter(al_cols.size, name="fixed_alpha")
         self.fixed = cp.Problem(cp.Minimize(objective), cons + [alpha == self.fix])
@@ -127,7 +133,7 @@ class CvxpyBackend:
             self._build(prob, rows)
             self.builds += 1
         self.lb.value, self.ub.value = rows.lb, rows.ub
-        self.sqrt_p.value = np.sqrt(rows.p)
+        self.sqrt_p.value = np.sqrt(rows.p[self.quad])
         self.c.value = rows.c
         for b in rows.blocks:
             if b.name in self.vals:

@@ -39,7 +39,7 @@ Pure numpy; the layout of each fleet shape is built once and cached.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -89,23 +89,84 @@ class Index:
 
 
 @dataclass(frozen=True)
-class Rows:
-    """(17) of one tick over x (see the module docstring). ``assign`` is set in a
-    fixed-assignment form (then there are no alpha columns)."""
+class Span:
+    """Where one block lives in the flat arrays: rows [r0, r1), ``width`` entries per row from
+    entry e0."""
 
-    blocks: tuple[Block, ...]
+    name: str
+    r0: int
+    r1: int
+    width: int
+    e0: int
+    equal: bool = False
+
+
+def _flatten(blocks: tuple[Block, ...]) -> tuple[tuple[Span, ...], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(spans, row, col, val, rhs) of blocks laid end to end."""
+    spans, rows, cols, vals, rhs = [], [], [], [], []
+    r0 = e0 = 0
+    for b in blocks:
+        w = int(b.cols.shape[1]) if b.cols.ndim == 2 else 0
+        spans.append(Span(b.name, r0, r0 + b.n_rows, w, e0, b.equal))
+        rows.append(np.repeat(np.arange(r0, r0 + b.n_rows), w))
+        cols.append(b.cols.reshape(-1))
+        vals.append(b.vals.reshape(-1))
+        rhs.append(b.rhs)
+        r0 += b.n_rows
+        e0 += b.n_rows * w
+    cat = np.concatenate
+    return (tuple(spans), cat(rows).astype(int) if rows else np.zeros(0, int), cat(cols).astype(int) if cols else np.zeros(0, int),
+            cat(vals).astype(float) if vals else np.zeros(0), cat(rhs).astype(float) if rhs else np.zeros(0))
+
+
+@dataclass(frozen=True)
+class Rows:
+    """(17) of one tick over x (see the module docstring), stored flat: entry k of the matrix
+    is ``val[k]`` at (``row[k]``, ``col[k]``), rows in block order, entries in order within a
+    row; ``blocks`` gives the same as one :class:`Block` (views) per family. ``assign`` is set
+    in a fixed-assignment form (then there are no alpha columns)."""
+
+    spans: tuple[Span, ...]
+    row: np.ndarray  # (nnz,)
+    col: np.ndarray  # (nnz,)
+    val: np.ndarray  # (nnz,)
+    rhs: np.ndarray  # (rows,)
     index: Index
     lb: np.ndarray  # (n,)
     ub: np.ndarray  # (n,)
     p: np.ndarray  # (n,) objective: sum p x^2 + c . x + const
     c: np.ndarray  # (n,)
+    quad_unit: np.ndarray  # (n,) p of a variable when priced (1 on u, l on delta, w on s)
     const: float = 0.0
-    quad_unit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) p of a variable when priced
     assign: np.ndarray | None = None
+
+    @classmethod
+    def from_blocks(cls, blocks: tuple[Block, ...], **kw) -> Rows:
+        spans, row, col, val, rhs = _flatten(blocks)
+        return cls(spans=spans, row=row, col=col, val=val, rhs=rhs, **kw)
 
     @property
     def n(self) -> int:
         return self.index.n
+
+    @property
+    def equal(self) -> np.ndarray:
+        """(rows,) bool: equality rows."""
+        out = np.zeros(self.rhs.size, dtype=bool)
+        for sp in self.spans:
+            if sp.equal:
+                out[sp.r0:sp.r1] = True
+        return out
+
+    @property
+    def blocks(self) -> tuple[Block, ...]:
+        out = []
+        for sp in self.spans:
+            n_r = sp.r1 - sp.r0
+            e = slice(sp.e0, sp.e0 + n_r * sp.width)
+            out.append(Block(sp.name, self.col[e].reshape(n_r, sp.width), self.val[e].reshape(n_r, sp.width),
+                             self.rhs[sp.r0:sp.r1], sp.equal))
+        return tuple(out)
 
     @property
     def binary(self) -> np.ndarray:
@@ -127,29 +188,15 @@ class Rows:
 
     def max_violation(self, x: np.ndarray) -> float:
         """Largest violation at x of every row and bound (0 when feasible), in the rows' units."""
-        viol = [0.0, float(np.max(x - self.ub, initial=0.0)), float(np.max(self.lb - x, initial=0.0))]
-        for b in self.blocks:
-            if not b.n_rows:
-                continue
-            r = b.lhs(x) - b.rhs
-            viol.append(float(np.max(np.abs(r) if b.equal else r)))
-        return max(viol)
+        r = np.bincount(self.row, weights=self.val * x[self.col], minlength=self.rhs.size) - self.rhs
+        for sp in self.spans:
+            if sp.equal:
+                r[sp.r0:sp.r1] = np.abs(r[sp.r0:sp.r1])
+        return float(max(0.0, np.max(r, initial=0.0), np.max(x - self.ub), np.max(self.lb - x)))
 
     def coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(row, col, val, rhs, equal) of every row in order, entries in order within a row."""
-        rows, cols, vals, rhs, eq = [], [], [], [], []
-        r0 = 0
-        for b in self.blocks:
-            k = b.cols.shape[1] if b.cols.ndim == 2 else 0
-            rows.append(np.repeat(np.arange(r0, r0 + b.n_rows), k))
-            cols.append(b.cols.ravel())
-            vals.append(b.vals.ravel())
-            rhs.append(b.rhs)
-            eq.append(np.full(b.n_rows, b.equal))
-            r0 += b.n_rows
-        cat = np.concatenate
-        return (cat(rows).astype(int), cat(cols).astype(int), cat(vals).astype(float), cat(rhs).astype(float),
-                cat(eq).astype(bool))
+        return self.row, self.col, self.val, self.rhs, self.equal
 
     def fixed(self, assign: np.ndarray) -> Rows:
         """The convex QP of ``assign`` ((n_a,) 0-based USV per UAV, -1 none): alpha's columns
@@ -158,7 +205,6 @@ class Rows:
         idx = self.index
         assert idx.alpha is not None, "already a fixed-assignment form"
         assign = np.asarray(assign, dtype=int)
-        n_s, n_a = idx.alpha.shape
         a_val = np.zeros(self.n)
         on = np.flatnonzero(assign >= 0)
         a_val[idx.alpha[assign[on], on]] = 1.0
@@ -180,8 +226,9 @@ class Rows:
                 blocks.append(Block(b.name, remap[b.cols], b.vals, b.rhs, b.equal))
         const = self.const + float(np.dot(self.c[~keep_col], a_val[~keep_col]))
         new_idx = Index(u=idx.u, delta=idx.delta, alpha=None, s=remap[idx.s])
-        return Rows(blocks=tuple(blocks), index=new_idx, lb=self.lb[keep_col], ub=self.ub[keep_col], p=self.p[keep_col],
-                    c=self.c[keep_col], const=const, quad_unit=self.quad_unit[keep_col], assign=assign.copy())
+        return Rows.from_blocks(tuple(blocks), index=new_idx, lb=self.lb[keep_col], ub=self.ub[keep_col],
+                                p=self.p[keep_col], c=self.c[keep_col], quad_unit=self.quad_unit[keep_col], const=const,
+                                assign=assign.copy())
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """(u (n_a, 3), delta (n_a, n_s), alpha (n_s, n_a) or None, s (n_a,) or (0,)) from x."""
@@ -199,10 +246,16 @@ def layout_key(prob: TickProblem, scaled: bool) -> tuple:
 @dataclass(frozen=True)
 class _Layout:
     index: Index
-    blocks: tuple[Block, ...]  # the fixed parts; TICK_ENTRIES / TICK_RHS filled per tick
+    spans: tuple[Span, ...]
+    row: np.ndarray
+    col: np.ndarray
+    val: np.ndarray  # the fixed entries; the tick's (TICK_ENTRIES) filled per tick at ``tick_val``
+    rhs: np.ndarray  # the fixed right sides; the tick's (TICK_RHS) at ``tick_rhs``
+    tick_val: dict[str, np.ndarray]  # block -> positions in val of its tick entries, row-major
+    tick_rhs: dict[str, slice]
     lb: np.ndarray
     ub: np.ndarray
-    quad_unit_u_s: np.ndarray  # (n,) 1 on u, 0 elsewhere (l and w are added per tick)
+    quad_unit_u: np.ndarray  # (n,) 1 on u, 0 elsewhere (l and w are added per tick)
 
 
 _LAYOUTS: dict[tuple, _Layout] = {}
@@ -218,8 +271,7 @@ def _build_layout(prob: TickProblem, scaled: bool) -> _Layout:
     ial = nu + nd + np.arange(nal).reshape(n_s, n_a)
     isv = nu + nd + nal + np.arange(n_a if prob.has_soft_cap else 0)
     n = nu + nd + nal + isv.size
-    ii, jj = np.meshgrid(np.arange(n_a), np.arange(n_s), indexing="ij")  # (i, j) order
-    ii, jj = ii.ravel(), jj.ravel()
+    ii, jj = np.repeat(np.arange(n_a), n_s), np.tile(np.arange(n_s), n_a)  # (i, j) order
     blocks = []
     # (17b): the u entries and the right side are the tick's
     cols = np.column_stack([iu[ii], idl[ii, jj]])
@@ -250,9 +302,14 @@ def _build_layout(prob: TickProblem, scaled: bool) -> _Layout:
                             np.column_stack([np.ones(nd), np.full(nd, -1.0), np.full(nd, dm)]), np.full(nd, dm)))
     blocks.append(Block("17e", ial.T.copy(), np.ones((n_a, n_s)), np.zeros(n_a), equal=True))
     blocks.append(Block("17f", ial.copy(), np.ones((n_s, n_a)), np.ones(n_s)))
-    for b in blocks:
-        for arr in (b.cols, b.vals, b.rhs):
-            arr.flags.writeable = False
+    spans, row, col, val, rhs = _flatten(tuple(blocks))
+    tick_val, tick_rhs = {}, {}
+    for sp in spans:
+        pos = sp.e0 + np.arange((sp.r1 - sp.r0) * sp.width).reshape(sp.r1 - sp.r0, sp.width)
+        if sp.name in TICK_ENTRIES:
+            tick_val[sp.name] = pos[:, TICK_ENTRIES[sp.name]].ravel()
+        if sp.name in TICK_RHS:
+            tick_rhs[sp.name] = slice(sp.r0, sp.r1)
     lb = np.zeros(n)
     ub = np.empty(n)
     ub[idl.ravel()] = dm
@@ -260,7 +317,7 @@ def _build_layout(prob: TickProblem, scaled: bool) -> _Layout:
     ub[isv] = dm
     qu = np.zeros(n)
     qu[iu.ravel()] = 1.0
-    return _Layout(Index(u=iu, delta=idl, alpha=ial, s=isv), tuple(blocks), lb, ub, qu)
+    return _Layout(Index(u=iu, delta=idl, alpha=ial, s=isv), spans, row, col, val, rhs, tick_val, tick_rhs, lb, ub, qu)
 
 
 def build_rows(prob: TickProblem, scaled: bool | None = None) -> Rows:
@@ -274,19 +331,15 @@ def build_rows(prob: TickProblem, scaled: bool | None = None) -> Rows:
             _LAYOUTS.pop(next(iter(_LAYOUTS)))
         lay = _LAYOUTS[key] = _build_layout(prob, scaled)
     idx = lay.index
-    n_a, n_s, n_p = prob.n_a, prob.n_s, prob.n_pairs
-    blocks = []
-    for b in lay.blocks:
-        if b.name == "17b":
-            vals = b.vals.copy()
-            vals[:, :3] = np.asarray(prob.clf_b, dtype=float).reshape(n_a * n_s, 3)
-            b = replace(b, vals=vals, rhs=np.asarray(prob.clf_rhs, dtype=float).ravel())
-        elif b.name == "17c":
-            g = np.asarray(prob.cbf_g[:n_p], dtype=float)
-            b = replace(b, vals=np.concatenate([g, -g], axis=1), rhs=np.asarray(prob.cbf_rhs[:n_p], dtype=float))
-        elif b.name == "17e":
-            b = replace(b, rhs=np.asarray(prob.controlled, dtype=float))
-        blocks.append(b)
+    n_a, n_p = prob.n_a, prob.n_pairs
+    val, rhs = lay.val.copy(), lay.rhs.copy()
+    val[lay.tick_val["17b"]] = np.asarray(prob.clf_b, dtype=float).ravel()
+    rhs[lay.tick_rhs["17b"]] = np.asarray(prob.clf_rhs, dtype=float).ravel()
+    if "17c" in lay.tick_val:
+        g = np.asarray(prob.cbf_g[:n_p], dtype=float)
+        val[lay.tick_val["17c"]] = np.concatenate([g, -g], axis=1).ravel()
+        rhs[lay.tick_rhs["17c"]] = np.asarray(prob.cbf_rhs[:n_p], dtype=float)
+    rhs[lay.tick_rhs["17e"]] = np.asarray(prob.controlled, dtype=float)
     lo, hi = prob.u_bounds()
     lb, ub = lay.lb.copy(), lay.ub.copy()
     lb[idx.u.ravel()] = lo.ravel()
@@ -297,20 +350,21 @@ def build_rows(prob: TickProblem, scaled: bool | None = None) -> Rows:
         allowed &= ~np.asarray(prob.forbid, dtype=bool)
     ub[idx.alpha.ravel()] = allowed.ravel().astype(float)
     mt = np.asarray(prob.m, dtype=int).T  # (n_a, n_s)
-    qu = lay.quad_unit_u_s.copy()
+    qu = lay.quad_unit_u.copy()
     qu[idx.delta.ravel()] = prob.l_slack
     qu[idx.s] = prob.w_match
     p = qu.copy()
     p[idx.delta.ravel()] = np.where(mt.ravel() > 0, prob.l_slack, 0.0)
     c = np.zeros(idx.n)
     c[idx.alpha.ravel()] = prob.c_assign * (1 - mt.T).ravel()
-    return Rows(blocks=tuple(blocks), index=idx, lb=lb, ub=ub, p=p, c=c, quad_unit=qu)
+    return Rows(spans=lay.spans, row=lay.row, col=lay.col, val=val, rhs=rhs, index=idx, lb=lb, ub=ub, p=p, c=c,
+                quad_unit=qu)
 
 
 def pack(rows: Rows, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray | None, s: np.ndarray | None = None) -> np.ndarray:
     """x of ``rows`` from its parts; ``s`` defaults to the matched slack max_j alpha_ji delta_ij."""
     idx = rows.index
-    x = np.zeros(idx.n)
+    x = np.empty(idx.n)
     x[idx.u] = u
     x[idx.delta] = delta
     if idx.alpha is not None:
