@@ -160,3 +160,48 @@ def test_docs_list_the_registry():
     assert start in text and end in text
     assert text.split(start, 1)[1].split(end, 1)[0] == registry.markdown()
     assert registry.names() == ("gurobi", "scip", "cvxpy")
+
+
+class IgnoresForbidReference(ReferenceBackend):
+    """A backend whose branch and bound ignores hard compatibility (what SCIP's did)."""
+
+    name = "ignores-forbid"
+
+    def solve_miqp(self, prob, deadline, start):
+        import dataclasses
+
+        return super().solve_miqp(dataclasses.replace(prob, forbid=None), deadline, start)
+
+
+def test_the_strategy_enforces_hard_compatibility_and_the_deadline():
+    """Whatever the backend: a branch-and-bound answer on a forbidden pair is an error, not an
+    optimum; a fixed assignment that breaks availability or compatibility is refused; a deadline
+    already past gives a timeout before branch and bound runs."""
+    import time
+
+    from cduuf_mav.miqp import Solver
+
+    cfg = default_config(certify_assignment=False, assignment_qp="backend")
+    rng = np.random.default_rng(34)
+    ctl = Controller(cfg, PAPER_FEATURES, 2, 3)
+    honest, liar = Solver(ReferenceBackend(cfg), cfg), Solver(IgnoresForbidReference(cfg), cfg)
+    caught = 0
+    for _ in range(40):
+        prob = ctl.problem(random_snapshot(rng, 2, 3, spread=8.0))
+        if prob.forbid is None or not prob.forbid.any():
+            continue
+        h, lie = honest.solve(prob), liar.solve(prob)
+        priced = liar.backend.solve_miqp(prob, time.perf_counter() + 10.0, None)
+        if priced.ok and np.any(priced.alpha[prob.forbid] > 0.5):  # the priced optimum is incompatible
+            caught += 1
+            assert lie.status == "error" and "breaks" in lie.message, lie.status
+            assert not h.ok or not np.any(h.alpha[prob.forbid] > 0.5)
+            fixed = honest.solve(prob, fixed_assignment=priced.assignment())  # the guard refuses it too
+            assert fixed.status == "infeasible" and "compatibility" in fixed.message
+        elif priced.ok:
+            assert lie.ok and lie.objective == pytest.approx(h.objective, rel=1e-9)
+    assert caught >= 1
+    before = dict(honest.counts)
+    late = honest.solve(prob, deadline=time.perf_counter() - 1.0)
+    assert late.status == "timeout" and late.message == "reference: time limit before branch and bound"
+    assert honest.counts == before  # branch and bound never ran

@@ -247,7 +247,9 @@ class GurobiBackend:
         return f.optimize(rows, {"update_s": time.perf_counter() - t0})
 
     def solve_miqp(self, prob: TickProblem, deadline: float, start: np.ndarray | None) -> Solution:
-        """Branch and bound on (17) until ``deadline`` (``time.perf_counter()`` seconds)."""
+        """Branch and bound on (17) until ``deadline`` (``time.perf_counter()`` seconds; the time
+        left is taken before the model is built or updated)."""
+        limit = max(deadline - time.perf_counter(), 0.0)
         self._models(prob)
         t0 = time.perf_counter()
         rows = prob.rows()
@@ -258,7 +260,7 @@ class GurobiBackend:
         f.model.reset()  # no basis from an earlier tick: the answer is a function of this tick alone
         if self.mip_start and start is not None:
             f.model.setAttr("Start", f.al_flat, assignment_to_alpha(start, prob.n_s).ravel().tolist())
-        f.model.setParam("TimeLimit", max(deadline - time.perf_counter(), 0.0))
+        f.model.setParam("TimeLimit", limit)
         return f.optimize(rows, {"update_s": time.perf_counter() - t0})
 
     def prewarm_qp(self, prob: TickProblem, assign: np.ndarray | None) -> float | None:

@@ -193,10 +193,10 @@ class ScipBackend(BackendBase):
 
     def solve_miqp(self, prob: TickProblem, deadline: float, start: np.ndarray | None) -> Solution:
         """SCIP's branch and bound on (17) until ``deadline``, warm-started from ``start``'s QP."""
+        limit = max(deadline - time.perf_counter(), 0.0)  # taken before the model is built or updated
         rows = prob.rows(scaled=True)
         if self._shape != self._shape_key(prob):
             self._build(prob, rows)
-        limit = max(deadline - time.perf_counter(), 0.0)
         t_inc = 0.0
         try:
             if start is not None:

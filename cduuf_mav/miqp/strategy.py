@@ -20,8 +20,11 @@ solve, in this order:
    availability or ``forbid`` is an ``error`` (hard compatibility holds whatever the backend).
 
 Every QP is the dual active-set method's (cduuf_mav/miqp/dual_qp.py) where it applies and
-``assignment_qp = "dual"``, the backend's ``solve_qp`` otherwise. The deadline is
-``time_limit_s`` from the start of the solve unless given; past it, the answer is ``timeout``.
+``assignment_qp = "dual"``, the backend's ``solve_qp`` otherwise. Deadline: a caller may pass
+one (``time.perf_counter()`` seconds) that bounds the whole solve (the enumeration stops at it,
+branch and bound gets what is left, past it the answer is ``timeout``); without one,
+``time_limit_s`` bounds the backend's branch and bound alone, from its start (the certificate
+and the enumeration, at most 12 QPs, run before it).
 ``Solution.extra`` carries ``path`` (certified / enumerated / miqp / fixed) and ``qps`` (QPs
 solved for this answer); ``Solver.counts`` counts the paths over the solver's life.
 """
@@ -135,10 +138,8 @@ class Solver:
     def solve(self, prob: TickProblem, fixed_assignment: np.ndarray | None = None,
               deadline: float | None = None) -> Solution:
         """(17), or with ``fixed_assignment`` ((n_a,) USV index per UAV, -1 none) the convex QP
-        of that assignment; ``deadline`` in ``time.perf_counter()`` seconds (default: now plus
-        ``time_limit_s``)."""
-        if deadline is None:
-            deadline = time.perf_counter() + self.time_limit_s
+        of that assignment; ``deadline`` in ``time.perf_counter()`` seconds bounds the whole
+        solve (default: none; ``time_limit_s`` bounds the branch and bound)."""
         if self._shape != _shape_key(prob):
             self._shape = _shape_key(prob)
             self._incumbent = None
@@ -168,14 +169,15 @@ class Solver:
                 best.solver_time_s = spent
                 return self._answer(best, "enumerated")
             if not caps.miqp:  # enumeration was exhaustive: nothing feasible (or out of time)
-                status = "timeout" if time.perf_counter() >= deadline else "infeasible"
+                status = "timeout" if deadline is not None and time.perf_counter() >= deadline else "infeasible"
                 return Solution(status=status, solver_time_s=spent, message=f"{self.name}: enumeration: {status}",
                                 extra={"path": "enumerated", "qps": self._qps})
-        if time.perf_counter() >= deadline:
+        if deadline is not None and time.perf_counter() >= deadline:
             return Solution(status="timeout", solver_time_s=spent, message=f"{self.name}: time limit before branch and bound",
                             extra={"path": "miqp", "qps": self._qps})
         self.counts["miqp"] += 1
-        sol = self.backend.solve_miqp(prob, deadline, self._incumbent)
+        bb_deadline = time.perf_counter() + self.time_limit_s if deadline is None else deadline
+        sol = self.backend.solve_miqp(prob, bb_deadline, self._incumbent)
         sol.solver_time_s += spent
         sol.extra.update(path="miqp", qps=self._qps)
         if sol.ok and not prob.admits_assignment(sol.assignment()):
