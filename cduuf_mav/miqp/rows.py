@@ -39,7 +39,7 @@ Pure numpy; the layout of each fleet shape is built once and cached.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -256,6 +256,9 @@ class _Layout:
     lb: np.ndarray
     ub: np.ndarray
     quad_unit_u: np.ndarray  # (n,) 1 on u, 0 elsewhere (l and w are added per tick)
+    # the last tick's objective (p, c, quad_unit) and alpha bounds, by what they depend on (M and
+    # the weights; availability and forbid): both change only with an event (read-only arrays)
+    memo: dict = field(default_factory=dict)
 
 
 _LAYOUTS: dict[tuple, _Layout] = {}
@@ -341,22 +344,35 @@ def build_rows(prob: TickProblem, scaled: bool | None = None) -> Rows:
         rhs[lay.tick_rhs["17c"]] = np.asarray(prob.cbf_rhs[:n_p], dtype=float)
     rhs[lay.tick_rhs["17e"]] = np.asarray(prob.controlled, dtype=float)
     lo, hi = prob.u_bounds()
+    assert idx.alpha is not None
+    avail = np.asarray(prob.available, dtype=bool)
+    forbid = None if prob.forbid is None else np.asarray(prob.forbid, dtype=bool)
+    key_a = avail.tobytes() + (b"" if forbid is None else forbid.tobytes())
+    memo_a = lay.memo.get("alpha")  # (key, value) in one entry: one atomic read and write
+    if memo_a is None or memo_a[0] != key_a:
+        allowed = np.repeat(avail[:, None], n_a, axis=1)
+        if forbid is not None:
+            allowed &= ~forbid
+        memo_a = lay.memo["alpha"] = (key_a, allowed.ravel().astype(float))
     lb, ub = lay.lb.copy(), lay.ub.copy()
     lb[idx.u.ravel()] = lo.ravel()
     ub[idx.u.ravel()] = hi.ravel()
-    assert idx.alpha is not None
-    allowed = np.repeat(np.asarray(prob.available, dtype=bool)[:, None], n_a, axis=1)
-    if prob.forbid is not None:
-        allowed &= ~np.asarray(prob.forbid, dtype=bool)
-    ub[idx.alpha.ravel()] = allowed.ravel().astype(float)
-    mt = np.asarray(prob.m, dtype=int).T  # (n_a, n_s)
-    qu = lay.quad_unit_u.copy()
-    qu[idx.delta.ravel()] = prob.l_slack
-    qu[idx.s] = prob.w_match
-    p = qu.copy()
-    p[idx.delta.ravel()] = np.where(mt.ravel() > 0, prob.l_slack, 0.0)
-    c = np.zeros(idx.n)
-    c[idx.alpha.ravel()] = prob.c_assign * (1 - mt.T).ravel()
+    ub[idx.alpha.ravel()] = memo_a[1]
+    mt = np.asarray(prob.m, dtype=np.int8).T  # (n_a, n_s)
+    key_o = mt.tobytes() + np.array([prob.l_slack, prob.w_match, prob.c_assign], dtype=np.float64).tobytes()
+    memo_o = lay.memo.get("obj")
+    if memo_o is None or memo_o[0] != key_o:
+        qu = lay.quad_unit_u.copy()
+        qu[idx.delta.ravel()] = prob.l_slack
+        qu[idx.s] = prob.w_match
+        p = qu.copy()
+        p[idx.delta.ravel()] = np.where(mt.ravel() > 0, prob.l_slack, 0.0)
+        c = np.zeros(idx.n)
+        c[idx.alpha.ravel()] = prob.c_assign * (1 - mt.T.astype(int)).ravel()
+        for arr in (p, c, qu):
+            arr.flags.writeable = False
+        memo_o = lay.memo["obj"] = (key_o, (p, c, qu))
+    p, c, qu = memo_o[1]
     return Rows(spans=lay.spans, row=lay.row, col=lay.col, val=val, rhs=rhs, index=idx, lb=lb, ub=ub, p=p, c=c,
                 quad_unit=qu)
 
