@@ -8,6 +8,7 @@ Frames and units as everywhere: ENU metres, m/s, m/s^2, seconds; ids 1-based.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Iterator
 
 import numpy as np
@@ -133,3 +134,34 @@ def hand_made_trajectory() -> Trajectory:
         f = np.array([[0.5], [1.0 if k < 3 else 0.1]])
         rec.record(float(k), q, v, assign[k], eta, f, tick_diagnostics(k + 1.0, "infeasible" if k == 2 else "optimal"))
     return rec.trajectory()
+
+
+REL = 1e-6  # gurobi and cvxpy objectives agree to this relative tolerance
+REL_SCIP = 1e-4  # SCIP stops at a 1e-5 gap (see scip_backend.py)
+BB_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4)]  # where SCIP's own branch and bound takes well under 1 s
+
+
+def same_or_tied(backend, prob, sol_ref, sol, rel=REL):
+    """Assignments agree, or the optimum is not unique: both assignments cost the same."""
+    a_ref, a = sol_ref.assignment(), sol.assignment()
+    if np.array_equal(a_ref, a):
+        return True
+    alt = backend.solve(prob, fixed_assignment=a_ref)
+    return alt.ok and alt.objective == pytest.approx(sol.objective, rel=rel, abs=1e-7)
+
+
+def exhaustive_optimum(qp_backend, prob):
+    """(17) by brute force: the QP of every assignment that (17e), (17f), availability and
+    ``forbid`` admit (``qp_backend``'s fixed-assignment solve), the best kept; None when none is
+    feasible. Independent of the lower bounds, the certificate and any branch and bound."""
+    rows = np.flatnonzero(prob.controlled)
+    best = None
+    for perm in itertools.permutations(range(prob.n_s), rows.size):
+        assign = -np.ones(prob.n_a, dtype=int)
+        assign[rows] = perm
+        if not prob.admits_assignment(assign):
+            continue
+        sol = qp_backend.solve(prob, fixed_assignment=assign)
+        if sol.ok and (best is None or sol.objective < best.objective):
+            best = sol
+    return best

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from builders import BB_SIZES, REL_SCIP, exhaustive_optimum, random_snapshot, same_or_tied
 from cduuf_mav.config import ConfigError, default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp import Capabilities, Solution, TickProblem, make_backend, registry
 from cduuf_mav.miqp.problem import assignment_to_alpha
-from tests.test_miqp_backends import BB_SIZES, REL_SCIP, _same_or_tied, exhaustive_optimum, random_snapshot
 
 
 class ReferenceBackend:
@@ -108,7 +108,7 @@ def test_reference_backend_agrees_with_gurobi(reference, profile):
                 if g.ok:
                     assert sol.objective == pytest.approx(g.objective, rel=REL_SCIP, abs=1e-6)
                     assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
-                    assert _same_or_tied(ref, prob, g, sol, rel=REL_SCIP)
+                    assert same_or_tied(ref, prob, g, sol, rel=REL_SCIP)
             statuses[g.status] += 1
     assert own.counts["miqp"] == sum(statuses.values()) and own.counts["certified"] == 0
     assert on.counts["certified"] >= 0.5 * statuses["optimal"], on.counts
@@ -136,15 +136,14 @@ def test_a_registered_backend_is_a_configuration_choice(reference):
     """Registered: the configuration accepts it, the Controller flies ticks on it (switch
     checks and fallback rules included); unregistered: the configuration refuses the name."""
     from cduuf_mav.scenario import load_scenario
-    from tests.test_controller import scenario_snapshot
 
     sc = load_scenario("paper-sinusoid")
     cfg = default_config(backend=reference)
     ctl = Controller(cfg, sc.feature_rules, 5, 6)
     assert ctl.backend_name == "reference"
     q, p = sc.uav_initial_states(0)
-    r = ctl.tick(scenario_snapshot(sc, 0.0, q, p))
-    grb = Controller(default_config(backend="gurobi"), sc.feature_rules, 5, 6).tick(scenario_snapshot(sc, 0.0, q, p))
+    r = ctl.tick(sc.snapshot(0.0, q, p))
+    grb = Controller(default_config(backend="gurobi"), sc.feature_rules, 5, 6).tick(sc.snapshot(0.0, q, p))
     assert r.diagnostics.status == "optimal" and r.diagnostics.backend == "reference"
     assert r.assignment == grb.assignment
     assert r.diagnostics.objective == pytest.approx(grb.diagnostics.objective, rel=1e-6)

@@ -3,20 +3,16 @@ literal model; the backends update in place and report licence refusals."""
 
 from __future__ import annotations
 
-import itertools
 from collections import Counter
 
 import numpy as np
 import pytest
 
-from builders import gurobi_refuses_qp_of, random_snapshot
+from builders import BB_SIZES, REL, REL_SCIP, exhaustive_optimum, gurobi_refuses_qp_of, random_snapshot, same_or_tied
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp import BackendUnavailable, make_backend
-
-REL = 1e-6  # gurobi and cvxpy objectives agree to this relative tolerance
-REL_SCIP = 1e-4  # SCIP stops at a 1e-5 gap (see scip_backend.py)
 
 
 def instances(cfg, sizes, per_size, seed):
@@ -39,17 +35,9 @@ def instances(cfg, sizes, per_size, seed):
     return out
 
 
-def _same_or_tied(backend, prob, sol_ref, sol, rel=REL):
-    """Assignments agree, or the optimum is not unique: both assignments cost the same."""
-    a_ref, a = sol_ref.assignment(), sol.assignment()
-    if np.array_equal(a_ref, a):
-        return True
-    alt = backend.solve(prob, fixed_assignment=a_ref)
-    return alt.ok and alt.objective == pytest.approx(sol.objective, rel=rel, abs=1e-7)
 
 
 GUROBI_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 5), (5, 5), (5, 6), (6, 7)]
-BB_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4)]  # where SCIP's own branch and bound takes well under 1 s
 
 
 @pytest.mark.parametrize("profile", ["default", "literal"])
@@ -72,13 +60,13 @@ def test_cvxpy_agrees_with_gurobi_on_random_instances(profile):
         assert own.ok and own.extra["path"] == "miqp", own.message
         assert own.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.max_violation(own.u, own.delta, own.alpha) < 1e-5
-        assert _same_or_tied(bb, prob, ref, own)
+        assert same_or_tied(bb, prob, ref, own)
         sol = cv.solve(prob)
         assert sol.ok and cv.backend.solver_used == "GUROBI", sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.objective(sol.u, sol.delta, sol.alpha) == pytest.approx(ref.objective, rel=REL, abs=1e-7)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
-        assert _same_or_tied(cv, prob, ref, sol)
+        assert same_or_tied(cv, prob, ref, sol)
     assert bb.counts["miqp"] == len(cases)
 
 
@@ -99,7 +87,7 @@ def test_cvxpy_on_scip_agrees_with_gurobi(profile):
         assert sol.ok and cv.backend.solver_used == "SCIP", sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
-        assert _same_or_tied(make_backend(cfg, "gurobi"), prob, ref, sol, rel=REL_SCIP)
+        assert same_or_tied(make_backend(cfg, "gurobi"), prob, ref, sol, rel=REL_SCIP)
 
 
 def test_cvxpy_on_scip_reports_a_limit_as_timeout():
@@ -139,26 +127,11 @@ def test_scip_agrees_with_gurobi_on_random_instances():
         assert sol.ok, sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL_SCIP, abs=1e-6)
         assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-5
-        assert _same_or_tied(sc, prob, ref, sol, rel=REL_SCIP)
+        assert same_or_tied(sc, prob, ref, sol, rel=REL_SCIP)
     assert sc.counts == {"certified": len(cases), "enumerated": 0, "miqp": 0, "fixed": 0}
     assert sc.builds == 0  # every answer certified: SCIP's model is built only for its branch and bound
 
 
-def exhaustive_optimum(qp_backend, prob):
-    """(17) by brute force: the QP of every assignment that (17e), (17f), availability and
-    ``forbid`` admit (``qp_backend``'s fixed-assignment solve), the best kept; None when none is
-    feasible. Independent of the lower bounds, the certificate and any branch and bound."""
-    rows = np.flatnonzero(prob.controlled)
-    best = None
-    for perm in itertools.permutations(range(prob.n_s), rows.size):
-        assign = -np.ones(prob.n_a, dtype=int)
-        assign[rows] = perm
-        if not prob.admits_assignment(assign):
-            continue
-        sol = qp_backend.solve(prob, fixed_assignment=assign)
-        if sol.ok and (best is None or sol.objective < best.objective):
-            best = sol
-    return best
 
 
 
@@ -195,9 +168,9 @@ def test_scip_branch_and_bound_equals_brute_force(profile):
             gap = (sol.objective - best.objective) / (1.0 + abs(best.objective))
             assert -1e-7 <= gap <= 1e-5, (n_a, n_s, k, sol.objective, best.objective)
             assert prob.max_violation(sol.u, sol.delta, sol.alpha) < 1e-6
-            assert _same_or_tied(ref, prob, best, sol, rel=1e-5)
+            assert same_or_tied(ref, prob, best, sol, rel=1e-5)
             assert g.objective == pytest.approx(best.objective, rel=REL, abs=1e-7)
-            assert _same_or_tied(ref, prob, best, g)
+            assert same_or_tied(ref, prob, best, g)
     assert sc.counts == {"certified": 0, "enumerated": 0, "miqp": 3 * len(BB_SIZES), "fixed": 0}
     assert sc.builds == len(BB_SIZES)  # one model per fleet shape, updated in place in between
     assert infeasible == (5 if profile == "default" else 0)  # the literal profile has no hard compatibility
@@ -228,7 +201,7 @@ def test_reformulations_equal_the_literal_model():
         if a.ok:
             n += 1
             assert b.objective == pytest.approx(a.objective, rel=REL, abs=1e-7)
-            assert _same_or_tied(ref_b, ctl.problem(snap), b, a)
+            assert same_or_tied(ref_b, ctl.problem(snap), b, a)
     assert n >= 20
 
 
@@ -279,4 +252,4 @@ def test_gurobi_licence_refusal_is_reported():
         sol = g.solve(prob)
         assert sol.ok and sol.extra["path"] == "miqp", sol.message
         assert sol.objective == pytest.approx(ref.objective, rel=REL, abs=1e-7)
-        assert _same_or_tied(g, prob, ref, sol)
+        assert same_or_tied(g, prob, ref, sol)

@@ -7,13 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from builders import random_assignments, random_snapshot, with_silent_usv_and_lost_uav
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp.problem import TickProblem, assignment_to_alpha
 from cduuf_mav.miqp.rows import pack
-from tests.test_certify import _random_assignments, with_silent_usv_and_lost_uav
-from tests.test_miqp_backends import random_snapshot
 
 
 def paper_violation(prob: TickProblem, u: np.ndarray, delta: np.ndarray, alpha: np.ndarray) -> float:
@@ -98,7 +97,7 @@ def test_fixed_form_is_the_problem_with_alpha_fixed():
             for _ in range(6):
                 prob = ctl.problem(with_silent_usv_and_lost_uav(random_snapshot(rng, n_a, n_s, spread=12.0), rng))
                 full = prob.rows()
-                for a in _random_assignments(prob, rng, 3):
+                for a in random_assignments(prob, rng, 3):
                     lb, ub = prob.u_bounds()
                     u = rng.uniform(lb, ub)
                     delta = rng.uniform(0, prob.delta_max, (n_a, n_s)) * rng.choice([1e-8, 1e-4, 1.0])

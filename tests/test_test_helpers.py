@@ -26,3 +26,14 @@ def test_orphan_check_counts_this_sessions_processes_and_not_another_suites():
         for p in (ours, theirs):
             p.kill()
             p.wait(timeout=10)
+
+
+def test_no_test_module_imports_another():
+    """Shared helpers live in tests/builders.py, tests/sitl_client.py, tests/gcs_procs.py (and
+    tests/foxglove_client.py), never in another test module."""
+    import re
+    from pathlib import Path
+
+    pat = re.compile(r"^\s*(from\s+(tests\.)?test_\w+\s+import|import\s+(tests\.)?test_\w+)", re.M)
+    offenders = [f.name for f in sorted(Path(__file__).parent.glob("test_*.py")) if pat.search(f.read_text())]
+    assert offenders == []
