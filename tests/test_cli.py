@@ -118,11 +118,17 @@ def test_a_second_signal_interrupts_the_main_thread():
     assert stop.is_set() and called == [1]
     stop.on_stop(lambda: called.append(2))  # registered late: run at once
     assert called == [1, 2]
-    with pytest.raises(KeyboardInterrupt):
-        threading.Thread(target=stop.request, args=(signal.SIGINT,)).start()
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            time.sleep(0.01)
+    # interrupt_main() runs Python's SIGINT handler, and does nothing while SIGINT is ignored or
+    # default: whatever ran before in this (pytest-xdist worker) process, use Python's own here
+    prev = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            threading.Thread(target=stop.request, args=(signal.SIGINT,)).start()
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                time.sleep(0.01)
+    finally:
+        signal.signal(signal.SIGINT, prev)
     assert stop.signals == [signal.SIGTERM, signal.SIGINT] and called == [1, 2]
 
 

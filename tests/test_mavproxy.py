@@ -30,7 +30,7 @@ MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("ma
 
 
 def _px4_modes(tlog: Path) -> dict[int, list[str]]:
-    """Each system's sequence of PX4 modes (changes only) in MAVProxy's own telemetry log."""
+    """Each system's sequence of (PX4 mode, armed) in MAVProxy's own telemetry log, changes only."""
     from pymavlink import mavutil
 
     modes: dict[int, list[str]] = {}
@@ -40,7 +40,8 @@ def _px4_modes(tlog: Path) -> dict[int, list[str]]:
         if m is None:
             break
         seq = modes.setdefault(m.get_srcSystem(), [])
-        name = mavutil.mode_string_v10(m)
+        armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        name = mavutil.mode_string_v10(m) + ("" if armed else " (disarmed)")
         if not seq or seq[-1] != name:
             seq.append(name)
     return modes
@@ -92,14 +93,17 @@ def test_mavproxy_follows_the_fleet_of_cduuf_up(tmp_path):
             if len(ln.split()) >= 2 and not ln.startswith("#")}
     assert parm["LF_SIZE_M"] == pytest.approx(sc.uavs[0].features["size_m"], abs=1e-6)
     assert parm["LF_ENERGY_WH"] == pytest.approx(sc.uavs[0].features["energy_wh"], abs=1e-4)
-    # it followed UAV 1's modes: offboard, then the landing
-    assert "Mode OFFBOARD" in mp_out and "Mode LAND" in mp_out and "DISARMED" in mp_out, mp_out[-3000:]
-    # and every vehicle's modes reached it: each went to offboard and ended landed
+    # it followed UAV 1's modes: offboard, then down: the ground station's LAND, or (a UAV that met
+    # the surface before its touchdown was declared, issue 16) the autopilot's own disarm in offboard
+    assert "Mode OFFBOARD" in mp_out, mp_out[-3000:]
+    assert "Mode LAND" in mp_out or "Landing detected, auto-disarmed" in mp_out, mp_out[-3000:]
+    # and every vehicle's modes reached it: each went to offboard, then ended in LAND or disarmed
     tlog = next(mp_dir.rglob("mav.tlog"))
     modes = _px4_modes(tlog)
     for i in range(1, len(sc.uavs) + 1):
         seq = modes.get(i, [])
-        assert "OFFBOARD" in seq and seq[-1] == "LAND" and seq.index("OFFBOARD") < len(seq) - 1, (i, seq)
+        assert "OFFBOARD" in seq and seq.index("OFFBOARD") < len(seq) - 1, (i, seq)
+        assert seq[-1].startswith("LAND") or seq[-1].endswith("(disarmed)"), (i, seq)
     s = json.loads((out / "summary.json").read_text())
     # signed end to end: MAVProxy's requests were accepted (signed with the fleet's key), none refused as unsigned
     sec = s["security"]
