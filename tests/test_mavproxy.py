@@ -93,11 +93,11 @@ def test_mavproxy_follows_the_fleet_of_cduuf_up(tmp_path):
             if len(ln.split()) >= 2 and not ln.startswith("#")}
     assert parm["LF_SIZE_M"] == pytest.approx(sc.uavs[0].features["size_m"], abs=1e-6)
     assert parm["LF_ENERGY_WH"] == pytest.approx(sc.uavs[0].features["energy_wh"], abs=1e-4)
-    # it followed UAV 1's modes: offboard, then down: the ground station's LAND, or (a UAV that met
-    # the surface before its touchdown was declared, issue 16) the autopilot's own disarm in offboard
+    # it followed UAV 1's modes on its console: offboard (how each came down is read from its log below)
     assert "Mode OFFBOARD" in mp_out, mp_out[-3000:]
-    assert "Mode LAND" in mp_out or "Landing detected, auto-disarmed" in mp_out, mp_out[-3000:]
-    # and every vehicle's modes reached it: each went to offboard, then ended in LAND or disarmed
+    # and every vehicle's modes reached it: each went to offboard, then ended in LAND or disarmed (the
+    # ground station's LAND after a declared touchdown; or, for a UAV that met the surface first,
+    # issue 16, the autopilot's own disarm or the ground station's disarm, still in offboard)
     tlog = next(mp_dir.rglob("mav.tlog"))
     modes = _px4_modes(tlog)
     for i in range(1, len(sc.uavs) + 1):
