@@ -29,22 +29,26 @@ GCS_PORT = 30160
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 
 
-def _px4_modes(tlog: Path) -> dict[int, list[str]]:
-    """Each system's sequence of (PX4 mode, armed) in MAVProxy's own telemetry log, changes only."""
+def _px4_modes(tlog: Path) -> tuple[dict[int, list[str]], dict[int, list[str]]]:
+    """Each system's sequence of PX4 modes (changes only) and its STATUSTEXTs, in MAVProxy's own
+    telemetry log."""
     from pymavlink import mavutil
 
     modes: dict[int, list[str]] = {}
+    texts: dict[int, list[str]] = {}
     mlog = mavutil.mavlink_connection(str(tlog))
     while True:
-        m = mlog.recv_match(type="HEARTBEAT")
+        m = mlog.recv_match(type=["HEARTBEAT", "STATUSTEXT"])
         if m is None:
             break
+        if m.get_type() == "STATUSTEXT":
+            texts.setdefault(m.get_srcSystem(), []).append(str(m.text))
+            continue
         seq = modes.setdefault(m.get_srcSystem(), [])
-        armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        name = mavutil.mode_string_v10(m) + ("" if armed else " (disarmed)")
+        name = mavutil.mode_string_v10(m)
         if not seq or seq[-1] != name:
             seq.append(name)
-    return modes
+    return modes, texts
 
 
 @pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="mavproxy not installed (pip install '.[test]')")
@@ -99,11 +103,14 @@ def test_mavproxy_follows_the_fleet_of_cduuf_up(tmp_path):
     # ground station's LAND after a declared touchdown; or, for a UAV that met the surface first,
     # issue 16, the autopilot's own disarm or the ground station's disarm, still in offboard)
     tlog = next(mp_dir.rglob("mav.tlog"))
-    modes = _px4_modes(tlog)
+    modes, texts = _px4_modes(tlog)
     for i in range(1, len(sc.uavs) + 1):
-        seq = modes.get(i, [])
-        assert "OFFBOARD" in seq and seq.index("OFFBOARD") < len(seq) - 1, (i, seq)
-        assert seq[-1].startswith("LAND") or seq[-1].endswith("(disarmed)"), (i, seq)
+        seq, said = modes.get(i, []), texts.get(i, [])
+        assert "OFFBOARD" in seq, (i, seq)
+        # down: LAND after offboard, or the vehicle's own report of its touchdown / disarm (the stack
+        # stops right after, so the disarmed heartbeat may not reach the log)
+        landed = "LAND" in seq[seq.index("OFFBOARD"):] or any("Touchdown" in t or "isarmed" in t for t in said)
+        assert landed, (i, seq, said)
     s = json.loads((out / "summary.json").read_text())
     # signed end to end: MAVProxy's requests were accepted (signed with the fleet's key), none refused as unsigned
     sec = s["security"]
