@@ -159,11 +159,13 @@ def _check_lost_margin(out: Path, victim: int, d_min: float, cap: float, tol_m: 
     assert (lost_m[:, others] == 0).all() and (lost_m[:first, v] == 0).all()
     m = lost_m[first:, v]
     assert m[0] > 0 and (np.diff(m) >= -1e-12).all() and m[-1] == pytest.approx(cap)
-    # 0.5 sqrt(3) xi (T + a)^2, a = age + lead in [0, 0.12 s] (StaleRules.sampling_max_age_s):
-    # 1.4-22.2 cm at 25 Hz, xi = 10 (the lost UAV: a = T, 5.5 cm)
+    # 0.5 sqrt(3) xi (H + a)^2, H = the keep-alive silence 3 T = 0.12 s (docs/gcs.md, *Stalls*),
+    # a = age + lead in [0, 0.12 s] (StaleRules.sampling_max_age_s): 12.5-49.9 cm at 25 Hz, xi = 10
+    # (the lost UAV: a = T, 22.2 cm)
     sampling = margin - lost_m
-    hi = 0.5 * np.sqrt(3) * 10.0 * (0.04 + 0.12) ** 2
-    assert (sampling > 0.013).all() and (sampling <= hi + 1e-9).all(), (sampling.min(), sampling.max())
+    k, hold = 0.5 * np.sqrt(3) * 10.0, 0.12
+    lo, hi = k * hold**2, k * (hold + 0.12) ** 2
+    assert (sampling >= lo - 1e-9).all() and (sampling <= hi + 1e-9).all(), (sampling.min(), sampling.max())
     q = traj.uav_position_enu_m
     d_est = np.linalg.norm(q[first:, others] - q[first:, v][:, None, :], axis=2).min(axis=1)
     worst = int(np.argmin(d_est - m))

@@ -141,6 +141,24 @@ def test_sampling_margin_on_every_uav_and_lost_margin_looked_ahead_one_tick():
     np.testing.assert_allclose(snap0.uav_margin_m, [lost_next, 0.0], atol=1e-6)
 
 
+def test_sampling_margin_covers_the_hold_time_of_a_stalled_loop():
+    """With ``hold_s`` H (the keep-alive silence), the sampling margin is s * 0.5 sqrt(3) xi (H + a)^2
+    and the lost margin is looked ahead H, not one period; H below T counts as T."""
+    r = StaleRules(uav_lost_after_s=0.5, lost_margin_speed_mps=0.3, lost_margin_accel_mps2=2.0, lost_margin_cap_m=1.0)
+    T, H, k = 0.04, 0.12, 0.5 * np.sqrt(3.0) * 10.0
+    fv = _view()
+    ins = [UavInput(_sample(1, NOW - 0.6, (0, 0, 20)), True, np.zeros(3), 10.0),      # lost (0.6 s old)
+           UavInput(_sample(2, NOW - 0.005, (5, 5, 20)), True, np.zeros(3), 10.0)]   # fresh, 5 ms old
+    feats, lim = np.array([[0.3, 70.0], [0.3, 70.0]]), np.array([10.0, 10.0])
+    snap, _ = build_snapshot(5.0, NOW, (1, 2), ins, feats, lim, fv.snapshot(NOW), r, T, 1.0, hold_s=H)
+    lost_next = 0.3 * (0.6 + H) + (0.6 + H) ** 2
+    np.testing.assert_allclose(snap.uav_margin_m, [lost_next + k * (H + T) ** 2, k * (H + 0.005) ** 2], atol=1e-6)
+    assert 0.135 < snap.uav_margin_m[1] < 0.136  # 13.5 cm per UAV at xi = 10 m/s^2
+    short, _ = build_snapshot(5.0, NOW, (1, 2), ins, feats, lim, fv.snapshot(NOW), r, T, 1.0, hold_s=0.01)
+    plain, _ = build_snapshot(5.0, NOW, (1, 2), ins, feats, lim, fv.snapshot(NOW), r, T, 1.0)
+    np.testing.assert_allclose(short.uav_margin_m, plain.uav_margin_m)  # floor T: never less than one period
+
+
 def test_uav_not_in_offboard_is_uncontrolled_at_its_measured_state():
     fv = _view()
     ins = [UavInput(_sample(1, NOW, (1, 2, 3)), True, np.array([5.0, 5, 5]), 10.0, in_offboard=False),

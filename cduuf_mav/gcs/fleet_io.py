@@ -60,9 +60,10 @@ class FleetIO:
 
     def __init__(self, uav_ids: Sequence[int], links: Sequence[VehicleLink], fleet_view: Any, features: np.ndarray,
                  limits: np.ndarray, stale: StaleRules, period_s: float, margin_scale: float,
-                 predict: bool = True, signing_key: Any = None) -> None:
+                 predict: bool = True, signing_key: Any = None, hold_s: float | None = None) -> None:
         """``features`` (n_a, n_f) and ``limits`` (n_a,) m/s^2 as read from the vehicles;
-        ``predict``: predict every vehicle to when the setpoints act (``GcsSettings.predict_to_actuation``)."""
+        ``predict``: predict every vehicle to when the setpoints act (``GcsSettings.predict_to_actuation``);
+        ``hold_s``: the longest a tick's setpoints stay in force (s; :func:`build_snapshot`)."""
         self.uav_ids = tuple(uav_ids)
         self.links = list(links)
         self.fleet_view = fleet_view
@@ -72,6 +73,7 @@ class FleetIO:
         self.stale = stale
         self.period_s = period_s
         self.margin_scale = margin_scale
+        self.hold_s = hold_s
         self.predict = predict
         self.signing_key = signing_key
         self.n_uav = len(self.links)
@@ -107,7 +109,7 @@ class FleetIO:
             inputs.append(UavInput(smp, ln.link_alive(), last_accel[i], limits[i], ln.status().offboard, cmds))
         fv = self.fleet_view.snapshot(now_unix)
         snap, ages = build_snapshot(t_mission + lead, now_unix, self.uav_ids, inputs, self.features,
-                                    limits, fv, self.stale, self.period_s, self.margin_scale, lead)
+                                    limits, fv, self.stale, self.period_s, self.margin_scale, lead, self.hold_s)
         return TickInput(snap, ages, inputs, fv, now_unix, t_mission, newest, lead)
 
     def send(self, tick: TickInput, result: TickResult, start: float, solved: float) -> tuple[float, float]:
@@ -152,7 +154,7 @@ class FleetIO:
                 inputs.append(UavInput(smp, ln.link_alive(), self.last_accel[i], self.limits[i], ln.status().offboard))
             fv = self.fleet_view.snapshot(now_unix)
             snap, _ = build_snapshot(0.0, now_unix, self.uav_ids, inputs, self.features, self.limits, fv,
-                                     self.stale, self.period_s, self.margin_scale, self.lead_s)
+                                     self.stale, self.period_s, self.margin_scale, self.lead_s, self.hold_s)
             warm_controller(snap)
             from cduuf_mav.mavlink_wire.setpoint import encode_accel_setpoint, encode_accel_setpoint_signed
 

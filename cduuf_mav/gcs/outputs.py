@@ -102,7 +102,8 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "lost_margin_rule": {"speed_mps": settings.stale.lost_margin_speed_mps,
                                  "accel_mps2": settings.stale.lost_margin_accel_mps2,
                                  "cap_m": settings.stale.lost_margin_cap_m},
-            "sampling_margin_rule": "scale * 0.5 * sqrt(3) * xi * (T + a)^2, a = sample age clipped to [0, T]",
+            "sampling_margin_rule": ("scale * 0.5 * sqrt(3) * xi * (H + a)^2, H = the longest a setpoint stays in force (the keep-alive "
+                                     "silence, 3 T, with the keep-alive; T without), a = sample age + lead clipped to [0, 0.12 s]"),
             "sampling_margin_scale": outcome.sampling_margin_scale,
             "max_margin_m": {str(u): float(max((r[2][k] for r in outcome.vehicle_rows), default=0.0))
                              for k, u in enumerate(uav_ids)},

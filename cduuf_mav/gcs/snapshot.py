@@ -206,6 +206,7 @@ def build_snapshot(
     period_s: float = 0.0,
     sampling_margin_scale: float = 0.0,
     lead_s: float = 0.0,
+    hold_s: float | None = None,
 ) -> tuple[FleetSnapshot, np.ndarray]:
     """The tick's FleetSnapshot at mission time ``t_s`` (wall clock ``now_unix_s``), and the UAV
     sample ages (s). ``fleet`` is a :class:`cduuf_mav.fleet_view.FleetViewSnapshot` taken at
@@ -214,11 +215,16 @@ def build_snapshot(
     factor of :func:`sampling_margin_m` (0: none). ``uav_margin_m`` = the lost margin at a + T
     (lost UAVs) + the sampling margin (every UAV). ``lead_s``: every vehicle is predicted to
     ``now + lead_s``, when this tick's setpoints will act (the tick's own time to the sends plus
-    the uplink delay), and the sampling margin covers the sample's age plus the lead."""
+    the uplink delay), and the sampling margin covers the sample's age plus the lead. ``hold_s``:
+    the longest this tick's setpoints can stay in force before the next tick's (or the
+    keep-alive's) replace them (s; default and floor ``period_s``; the ground station passes its
+    keep-alive silence, docs/gcs.md, *Stalls*): the sampling margin and the lost margin's
+    look-ahead cover that long, not only one period."""
+    hold = period_s if hold_s is None else max(float(hold_s), period_s)
     q, p, controlled, age, lost = uav_rows(uavs, now_unix_s, rules, lead_s)
-    margin = lost_margins_m(age + lead_s, lost, rules, period_s)
+    margin = lost_margins_m(age + lead_s, lost, rules, hold)
     if sampling_margin_scale > 0 and period_s > 0:
-        margin = margin + sampling_margin_m(uav_accel_limit_mps2, np.where(lost, period_s, age + lead_s), period_s,
+        margin = margin + sampling_margin_m(uav_accel_limit_mps2, np.where(lost, period_s, age + lead_s), hold,
                                             sampling_margin_scale, max_age_s=min(rules.sampling_max_age_s, rules.uav_lost_after_s))
     f = fleet
     usv_age = np.where(np.isfinite(f.age_s), f.age_s, 0.0)

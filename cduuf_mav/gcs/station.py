@@ -302,8 +302,11 @@ class GroundStation:
         limit = self._time_limit_s(epoch)
         margin_scale = float(getattr(self.config, "sampling_margin_scale", 0.0))
         mission = Mission(self.uav_ids, self.links, s, period, limit, self._emit)
+        # A tick's setpoints stay in force until the next tick's, or the keep-alive's after its
+        # silence: the CBF's sampling margin covers a stall up to that (docs/gcs.md, *Stalls*).
+        hold = s.keepalive_silence_periods * period if self.keepalive is not None else None
         io = FleetIO(self.uav_ids, self.links, self.fleet_view, self.uav_features, self.uav_limits, s.stale, period,
-                     margin_scale, s.predict_to_actuation, s.signing_key)
+                     margin_scale, s.predict_to_actuation, s.signing_key, hold_s=hold)
         timings: list[TickTiming] = []
         reason = "time limit"
         self._emit("started", epoch_unix_s=epoch, rate_hz=s.rate_hz, time_limit_s=limit)
