@@ -48,6 +48,7 @@ HOST = "127.0.0.1"
     ({"mavlink": {"uav": {"3": {"from_gcs": {"duplicate": "x"}}}}}, "mavlink.uav.3.from_gcs.duplicate"),
     ({"mavlink": {"lost": 0.1}}, "mavlink.lost"),
     ({"zenoh": {"duplicate": 0.1}}, "zenoh.duplicate"),
+    ({"zenoh": {"fifo": 1}}, "zenoh.fifo"),
     ({"zenoh": {"loss": 1.0}}, "zenoh.loss"),
     ({"zenoh": {"uav": {}}}, "zenoh.uav"),
     ({"seed": -1}, "seed"),
@@ -73,8 +74,13 @@ def test_profile_layers_and_the_packaged_profiles():
     assert p.impairment("mavlink", "to_gcs", 2) == Impairment(loss=0.2, delay_ms=7)
     assert p.impairment("mavlink", "from_gcs", 2) == Impairment(loss=0.3, delay_ms=7)
     assert p.impairment("zenoh", "from_gcs") == Impairment(delay_ms=9, blackouts=((1.0, 2.0),))
+    # fifo on zenoh: the UDP path's datagrams keep their order (the TCP stream always does)
+    z = profile_from_dict({"zenoh": {"delay_ms": 100, "jitter_ms": 25, "fifo": True}})
+    assert z.impairment("zenoh", "to_gcs") == Impairment(delay_ms=100, jitter_ms=25, fifo=True)
+    assert load_profile("delay100-fifo").impairment("zenoh", "to_gcs").fifo
+    assert load_profile("delay100-fifo").impairment("mavlink", "from_gcs", 3).fifo
     names = sorted(q.stem for q in profiles_dir().glob("*.toml"))
-    for n in ("none", "loss5", "loss20-delay50", "delay100", "loss40", "delay300", "gcs-stop", "usv-kill", "mild"):
+    for n in ("none", "loss5", "loss20-delay50", "delay100", "loss40", "delay300", "gcs-stop", "usv-kill", "mild", "delay100-fifo"):
         assert n in names
         load_profile(n)
     assert load_profile("gcs-stop").process[0].for_s == 2.0

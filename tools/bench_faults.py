@@ -6,7 +6,7 @@ table of what happened, judged on the emulators' ground truth.
     python tools/bench_faults.py --markdown               # the table as Markdown (docs/faults.md)
 
 Conditions (``cduuf_mav/faults/profiles/<name>.toml``): none; 5 % loss; 20 % loss + 50 +- 12 ms
-delay on every link; 100 +- 25 ms delay; 40 % loss; 300 ms delay; ground station SIGSTOP for
+delay on every link; 100 +- 25 ms delay (reordering, as netem's jitter, and in order: fifo); 40 % loss; 300 ms delay; ground station SIGSTOP for
 2 s at t = 6 s; USV emulators killed at t = 8 s. Each run goes into a network namespace of its
 own when run as root (``ip netns``; its loopback cannot clash with anything), else onto loopback
 ports from ``--port-base``. Runs are sequential (each ``cduuf up`` lays the stack out over the
@@ -38,6 +38,7 @@ CONDITIONS: dict[str, str] = {
     "loss5": "5 % loss",
     "loss20-delay50": "20 % loss + 50 +- 12 ms delay, every link",
     "delay100": "100 +- 25 ms delay",
+    "delay100-fifo": "100 +- 25 ms delay, in order (fifo)",
     "loss40": "40 % loss",
     "delay300": "300 ms delay",
     "gcs-stop": "ground station SIGSTOP 2 s at t = 6 s",

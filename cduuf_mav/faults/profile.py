@@ -30,7 +30,7 @@ PROCESS_ACTIONS = ("stop", "kill", "restart")
 
 _COMMON_KEYS = ("loss", "delay_ms", "jitter_ms", "jitter", "blackouts")
 _MAVLINK_KEYS = (*_COMMON_KEYS, "duplicate", "reorder", "reorder_ms", "fifo")
-_ZENOH_KEYS = (*_COMMON_KEYS, "rto_ms", "max_backoffs")
+_ZENOH_KEYS = (*_COMMON_KEYS, "rto_ms", "max_backoffs", "fifo")  # fifo: the UDP path (TCP is in order)
 
 
 class ProfileError(ValueError):
@@ -177,7 +177,7 @@ def _impairment_fields(path: str, kind: str, t: Mapping[str, Any]) -> dict[str, 
     for key, v in t.items():
         p = f"{path}.{key}"
         if key not in allowed:
-            if kind == "zenoh" and key in ("duplicate", "reorder", "reorder_ms", "fifo"):
+            if kind == "zenoh" and key in ("duplicate", "reorder", "reorder_ms"):
                 raise ProfileError(f"{p}: not for zenoh: TCP delivers every byte once and in order "
                                    "(model loss as loss, a retransmission stall)")
             raise ProfileError(f"{p}: unknown key (allowed: {', '.join(allowed)})")
