@@ -26,6 +26,11 @@ def test_each_failure_is_named():
     v = mission_verdict(traj, {1: (1, 4.0)}, "all down", d_min_m=0.4, lost_uavs=[2, 2])  # lost counts as done for the loop
     assert v.reasons == ("UAV 2 lost (no telemetry or out of offboard) during the mission",)
     assert mission_verdict(traj, {1: (1, 4.0), 2: (2, 2.5)}, "all down", 0.4, lost_uavs=[2]).ok  # re-taken, then down
+    # lost for a while, re-taken, then not down in time: not down (and said so), not "lost"
+    v = mission_verdict(traj, {1: (1, 4.0)}, "time limit", 0.4, lost_uavs=[2], lost_at_end=[])
+    assert v.reasons == ("UAV 2 not down within the time limit (UAV 2 lost for a while, then re-taken)",)
+    v = mission_verdict(traj, {1: (1, 4.0)}, "time limit", 0.4, lost_uavs=[2], lost_at_end=[2])  # still lost at the end
+    assert v.reasons == ("UAV 2 lost (no telemetry or out of offboard) during the mission",)
     v = mission_verdict(traj, {1: (1, 2.5), 2: (1, 2.5)}, "all down", d_min_m=0.4)
     assert v.reasons == ("two UAVs down on USV 1", "UAV 2 down on incompatible USV 1 at t = 2.50 s")  # 0.5 m < 0.8 m
     v = mission_verdict(traj, {1: (7, 2.5), 2: (2, 2.5)}, "all down", d_min_m=0.4)

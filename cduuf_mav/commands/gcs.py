@@ -304,7 +304,7 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
         return 130
     traj = outcome.recorder.trajectory()
     verdict = mission_verdict(traj, {u: (td.usv_id, td.t_s) for u, td in outcome.touchdowns.items()}, outcome.reason,
-                              config.d_min_m, outcome.lost_uavs)
+                              config.d_min_m, outcome.lost_uavs, lost_at_end=outcome.lost_at_end)
     summary = {"scenario": scenario.name, "profile": config.profile, "cbf_enabled": config.cbf_enabled,
                **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids),
                "verdict": {"ok": verdict.ok, "reasons": list(verdict.reasons)}}

@@ -460,6 +460,7 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
     if missing:
         line = f"truth: {missing}"
     v = mission_verdict(traj, tds, str(g.get("end_reason", "?")), d_min, g.get("lost_uavs") or (),
+                        lost_at_end=g.get("lost_at_end_uavs"),
                         min_distance_m=min_d, distance_basis="the emulators' truth",
                         touchdown_truth_m=section.get("touchdown_error_m") if not missing else None)
     if missing:

@@ -110,6 +110,8 @@ class Mission:
         self.retaker = Retaker(links, settings.retake_interval_s, emit)
         self.fallback_counts: dict[str, int] = {}
         self.lost_ever: set[int] = set()
+        self.lost_now: list[int] = []
+        """UAV ids not under control at the last tick (lost, or out of offboard and not re-taken)."""
         self.min_distance_m = math.inf
         self.vehicle_rows: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         """per tick: mission time (s), uav_controlled (n_a,) bool, uav_margin_m (n_a,) m (the total
@@ -125,6 +127,7 @@ class Mission:
         snap, fv = tick.snap, tick.fleet
         lost = [u for u, c in zip(self.uav_ids, snap.uav_controlled) if not c]
         self.lost_ever.update(lost)
+        self.lost_now = lost
         stale = [j for j, a in zip(fv.usv_ids, fv.available) if not a]
         rejected = {kk[9:]: v for kk, v in fv.counters.items() if kk.startswith("rejected_") and v}
         rules = self.settings.stale
@@ -177,4 +180,5 @@ class Mission:
         """The run's outcome (what the verdict, summary.json and vehicles.csv read)."""
         return RunOutcome(reason, dict(self.detector.down), recorder, timings, self.min_distance_m, param_sources,
                           self.fallback_counts, sorted(self.lost_ever), len(timings), self.vehicle_rows,
-                          stall_pumps, margin_scale, dict(self.retaker.retakes), security, plausibility or {})
+                          stall_pumps, margin_scale, dict(self.retaker.retakes), security, plausibility or {},
+                          sorted(self.lost_now))

@@ -66,6 +66,8 @@ class RunOutcome:
     plausibility: dict[str, Any] = field(default_factory=dict)
     """the inputs refused as implausible (cduuf_mav.plausibility): ``usv`` the fleet view's
     ``rejected_<reason>`` counts, ``usv_conflicts`` {usv id: episodes}, ``uav`` {uav id: counts}."""
+    lost_at_end: list[int] | None = None
+    """UAV ids not under control at the last tick (``lost_uavs`` is every UAV ever lost); None: unknown."""
 
 
 def write_vehicles_csv(path: Path, uav_ids: Sequence[int],
@@ -94,6 +96,7 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "landed": len(tds),
             "all_landed": all(u in tds for u in uav_ids),
             "lost_uavs": outcome.lost_uavs,
+            "lost_at_end_uavs": outcome.lost_at_end,
             "retakes": {str(u): n for u, n in sorted(outcome.retakes.items())},
             "fallback_counts": outcome.fallback_counts,
             "param_sources": {str(u): {k: [v, w] for k, (v, w) in d.items()} for u, d in outcome.param_sources.items()},

@@ -3,9 +3,11 @@
 A mission succeeded when every UAV is down (the touchdown rule) on a USV that was compatible
 with it when it touched down, at most one UAV per USV, within the time limit, and no two UAVs
 came closer than D_min at any tick; judged on the emulators' truth (``cduuf up``), also every
-touchdown within :data:`TOUCHDOWN_TRUTH_MAX_M` of its USV. A UAV lost for a while (its link silent, or out of offboard)
-and re-taken before it touched down is not a failure; one lost and never down is. Anything else is a failure with a one-line reason. Pure:
-no I/O; reads the trajectory and the touchdowns.
+touchdown within :data:`TOUCHDOWN_TRUTH_MAX_M` of its USV. A UAV lost for a while (its link
+silent, or out of offboard) and re-taken before it touched down is not a failure; one not down
+is, reported as lost when it was still lost at the end, else as not down (lost for a while).
+Anything else is a failure with a one-line reason. Pure: no I/O; reads the trajectory and the
+touchdowns.
 """
 
 from __future__ import annotations
@@ -42,20 +44,25 @@ def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]
                     d_min_m: float, lost_uavs: Sequence[int] = (), min_distance_m: float | None = None,
                     distance_basis: str | None = None,
                     touchdown_truth_m: Mapping[str, float | None] | None = None,
-                    touchdown_truth_max_m: float = TOUCHDOWN_TRUTH_MAX_M) -> Verdict:
+                    touchdown_truth_max_m: float = TOUCHDOWN_TRUTH_MAX_M,
+                    lost_at_end: Sequence[int] | None = None) -> Verdict:
     """The verdict of a run. ``touchdowns``: UAV id -> (USV id, mission time s); ``end_reason``:
     the loop's (``all down``, ``time limit``, ``stopped``); ``min_distance_m``: the smallest
     inter-UAV distance (m) if measured elsewhere (e.g. on the emulators' truth), else the
     trajectory's; ``distance_basis``: where it was measured, named in the reason
     (``two UAVs 0.912 m apart on the emulators' truth``); ``touchdown_truth_m``: per UAV id (str)
     its true distance (m) to its USV at the declared touchdown (None: the truth does not cover that
-    moment), checked against ``touchdown_truth_max_m``."""
+    moment), checked against ``touchdown_truth_max_m``; ``lost_uavs``: every UAV ever lost;
+    ``lost_at_end``: those still lost at the last tick (None: unknown, every lost one counts)."""
     reasons: list[str] = []
-    lost = sorted(set(lost_uavs) - set(touchdowns))  # lost for a while and re-taken, then down: not a failure
+    ever = set(lost_uavs) - set(touchdowns)  # lost for a while and re-taken, then down: not a failure
+    lost = sorted(ever if lost_at_end is None else ever & set(lost_at_end))
     missing = [u for u in traj.uav_ids if u not in touchdowns and u not in lost]
     if missing:
         why = {"time limit": "not down within the time limit", "stopped": "not down when the run was stopped"}
-        reasons.append(f"UAV {', '.join(map(str, missing))} {why.get(end_reason, 'not down (' + end_reason + ')')}")
+        was = sorted(ever & set(missing))
+        note = f" (UAV {', '.join(map(str, was))} lost for a while, then re-taken)" if was else ""
+        reasons.append(f"UAV {', '.join(map(str, missing))} {why.get(end_reason, 'not down (' + end_reason + ')')}{note}")
     if lost:
         reasons.append(f"UAV {', '.join(map(str, lost))} lost (no telemetry or out of offboard) during the mission")
     usvs = [v for v, _ in touchdowns.values()]
