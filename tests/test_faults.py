@@ -33,7 +33,7 @@ from cduuf_mav.faults.model import (
 from cduuf_mav.faults.profile import Impairment, ProfileError, load_profile, profile_from_dict, profiles_dir
 from cduuf_mav.faults.proxy import ProxyLoop
 from cduuf_mav.truth import TruthWriter, read_truth, separation_report
-from gcs_procs import describe, run_up
+from gcs_procs import PY, describe, run_up
 
 HOST = "127.0.0.1"
 
@@ -478,3 +478,38 @@ def test_up_with_a_mild_profile_judges_the_run_on_the_truth(tmp_path):
     assert set(faults["links"]) >= {"uav1", "uav5", "zenoh", "zenoh-udp"}
     assert "truth: min inter-UAV distance" in res.stdout and "verdict on the emulators' truth" in res.stdout
     assert os.path.exists(out / "logs" / "faults.log")
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_up_leaves_a_dead_ground_stations_fleet_to_its_failsafe_and_rebuilds_the_run(tmp_path):
+    """The ground station killed (SIGKILL, a process fault) at mission t = 6 s: ``cduuf up`` says
+    so, leaves the vehicles to their own failsafe for --failsafe-grace before stopping them (the
+    truth goes on past the last tick), rebuilds the run folder from the recording (at most the
+    last flush, half a second, is lost), judges it on the truth and exits 1 naming the death."""
+    prof = tmp_path / "kill.toml"
+    prof.write_text('description = "gcs killed"\nseed = 1\n\n[[process]]\ntarget = "gcs"\naction = "kill"\nat_s = 6.0\n')
+    out = tmp_path / "run"
+    res, wall, left = run_up(out, 25200, "t12faultsgcskill", "--faults", str(prof), "--fault-port-base", "25260",
+                             "--no-figures", "--quiet", "--failsafe-grace", "2", timeout_s=150)
+    assert not left, f"orphans: {describe(left)}"
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert "the ground station died (code -9)" in res.stderr and "left to their own failsafe" in res.stderr, res.stderr[-2000:]
+    assert "run folder rebuilt from the recording" in res.stderr, res.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    rb = s["rebuilt"]
+    assert rb["damaged"] is True and rb["ticks"] == s["n_ticks"] > 100
+    # the kill came at t = 6 s (the profile's mission clock): the rebuilt ticks reach at least 1 s before it
+    assert 5.0 <= rb["last_tick_t_s"] <= 6.6, rb
+    assert s["gcs"]["end_reason"] == "ground station died" and s["gcs"]["exit_code"] == -9
+    # judged on the truth through the grace: the vehicles' own failsafe flew on after the last tick
+    assert s["truth"]["covers_s"][1] >= rb["last_tick_t_s"] + 1.0, (s["truth"]["covers_s"], rb)
+    assert s["verdict"]["basis"] == "truth" and not s["verdict"]["ok"]
+    assert any("not down (ground station died)" in r for r in s["verdict"]["reasons"]), s["verdict"]
+    last = [ln for ln in res.stderr.splitlines() if ln.startswith("cduuf up: FAILED:")]
+    assert last and "the ground station died (code -9)" in last[-1], res.stderr[-2000:]
+    # the one command that rebuilds it by hand gives the same trajectory
+    again = subprocess.run(PY + ["replay", str(out / "recording"), "--as-recorded", "--out", str(tmp_path / "again"),
+                                 "--no-figures"], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 3, again.stderr  # damaged: the writer died
+    assert (tmp_path / "again" / "trajectory.csv").read_bytes() == (out / "trajectory.csv").read_bytes()

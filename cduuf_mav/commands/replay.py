@@ -21,6 +21,8 @@ controller in recorded order, with the recording's own configuration unless --co
 may be any .tlog (another ground station's, PX4 or ArduPilot vehicles): snapshots are rebuilt
 from LOCAL_POSITION_NED / GLOBAL_POSITION_INT at --tick-hz. --live re-emits the recorded MAVLink
 frames over UDP at recorded pace instead (for QGroundControl / MAVProxy on --udp).
+--as-recorded runs no controller: it rebuilds the run folder (trajectory.csv, ticks.csv,
+summary.json, figures) from the recorded decisions, e.g. of a ground station that was killed.
 
 Exit status: 0 replayed; 1 with --check and decisions differ; 2 bad input; 3 the recording was
 damaged (truncated / corrupt) and only the readable part was replayed; 130 stopped by Ctrl-C or
@@ -53,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tol", type=float, default=1e-6, metavar="MPS2",
                     help="setpoints within this (m/s^2, max abs per axis) are equal (default 1e-6)")
     ap.add_argument("--check", action="store_true", help="exit 1 unless every decision is reproduced")
+    ap.add_argument("--as-recorded", action="store_true",
+                    help="run no controller: rebuild the run folder from the recorded decisions (a killed ground "
+                         "station's recording loses at most its last half second)")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     ap.add_argument("--live", action="store_true", help="re-emit the recorded MAVLink frames over UDP instead")
     ap.add_argument("--udp", default="127.0.0.1:14550", metavar="HOST:PORT",
@@ -174,6 +179,31 @@ def _make_mapping(args: argparse.Namespace) -> int:
     return 0
 
 
+def _as_recorded(args: argparse.Namespace) -> int:
+    """``--as-recorded``: the run folder of the recorded decisions (no controller)."""
+    from cduuf_mav.recording.manifest import RecordingError
+    from cduuf_mav.recording.rebuild import rebuild_run_folder
+
+    if args.mapping is not None or args.check or args.config is not None or args.sets or args.jobs != 1:
+        print("cduuf replay: --as-recorded runs no controller: --mapping, --check, --config, --set and --jobs do not "
+              "apply", file=sys.stderr)
+        return 2
+    src = Path(args.recording).resolve()
+    name = src.parent.name if src.name == "recording" else src.stem
+    out = args.out if args.out is not None else Path("runs") / f"rebuilt-{name}"
+    try:
+        rb, paths = rebuild_run_folder(args.recording, out, figures=not args.no_figures)
+    except (RecordingError, ValueError, OSError) as exc:
+        print(f"cduuf replay: {exc}", file=sys.stderr)
+        return 2
+    for issue in rb.issues:
+        print(f"cduuf replay: {'error' if rb.damaged else 'warning'}: {issue}", file=sys.stderr)
+    t = rb.trajectory
+    print(f"rebuilt {t.n_ticks} recorded ticks (t = {t.t_s[0]:.2f}-{t.t_s[-1]:.2f} s) of {args.recording} as recorded; "
+          f"wrote {out}/: " + ", ".join(sorted(p.name for p in paths.values())))
+    return 3 if rb.damaged else 0
+
+
 def main(argv: list[str]) -> int:
     """Entry point of ``cduuf replay``; returns the exit status."""
     return run_main("cduuf replay", build_parser(), _main, argv)
@@ -193,6 +223,8 @@ def _main(args: argparse.Namespace, interrupted: StopRequest) -> int:
         return _live(args, interrupted)
     if args.make_mapping is not None:
         return _make_mapping(args)
+    if args.as_recorded:
+        return _as_recorded(args)
     from cduuf_mav.config import ConfigError
     from cduuf_mav.recording.manifest import RecordingError
     from cduuf_mav.replay.run import run_replay, write_outputs

@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--touchdown-error", type=float, default=None, metavar="M",
                     help="passed to cduuf gcs: touchdown landing error under (default: cduuf gcs's)")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S", help="ground station must be ready within this (default 60 s)")
+    ap.add_argument("--failsafe-grace", type=float, default=3.0, metavar="S",
+                    help="a ground station that dies mid-mission leaves its vehicles to their own failsafe (offboard "
+                         "loss: Hold) for this long before they are stopped, and the run folder is rebuilt from its "
+                         "recording (default 3 s)")
     ap.add_argument("--quiet", action="store_true", help="no live progress line")
     ap.add_argument("--no-pin", action="store_true",
                     help="do not give the ground station's control loop a CPU of its own (default on >= 2 CPUs: "
@@ -403,14 +407,49 @@ def _fire(what: str, pf: Any, procs: dict[str, Child | None], children: list[Chi
     return ev
 
 
+def _heard_touchdown(ev: dict[str, Any], heard: dict[str, dict[str, Any]]) -> None:
+    """Keep a ``touchdown`` event's UAV -> {usv, t_s} (a malformed one is skipped)."""
+    try:
+        heard[str(int(ev["uav"]))] = {"usv": int(ev["usv"]), "t_s": float(ev["t_s"])}
+    except (KeyError, TypeError, ValueError):
+        pass
+
+
+def _rebuild_after_crash(out: Path, heard_tds: dict[str, dict[str, Any]], code: int | None, figures: bool,
+                         no_record: bool) -> str | None:
+    """A ground station that died wrote no run folder: rebuild it from its recording (every tick
+    up to its last flush, half a second at most) with the touchdowns it had reported, and return
+    the summary's text (None, saying why, when there is no recording to rebuild from)."""
+    from cduuf_mav.recording.manifest import RecordingError
+    from cduuf_mav.recording.rebuild import rebuild_run_folder
+    from cduuf_mav.results import format_summary
+
+    if no_record:
+        print("cduuf up: --no-record: no recording to rebuild the dead ground station's run folder from", file=sys.stderr)
+        return None
+    gcs = {"end_reason": "ground station died", "exit_code": code, "touchdowns": heard_tds, "landed": len(heard_tds),
+           "lost_uavs": [], "lost_at_end_uavs": []}
+    try:
+        rb, _ = rebuild_run_folder(out / "recording", out, figures=figures, extra={"gcs": gcs})
+    except (RecordingError, OSError, ValueError) as exc:
+        print(f"cduuf up: cannot rebuild the run folder from the recording: {exc}", file=sys.stderr)
+        return None
+    t = rb.trajectory
+    print(f"cduuf up: run folder rebuilt from the recording: {t.n_ticks} ticks, t = {t.t_s[0]:.2f}-{t.t_s[-1]:.2f} s "
+          f"(again by hand: cduuf replay {out / 'recording'} --as-recorded --out DIR)", file=sys.stderr)
+    return format_summary(json.loads((out / "summary.json").read_text()))
+
+
 def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any = None,
-                   fault_events: list[dict[str, Any]] | None = None) -> tuple[str, Any]:
+                   fault_events: list[dict[str, Any]] | None = None, through_truth_end: bool = False) -> tuple[str, Any]:
     """After the run: the minimum inter-UAV distance on the UAV emulators' truth over the
     mission (the ground station's first to last tick), the ground station's verdict rules
     with that distance, both written into ``out/summary.json`` (``truth``, ``verdict`` with
     ``basis: truth``, the ground station's own as ``verdict_gcs``; with a fault profile also
     ``faults``: profile, process events, the proxies' counters). Returns (one line for a
-    person, the Verdict)."""
+    person, the Verdict). ``through_truth_end``: the separation is judged from the first tick to
+    the truth's last sample, not to the last tick (a ground station that died: its vehicles
+    flew on under their own failsafe)."""
     from cduuf_mav.gcs.verdict import Verdict, mission_verdict
     from cduuf_mav.run_folder import read_trajectory_csv, write_summary_json
     from cduuf_mav.truth import read_truth, separation_report, touchdown_errors
@@ -433,6 +472,8 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
         missing = "no mission to judge on the ground truth"
     elif uav is not None and epoch is not None:
         window = (float(traj.t_s[0]), float(traj.t_s[-1]))
+        if through_truth_end and len(uav.t_unix_s):
+            window = (window[0], max(window[1], float(uav.t_unix_s[-1] - epoch)))
         rep = separation_report(uav, d_min, epoch, window)
         section.update(rep)
         whole = separation_report(uav, d_min, epoch)
@@ -615,6 +656,9 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     verdict_line: str | None = None
     died: list[str] = []
     code: int | None = None
+    heard_tds: dict[str, dict[str, Any]] = {}  # touchdowns the ground station reported (kept if it dies)
+    last_t = math.nan  # mission time of its last progress line (s)
+    crashed = False
     epoch: float | None = None
     fault_events: list[dict[str, Any]] = []
     schedule: list[tuple[float, int, str, Any]] = []  # (Unix time, seq, what, ProcessFault)
@@ -717,7 +761,10 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
                     procs["usv"] = usv
                     print(f"cduuf up: ground station ready (backend {ev.get('backend')}); USV emulators started (pid {usv.pid})",
                           file=sys.stderr)
-                elif kind == "progress" and not args.quiet:
+                elif kind == "progress":
+                    last_t = float(ev["t_s"]) if isinstance(ev.get("t_s"), (int, float)) else last_t
+                    if args.quiet:
+                        continue
                     try:
                         text = _progress_line(ev, n_uav)
                     except (KeyError, TypeError, ValueError):
@@ -728,9 +775,11 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
                     elif time.monotonic() - last_print >= 2.0:
                         print(text, file=sys.stderr, flush=True)
                         last_print = time.monotonic()
-                elif kind == "touchdown" and not args.quiet:
-                    msg = f"UAV {ev.get('uav')} down on USV {ev.get('usv')} at t = {float(ev.get('t_s', 0.0)):.2f} s"
-                    print(("\r\x1b[K" if tty else "") + msg, file=sys.stderr, flush=True)
+                elif kind == "touchdown":
+                    _heard_touchdown(ev, heard_tds)
+                    if not args.quiet:
+                        msg = f"UAV {ev.get('uav')} down on USV {ev.get('usv')} at t = {float(ev.get('t_s', 0.0)):.2f} s"
+                        print(("\r\x1b[K" if tty else "") + msg, file=sys.stderr, flush=True)
                 elif kind == "end":
                     if tty:
                         sys.stderr.write("\n")
@@ -745,6 +794,15 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
         except subprocess.TimeoutExpired:
             pass
         code = gcs.proc.poll()
+        crashed = (not stop_requested and summary_text is None and usv is not None and code is not None and code != 0
+                   and args.failsafe_grace >= 0)
+        if crashed:
+            died.append(f"the ground station died (code {code}) at mission t = {last_t:.2f} s")
+            print(f"\ncduuf up: {died[-1]}; its vehicles are left to their own failsafe (offboard loss: Hold) for "
+                  f"{args.failsafe_grace:g} s before they are stopped", file=sys.stderr, flush=True)
+            until = time.monotonic() + args.failsafe_grace
+            while time.monotonic() < until and not stop_requested:
+                time.sleep(0.05)
         status = 130 if stop_requested else (0 if code == 0 and summary_text is not None and not died else 1)
     except _Stop:
         status = 130
@@ -764,9 +822,11 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     final = None
     truth_line = None
     security_text = None
+    if crashed:
+        summary_text = _rebuild_after_crash(out, heard_tds, code, not args.no_figures, args.no_record)
     if summary_text is not None:
         try:
-            truth_line, final = judge_on_truth(out, scenario, epoch, profile, fault_events)
+            truth_line, final = judge_on_truth(out, scenario, epoch, profile, fault_events, through_truth_end=crashed)
         except (OSError, ValueError) as exc:  # an unreadable run folder: the run cannot be judged
             truth_line, final = f"truth: cannot judge the run ({exc})", None
         try:

@@ -348,6 +348,10 @@ class McapLogWriter:
         self._w.add_attachment(int(log_time_ns), int(log_time_ns), name, media_type, bytes(data))
 
     def flush(self) -> None:
+        """End the chunk in progress and flush the file: what was logged so far survives the
+        writer's death (a SIGKILL then loses at most what came after the last flush)."""
+        if not self._closed:
+            self._w.flush()  # mcap >= 1.6: finishes the chunk, writes it out, flushes the stream
         self._f.flush()
 
     def close(self) -> None:
