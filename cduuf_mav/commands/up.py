@@ -427,7 +427,7 @@ def _rebuild_after_crash(out: Path, heard_tds: dict[str, dict[str, Any]], code: 
     if no_record:
         print("cduuf up: --no-record: no recording to rebuild the dead ground station's run folder from", file=sys.stderr)
         return None
-    gcs = {"end_reason": "ground station died", "exit_code": code, "touchdowns": heard_tds, "landed": len(heard_tds),
+    gcs: dict[str, Any] = {"end_reason": "ground station died", "exit_code": code, "touchdowns": heard_tds, "landed": len(heard_tds),
            "lost_uavs": [], "lost_at_end_uavs": []}
     try:
         rb, _ = rebuild_run_folder(out / "recording", out, figures=figures, extra={"gcs": gcs})
