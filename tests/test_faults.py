@@ -80,7 +80,7 @@ def test_profile_layers_and_the_packaged_profiles():
     assert load_profile("delay100-fifo").impairment("zenoh", "to_gcs").fifo
     assert load_profile("delay100-fifo").impairment("mavlink", "from_gcs", 3).fifo
     names = sorted(q.stem for q in profiles_dir().glob("*.toml"))
-    for n in ("none", "loss5", "loss20-delay50", "delay100", "loss40", "delay300", "gcs-stop", "usv-kill", "mild", "delay100-fifo"):
+    for n in ("none", "loss5", "loss20-delay50", "delay100", "loss40", "delay300", "gcs-stop", "usv-kill", "mild", "delay100-fifo", "gcs-kill"):
         assert n in names
         load_profile(n)
     assert load_profile("gcs-stop").process[0].for_s == 2.0

@@ -9,7 +9,8 @@ Conditions (``cduuf_mav/faults/profiles/<name>.toml``): none; 5 % loss; 20 % los
 delay on every link; 100 +- 25 ms delay (reordering, as netem's jitter, and in order: fifo); 40 % loss; 300 ms delay; ground station SIGSTOP for
 2 s at t = 6 s; USV emulators killed at t = 8 s. Each run goes into a network namespace of its
 own when run as root (``ip netns``; its loopback cannot clash with anything), else onto loopback
-ports from ``--port-base``. Runs are sequential (each ``cduuf up`` lays the stack out over the
+ports from ``--port-base``. ``--burners K`` keeps K CPU burners running through the matrix
+(K = 2: one on each core of this machine). Runs are sequential (each ``cduuf up`` lays the stack out over the
 machine's CPUs). Columns: impairment | landed | min inter-UAV distance (on the emulators'
 truth) | infeasible ticks | fallback ticks | exit; with several runs, median [min..max]
 (landed and distance: the min is the worst; ticks: the max is). Run folders are kept under
@@ -43,6 +44,7 @@ CONDITIONS: dict[str, str] = {
     "delay300": "300 ms delay",
     "gcs-stop": "ground station SIGSTOP 2 s at t = 6 s",
     "usv-kill": "USV emulators killed at t = 8 s",
+    "gcs-kill": "ground station killed -9 at t = 6 s (not restarted)",
 }
 
 
@@ -52,7 +54,7 @@ def run_one(name: str, out: Path, port: int, netns: str | None, seed: int, extra
     argv = [sys.executable, "-m", "cduuf_mav.cli", "up", "--faults", name, "--fault-seed", str(seed), "--out", str(out),
             "--api-port-base", str(port), "--api-local-base", str(port + 20), "--zenoh-port", str(port + 40),
             "--fault-port-base", str(port + 60), "--fleet", f"bench{os.getpid()}{name.replace('-', '')}",
-            "--no-figures", "--no-record", "--quiet", *extra]
+            "--no-figures", "--quiet", *extra]
     if netns:
         argv = ["ip", "netns", "exec", netns, *argv]
     t0 = time.monotonic()
@@ -105,7 +107,8 @@ def table(rows: list[dict[str, Any]], markdown: bool) -> str:
         rs = [r for r in rows if r["condition"] == name]
         n = next((r["n_uav"] for r in rs if r["n_uav"]), 5)
         landed = _fmt([r["landed"] for r in rs], "d" if len(rs) == 1 else ".0f", "min")
-        body.append([CONDITIONS.get(name, name), f"{landed}/{n}", _fmt([r["truth_min_m"] for r in rs], ".3f", "min"),
+        label = CONDITIONS.get(name, name) + (f", {rs[0]['burners']} CPU burner(s)" if rs[0].get("burners") else "")
+        body.append([label, f"{landed}/{n}", _fmt([r["truth_min_m"] for r in rs], ".3f", "min"),
                      _fmt([r["infeasible"] for r in rs], "d" if len(rs) == 1 else ".0f", "max"),
                      _fmt([r["fallback"] for r in rs], "d" if len(rs) == 1 else ".0f", "max"),
                      ", ".join(str(r["exit"]) for r in rs)])
@@ -128,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-netns", action="store_true", help="do not use a network namespace even as root")
     ap.add_argument("--out", type=Path, default=None, help="keep the run folders here (default: a temporary folder)")
     ap.add_argument("--timeout", type=float, default=150.0, help="wall-time limit of one cduuf up (s)")
+    ap.add_argument("--burners", type=int, default=0,
+                    help="CPU burners (python -c 'while 1: pass') running through the whole matrix (default 0)")
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
     ap.add_argument("--json", type=Path, default=None, help="also write every run's figures to this file")
     ap.add_argument("extra", nargs="*", help="after --: more cduuf up options, e.g. -- --link mavsdk")
@@ -156,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.runs} runs; {'network namespace ' + netns if netns else 'loopback ports'} from {args.port_base}; "
           f"run folders in {root}", file=sys.stderr)
     rows = []
+    burners = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(max(0, args.burners))]
     try:
         for k in range(args.runs):
             for n in names:
@@ -163,11 +169,15 @@ def main(argv: list[str] | None = None) -> int:
                 if out.exists():
                     shutil.rmtree(out)
                 r = run_one(n, out, args.port_base, netns, args.seed + k, args.extra, args.timeout)
+                r["burners"] = args.burners
                 rows.append(r)
                 print(f"  {n} run {k}: exit {r['exit']}, landed {r['landed']}, truth min {r['truth_min_m']}, "
                       f"belief min {r['gcs_min_m']}, infeasible {r['infeasible']}, fallback {r['fallback']}, "
                       f"{r['wall_s']:.0f} s{'; ' + r['reason'] if r['reason'] else ''}", file=sys.stderr, flush=True)
     finally:
+        for b in burners:
+            b.kill()
+            b.wait()
         if netns:
             subprocess.run(["ip", "netns", "delete", netns], check=False)
     if args.json:
