@@ -11,7 +11,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -26,7 +25,9 @@ from gcs_procs import PY, reap, wait_gone
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(200)]
 
 GCS_PORT = 30160
-MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
+# this interpreter's own script, never another Python's on PATH (a pyenv shim of it is a bash
+# script, which sys.executable cannot run): the one that `pip install '.[test]'` installed here
+MAVPROXY = str(Path(sys.executable).with_name("mavproxy.py"))
 
 
 def _px4_modes(tlog: Path) -> tuple[dict[int, list[str]], dict[int, list[str]]]:
