@@ -225,3 +225,38 @@ def test_uav_link_refuses_future_and_jumping_samples():
         assert math.isfinite(got.t_meas_unix_s)
     finally:
         ln.close()
+
+
+def test_uav_link_a_late_sample_after_a_stall_does_not_make_the_stream_future():
+    """The emulator stalled 0.6 s after stamping a sample and sent it late, then the current one
+    (stamped 0.62 s later) right after it: neither is refused, nor any on-time sample after them
+    (the soak's failure: every later sample was refused as future against the late one's arrival,
+    all five UAVs lost). A clock that really stepped 2 s ahead is refused for FUTURE_RESYNC_S,
+    then its mapping is taken afresh."""
+    import time
+
+    from cduuf_mav.vehicle_link.pymavlink_link import FUTURE_RESYNC_S, PymavlinkLink
+
+    ln = PymavlinkLink(1, 28492, accel_limit_mps2=10.0)  # never connected: no socket
+    try:
+        t0 = time.time() - 10.0  # arrivals in the past: the link's own check against now stays out of it
+        row = (0.0, 9.0, -20.0, 0.0, 0.0, 0.0)
+        for k in range(50):  # on time, 50 Hz, 3 ms in flight
+            ln._local_position((10_000 + 20 * k, *row), time.perf_counter(), t0 + 0.02 * k + 0.003)
+        ln._local_position((11_000, *row), time.perf_counter(), t0 + 1.0 + 0.6)  # stamped, then 0.6 s stalled
+        for k in range(1, 50):  # the current ones from then on
+            ln._local_position((11_600 + 20 * k, *row), time.perf_counter(), t0 + 1.6 + 0.02 * k + 0.003)
+        assert ln.implausible_counters().get("future", 0) == 0
+        got = ln.latest_sample()
+        assert got is not None and got.t_meas_unix_s == pytest.approx(t0 + 1.6 + 0.98 + 0.003, abs=1e-6)  # its arrival: the mapping hides a constant delay
+        # the boot clock steps 2 s ahead and stays there: refused for FUTURE_RESYNC_S, then re-mapped
+        t1, n = t0 + 2.6, int(FUTURE_RESYNC_S / 0.02) + 10
+        for k in range(n):
+            ln._local_position((14_600 + 20 * k, *row), time.perf_counter(), t1 + 0.02 * k + 0.003)
+        refused = ln.implausible_counters()["future"]
+        assert refused == int(FUTURE_RESYNC_S / 0.02) or refused == int(FUTURE_RESYNC_S / 0.02) + 1, refused
+        assert ln.clock_resyncs == 1
+        got = ln.latest_sample()
+        assert got is not None and got.t_meas_unix_s == pytest.approx(t1 + 0.02 * (n - 1) + 0.003, abs=1e-6)
+    finally:
+        ln.close()

@@ -93,6 +93,9 @@ TIMESYNC_PERIOD_S = 1.0
 TIMESYNC_WINDOW = 8
 """The clock offset is the one of the shortest round trip among this many recent exchanges."""
 TIMESYNC_MAX_RTT_S = 1.0
+FUTURE_RESYNC_S = 1.0
+"""A UAV stream whose every sample is future-stamped for this long (s) has a clock that stepped
+ahead: its clock mapping is taken afresh (``PymavlinkLink._local_position``)."""
 HOLD_AFTER_SILENCE_S = 0.3
 """The keep-alive repeats the caller's last acceleration for this long, then falls back to hold."""
 _RX_BATCH = 256
@@ -211,7 +214,9 @@ class PymavlinkLink(VehicleLink):
         self._next_sync = 0.0
         self._kernel_stamps = False
         self._last_boot_ms = -1
-        self._last_boot_unix_s = 0.0
+        self._future_since: float | None = None  # arrival (Unix s) of the first of a run of future-stamped samples
+        self.clock_resyncs = 0
+        """times the stream's boot clock stepped ahead for FUTURE_RESYNC_S and the mapping was taken afresh."""
         self._setpoint: np.ndarray | tuple[float, ...] | None = None  # caller's last accel (ENU); None = hold
         self._setpoint_mono_s = -math.inf
         self._last_send_mono_s = -math.inf
@@ -455,15 +460,28 @@ class PymavlinkLink(VehicleLink):
 
     def _local_position(self, fields: Sequence[Any], t_mono: float, t_unix: float) -> None:
         """A LOCAL_POSITION_NED of our vehicle (its fields: time_boot_ms, x, y, z, vx, vy, vz NED):
-        the boot clock mapped to the wall clock, ENU sample. A boot clock that ran ahead of the
-        wall clock since the previous sample by more than the clock skew is refused (``future``):
-        it would move the clock mapping for every later sample."""
+        the boot clock mapped to the wall clock, ENU sample. A sample whose boot stamp is ahead of
+        the wall clock by more than the clock skew, against the stream's own mapping (its arrival
+        minus its stamp below the smallest seen so far by more than the skew), is refused
+        (``future``): it would move the clock mapping for every later sample. The mapping is the
+        stream's smallest arrival-minus-stamp, so a sample that came late (a stalled sender) does
+        not make the on-time ones after it look early. A stream that says so for
+        :data:`FUTURE_RESYNC_S` without a break is a clock that stepped ahead, not one bad frame:
+        the mapping is taken afresh from it (counted: ``clock_resyncs``)."""
         boot_ms = int(fields[0])
         if 0 <= self._last_boot_ms <= boot_ms and \
-                (boot_ms - self._last_boot_ms) / 1000.0 > t_unix - self._last_boot_unix_s + self.plausibility.clock_skew_s:
-            self._refuse_implausible("future")
-            return
-        self._last_boot_unix_s = t_unix
+                t_unix - boot_ms / 1000.0 < self._offset_s - self.plausibility.clock_skew_s:
+            if self._future_since is None:
+                self._future_since = t_unix
+            if t_unix - self._future_since < FUTURE_RESYNC_S:
+                self._refuse_implausible("future")
+                return
+            log.warning("UAV %d: its boot clock has run %.2f s ahead of the wall clock for %.1f s: taking the clock "
+                        "mapping afresh", self.uav_id, self._offset_s - (t_unix - boot_ms / 1000.0), FUTURE_RESYNC_S)
+            self.clock_resyncs += 1
+            self._offset_s = math.inf
+            self._sync.clear()
+        self._future_since = None
         if boot_ms < self._last_boot_ms:
             self._offset_s = math.inf  # autopilot rebooted
             self._sync.clear()
