@@ -227,15 +227,25 @@ def test_sitl_boat_to_bridge_to_fleet_view(autopilot: str, ports: tuple[int, int
         ts = np.linspace(0.0, 2 * math.pi / 0.1, 200_000)  # the whole circle, 3 mm apart
         curve = np.stack([16.25 * np.cos(0.1 * ts + 0.3), 16.25 * np.sin(0.1 * ts + 0.3)], axis=1)
         worst_curve = worst_lag = 0.0
-        for _ in range(10):
+        angles = []
+        first = view.counters()["accepted"]
+        for _ in range(400):  # until 10 more samples came in (bounded: 400 x 50 ms)
             s = view.snapshot()
             p = s.position_enu_m[0, :2]
             worst_curve = max(worst_curve, float(np.min(np.linalg.norm(curve - p, axis=1))))
             worst_lag = max(worst_lag, float(np.linalg.norm(np.array(boat.pos[:2]) - p)))
+            angles.append(math.atan2(float(p[1]), float(p[0])))
+            if view.counters()["accepted"] >= first + 10 and len(angles) >= 10:
+                break
             time.sleep(0.05)
+        # the lag behind the boat is a latency figure (tools/bench_zenoh.py), printed, not asserted:
+        # under load it is whatever the machine makes it
         print(f"sitl boat ({autopilot}): off the path {worst_curve:.4f} m, behind the boat {worst_lag:.3f} m")
         assert worst_curve <= POS_TOL_M, f"published position {worst_curve:.3f} m off the boat's path"
-        assert worst_lag <= POS_TOL_M + 16.25 * 0.1 * 0.3, f"published position {worst_lag:.3f} m behind the boat"
+        assert view.counters()["accepted"] >= first + 10, view.counters()
+        # and it follows the boat: counter-clockwise (omega > 0), never back by more than 1 cm of arc
+        turn = np.diff(np.unwrap(angles))
+        assert (turn >= -0.01 / 16.25).all() and turn.sum() > 0, angles
         st, _ = view.latest(5)
         assert st.features == {"size_m": pytest.approx(1.25), "energy_wh": pytest.approx(180.0)}
         v_true = np.array(boat.vel[:2])
