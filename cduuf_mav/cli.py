@@ -13,6 +13,7 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("cduuf_mav.commands.sim", "fly a scenario in-process (no sockets) and write its results"),
+    "sweep": ("cduuf_mav.commands.sweep", "fly a grid of scenarios x seeds x configuration values and tabulate it"),
     "config": ("cduuf_mav.commands.config", "print or check the controller configuration"),
     "sitl": ("sitl.cli", "run emulated PX4-flavoured UAV autopilots (MAVLink over UDP)"),
     "usv": ("sitl.usv_cli", "run a scenario's emulated USVs, publishing over Zenoh"),
