@@ -33,6 +33,8 @@ Profile = Literal["literal", "default"]
 W3Form = Literal["linear", "blended"]
 FallbackRule = Literal["brake", "zero", "safety_qp"]
 FallbackAssignment = Literal["keep", "drop"]
+ControllerKind = Literal["miqp", "baseline"]
+BaselineReassign = Literal["on_change", "every_tick"]
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
@@ -59,6 +61,13 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     """
 
     profile: Profile = "default"
+    # "miqp": the paper's joint MIQP (17) (cduuf_mav/controller.py); "baseline": the decoupled
+    # alternative to compare it with, linear assignment on C (1 - M) + distance then per-UAV
+    # CLF-CBF QPs with the same rows (cduuf_mav/baseline.py; no MIQP backend is opened)
+    controller: ControllerKind = "miqp"
+    # baseline only: keep the assignment while it stays admissible and reassign when it does not
+    # (a feature event, a silent USV, a UAV lost: "on_change"), or reassign every tick
+    baseline_reassign: BaselineReassign = "on_change"
     # --- the paper's parameters ---------------------------------------------------------
     c_assign: float = 1e5
     l_slack: float = 1e-5

@@ -402,3 +402,14 @@ class Controller:
         """Forget the last assignment and the counters."""
         self._prev = None
         self.counters.clear()
+
+
+def make_controller(config: ControllerConfig, feature_rules: Sequence[FeatureRule], n_uav: int,
+                    n_usv: int) -> Controller:
+    """The controller ``config.controller`` names: the joint MIQP (:class:`Controller`) or the
+    decoupled baseline (:class:`cduuf_mav.baseline.BaselineController`)."""
+    if config.controller == "baseline":
+        from cduuf_mav.baseline import BaselineController
+
+        return BaselineController(config, feature_rules, n_uav, n_usv)
+    return Controller(config, feature_rules, n_uav, n_usv)

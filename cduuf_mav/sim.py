@@ -79,7 +79,7 @@ def simulate(
     stderr is a terminal; it appears after 2 s, so short runs stay quiet). ``on_tick(snapshot,
     result)`` is called after every tick (for live views or recording).
     """
-    from cduuf_mav.controller import Controller
+    from cduuf_mav.controller import make_controller
 
     cfg = config if config is not None else load_config(overrides=scenario.controller)
     seed_used = scenario.uav_start.default_seed if seed is None else int(seed)
@@ -95,7 +95,7 @@ def simulate(
     uav_ids = tuple(range(1, n_a + 1))
     usv_ids = tuple(range(1, n_s + 1))
 
-    controller = Controller(cfg, scenario.feature_rules, n_a, n_s)
+    controller = make_controller(cfg, scenario.feature_rules, n_a, n_s)
     recorder = TrajectoryRecorder(uav_ids, usv_ids, scenario.feature_names, uav_features, scenario.feature_rules)
     snap: FleetSnapshot | None = None  # the previous tick's (a silent USV keeps what it last published)
 

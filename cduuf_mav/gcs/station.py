@@ -107,7 +107,7 @@ class GroundStation:
     # ---- setup --------------------------------------------------------------------------------
     def setup(self) -> None:
         """Steps 1-4 of the module docstring. Raises GcsError (the caller then calls close)."""
-        from cduuf_mav.controller import Controller
+        from cduuf_mav.controller import make_controller
         from cduuf_mav.fleet_view import FleetView
         from cduuf_mav.gcs.publish import GcsPublisher
         from cduuf_mav.zenoh_config import ZenohConfigError, open_session
@@ -145,7 +145,7 @@ class GroundStation:
         self._parallel("connect", lambda ln: ln.connect(s.connect_timeout_s))
         self._parallel("first state sample", lambda ln: wait_sample(ln, 5.0))
         self._read_params()
-        self.controller = Controller(self.config, self.scenario.feature_rules, self.n_uav, self.n_usv)
+        self.controller = make_controller(self.config, self.scenario.feature_rules, self.n_uav, self.n_usv)
         self._warm_up()
         for ln in self.links:
             ln.start_hold_stream()

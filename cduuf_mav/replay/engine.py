@@ -169,9 +169,9 @@ def replay_inputs(
     ``keep``: keep snapshots and results in the report (for writing results). ``stop()`` is
     polled each tick (Ctrl-C handling is the caller's; a KeyboardInterrupt ends the replay with
     ``interrupted`` set and what was replayed so far)."""
-    from cduuf_mav.controller import Controller
+    from cduuf_mav.controller import make_controller
 
-    ctl = Controller(config, feature_rules, n_uav, n_usv)
+    ctl = make_controller(config, feature_rules, n_uav, n_usv)
     rep = ReplayReport(backend=str(getattr(ctl, "backend_name", "?")), setpoint_tol_mps2=setpoint_tol_mps2)
     t_wall0 = time.perf_counter()
     t_rec0: float | None = None
