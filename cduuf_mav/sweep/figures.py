@@ -37,12 +37,14 @@ def _values(rows: Sequence[dict[str, Any]], field: str) -> np.ndarray:
 
 
 def _cdf(ax: Any, values: np.ndarray, n_total: int, label: str) -> None:
-    if n_total == 0:
+    """A step CDF over ``n_total`` runs (values missing from ``values``, e.g. runs not landed,
+    keep the curve below 1); an empty one is a legend entry only."""
+    if n_total == 0 or values.size == 0:
+        ax.plot([], [], label=f"{label} (0/{n_total})")
         return
     x = np.sort(values)
     y = np.arange(1, x.size + 1) / n_total
-    ax.step(np.concatenate([x[:1], x]) if x.size else [0.0], np.concatenate([[0.0], y]) if x.size else [0.0],
-            where="post", label=f"{label} ({x.size}/{n_total})")
+    ax.step(np.concatenate([x[:1], x]), np.concatenate([[0.0], y]), where="post", label=f"{label} ({x.size}/{n_total})")
 
 
 def plot_scenario(rows: Sequence[dict[str, Any]], scenario: str, out_dir: Path, d_min_m: float = 1.0) -> list[Path]:
@@ -62,6 +64,8 @@ def plot_scenario(rows: Sequence[dict[str, Any]], scenario: str, out_dir: Path, 
     for (_g, rs), lab in zip(groups.items(), labels):
         _cdf(a1, _values([r for r in rs if r["landed"]], "landing_time_s"), len(rs), lab)
         _cdf(a2, _values(rs, "min_distance_m"), len(rs), lab)
+    if not any(r["landed"] for rs in groups.values() for r in rs):
+        a1.text(0.5, 0.5, "no run landed", transform=a1.transAxes, ha="center", va="center", color="0.4")
     a1.set(xlabel="fleet landing time (s, mission clock)", ylabel="fraction of runs", ylim=(0, 1.02),
            title="landing time (runs not landed: curve ends below 1)")
     a2.axvline(d_min_m, color="red", ls="--", lw=1, label=f"D_min = {d_min_m:g} m")
@@ -84,6 +88,9 @@ def plot_scenario(rows: Sequence[dict[str, Any]], scenario: str, out_dir: Path, 
         data = [_values([r for r in rs if r["landed"] or not landed_only], field) for rs in groups.values()]
         shown = [d if d.size else np.array([np.nan]) for d in data]
         ax.boxplot(shown, tick_labels=labels, showmeans=True)
+        if not any(d.size for d in data):
+            ax.text(0.5, 0.5, "no run landed" if landed_only else "no data", transform=ax.transAxes, ha="center",
+                    va="center", color="0.4")
         ax.set_title(title, fontsize=9)
         ax.tick_params(axis="x", labelrotation=20, labelsize=8)
         ax.grid(alpha=0.3, axis="y")
