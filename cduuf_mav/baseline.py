@@ -5,10 +5,10 @@ Pure: no I/O. The same interface as :class:`~cduuf_mav.controller.Controller` (i
    ``c_assign (1 - M[j, i]) + |q_i - eta_j|`` (the paper's compatibility price C per incompatible
    pair, plus the 3D distance in m), unavailable USVs and, with ``hard_compatibility``, forbidden
    pairs excluded (priced by C instead when no compatible assignment exists, as the MIQP does). The
-   assignment is kept while it stays admissible (controlled UAVs, available and compatible USVs)
-   and recomputed when it is not: a feature event (the paper's USV-6 failure), a silent USV, a
-   UAV lost or back (``baseline_reassign = "on_change"``); ``"every_tick"`` recomputes it every
-   tick.
+   assignment is kept until M (with the USVs' availability) or the set of controlled UAVs changes
+   (a feature event such as the paper's USV-6 failure, a silent USV, a UAV lost or back) or it is
+   no longer admissible, and recomputed then (``baseline_reassign = "on_change"``);
+   ``"every_tick"`` recomputes it every tick.
 2. **Per-UAV CLF-CBF QPs** with the assignment fixed: UAV i's rows of (17) exactly as the MIQP
    states them (cduuf_mav/miqp/rows.py, ``Rows.fixed``: (17b) for every USV, (17d), (17d'),
    (17d''), the box and the surface bound, the same objective), and each CBF row (17c) of pair
@@ -148,6 +148,8 @@ def solve_dense_qp(p: np.ndarray, c: np.ndarray, a: np.ndarray, b: np.ndarray) -
 class BaselineController(Controller):
     """Linear assignment, then per-UAV CLF-CBF QPs (module docstring). Opens no MIQP backend."""
 
+    _event_key: bytes = b""  # M (with availability) and the controlled UAVs of the last assignment
+
     def _open_backend(self, name: str) -> None:
         self._backend = None
         self._backend_error = ""
@@ -160,8 +162,11 @@ class BaselineController(Controller):
         """The tick's assignment and the problem it is admissible in (``forbid`` dropped when no
         compatible assignment exists: the priced form)."""
         prev = self._prev
-        if self.config.baseline_reassign == "on_change" and prev is not None and prob.admits_assignment(prev):
+        key = np.asarray(prob.m).tobytes() + np.asarray(prob.controlled).tobytes()  # M with availability
+        if (self.config.baseline_reassign == "on_change" and prev is not None and key == self._event_key
+                and prob.admits_assignment(prev)):
             return prev, prob
+        self._event_key = key
         hard = prob.forbid is not None
         q, eta = snap.uav_position_enu_m, snap.usv_position_enu_m
         assign = linear_assignment(assignment_cost(prob, q, eta, hard), prob.controlled)

@@ -119,3 +119,17 @@ def test_a_sweep_compares_the_miqp_with_the_baseline(tmp_path):
     assert sorted((r["controller"], r["backend"] == "baseline") for r in runs) == [
         ("baseline", True), ("baseline", True), ("miqp", False), ("miqp", False)]
     assert all(int(r["failed_usv_ticks"]) == 0 for r in runs)  # both leave USV 6 at t = 3 s
+
+
+def test_without_hard_compatibility_a_feature_event_still_reassigns():
+    # the literal profile prices compatibility (no forbid): the kept assignment stays admissible
+    # after USV 6's failure, and the baseline must still reassign when M changes
+    import msgspec
+
+    sc = msgspec.structs.replace(load_scenario("paper-sinusoid"), duration_s=3.4)
+    cfg = load_config(overrides={**sc.controller, "profile": "literal", "controller": "baseline"})
+    assert not cfg.hard_compatibility
+    tr = simulate(sc, cfg, seed=0, progress=False).trajectory
+    (ev,) = [e for e in sc.events if e.kind == "set_features"]
+    assert np.any(tr.assignment[tr.t_s < ev.t_s] == ev.usv)  # someone was on USV 6 before
+    assert not np.any(tr.assignment[tr.t_s >= ev.t_s - 1e-9] == ev.usv)
