@@ -133,3 +133,18 @@ def test_without_hard_compatibility_a_feature_event_still_reassigns():
     (ev,) = [e for e in sc.events if e.kind == "set_features"]
     assert np.any(tr.assignment[tr.t_s < ev.t_s] == ev.usv)  # someone was on USV 6 before
     assert not np.any(tr.assignment[tr.t_s >= ev.t_s - 1e-9] == ev.usv)
+
+
+@pytest.mark.parametrize("rule,expected", [("on_change", 1), ("every_tick", 3)])
+def test_the_reassignment_rule(rule, expected):
+    snap = _snap(q=[[0, 0, 2], [4, 0, 2]], v=np.zeros((2, 3)), usv_q=[[0.5, 0, 0], [3, 0, 0]],
+                 uav_f=[[0.9, 100], [0.5, 100]], usv_f=[[0.6, 200], [1.0, 200]])
+    ctl = BaselineController(load_config(overrides={"controller": "baseline", "baseline_reassign": rule}),
+                             PAPER_FEATURES, 2, 2)
+    for _ in range(3):
+        res = ctl.tick(snap)
+    assert res.diagnostics.counters["assignments"] == expected and res.assignment == (2, 1)
+    lost = FleetSnapshot(**{**snap.__dict__, "usv_available": np.array([True, False])})  # USV 2 silent
+    res = ctl.tick(lost)
+    # 2 UAVs, 1 USV available: no assignment; the whole fleet falls back, the last assignment reported
+    assert res.diagnostics.status == "infeasible" and res.diagnostics.fallback and "more controlled UAVs" in res.diagnostics.message
