@@ -115,6 +115,9 @@ def test_a_sweep_compares_the_miqp_with_the_baseline(tmp_path):
         groups = {g["group"]: g for g in csv.DictReader(fh)}
     assert set(groups) == {"paper-sinusoid controller=miqp", "paper-sinusoid controller=baseline"}
     with (out / "runs.csv").open() as fh:
+        header = next(csv.reader(fh))
+    assert header.count("controller") == 1
+    with (out / "runs.csv").open() as fh:
         runs = list(csv.DictReader(fh))
     assert sorted((r["controller"], r["backend"] == "baseline") for r in runs) == [
         ("baseline", True), ("baseline", True), ("miqp", False), ("miqp", False)]

@@ -103,11 +103,12 @@ def _cell(v: Any, digits: int = 3) -> str:
 def run_table(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
     """(header, cells) of the per-run table, rows sorted by group order then seed."""
     keys = setting_keys(rows)
-    header = [*RUN_COLUMNS[:3], *keys, *RUN_COLUMNS[3:]]
+    rest = [c for c in RUN_COLUMNS[3:] if c not in keys]  # --set controller=...: one controller column
+    header = [*RUN_COLUMNS[:3], *keys, *rest]
     order = {g: k for k, g in enumerate(dict.fromkeys(r["group"] for r in rows))}
     cells = []
     for r in sorted(rows, key=lambda r: (order[r["group"]], r["seed"])):
-        vals = [r[c] for c in RUN_COLUMNS[:3]] + [r["settings"].get(k) for k in keys] + [r.get(c) for c in RUN_COLUMNS[3:]]
+        vals = [r[c] for c in RUN_COLUMNS[:3]] + [r["settings"].get(k) for k in keys] + [r.get(c) for c in rest]
         cells.append([_cell(v) for v in vals])
     return header, cells
 
