@@ -65,8 +65,9 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     # alternative to compare it with, linear assignment on C (1 - M) + distance then per-UAV
     # CLF-CBF QPs with the same rows (cduuf_mav/baseline.py; no MIQP backend is opened)
     controller: ControllerKind = "miqp"
-    # baseline only: keep the assignment while it stays admissible and reassign when it does not
-    # (a feature event, a silent USV, a UAV lost: "on_change"), or reassign every tick
+    # baseline only: keep the assignment until M (with availability) or the controlled UAVs change
+    # (a feature event, a silent USV, a UAV lost) or it is inadmissible ("on_change"), or reassign
+    # every tick ("every_tick")
     baseline_reassign: BaselineReassign = "on_change"
     # --- the paper's parameters ---------------------------------------------------------
     c_assign: float = 1e5
