@@ -94,6 +94,12 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     # one of cduuf_mav/miqp/registry.py's choices(): "auto" or a registered backend's name
     backend: str = "auto"
     time_limit_s: float = 0.5
+    # a hard deadline per tick (s) covering all of its work (rows, bounds, QPs, search, checks):
+    # past it the solve stops with the best feasible answer and its proven gap (backend
+    # "exact"; status "feasible") or the safe fallback, and the switch check is skipped
+    # (counters "deadline", "switch_check_skipped"); 0 = none (time_limit_s bounds the branch
+    # and bound alone, as before)
+    tick_deadline_s: float = 0.0
     threads: int = 1
     # gurobi: before branch and bound, try to prove the previous optimal assignment still optimal
     # (its convex QP against lower bounds of every other assignment, cduuf_mav/miqp/bounds.py);
@@ -137,7 +143,7 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
         for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight", "surface_gamma_per_s",
-                     "sampling_margin_scale"):
+                     "sampling_margin_scale", "tick_deadline_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")

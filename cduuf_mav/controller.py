@@ -105,18 +105,20 @@ class Controller:
         """Name of the backend solving the ticks (``none`` if no backend could start)."""
         return self._backend.name if self._backend is not None else "none"
 
-    def _solve(self, prob: TickProblem, fixed: np.ndarray | None = None) -> Solution:
+    def _solve(self, prob: TickProblem, fixed: np.ndarray | None = None, deadline: float | None = None) -> Solution:
         if self._backend is None:
             return Solution(status="error", message=f"no MIQP backend: {self._backend_error}")
+        if deadline is not None and time.perf_counter() >= deadline:
+            return Solution(status="timeout", message="tick deadline passed before the solve")
         try:
-            return self._backend.solve(prob, fixed_assignment=fixed)
+            return self._backend.solve(prob, fixed_assignment=fixed, deadline=deadline)
         except BackendUnavailable as exc:
             nxt = registry.next_in_auto(self._backend.name) if self.config.backend == registry.AUTO else None
             if nxt is not None:
                 log.warning("MIQP backend %s refused the model (%s); switching to %s", self._backend.name, exc, nxt)
                 self.counters["backend_switches"] += 1
                 self._open_backend(nxt)
-                return self._solve(prob, fixed)
+                return self._solve(prob, fixed, deadline)
             return Solution(status="error", message=str(exc))
 
     # ---- input ----------------------------------------------------------------------------------
@@ -240,6 +242,8 @@ class Controller:
         t0 = time.perf_counter()
         self.counters["ticks"] += 1
         solver_time = 0.0
+        # the tick deadline covers everything below (rows, bounds, QPs, search, checks)
+        deadline = t0 + self.config.tick_deadline_s if self.config.tick_deadline_s > 0 else None
         try:
             try:
                 self._check(snap)
@@ -257,7 +261,7 @@ class Controller:
                         solver_time_s=0.0, objective=0.0, fallback=False, switched=False,
                         message="no UAV under control", counters=dict(self.counters)))
             prob = self.problem(snap)
-            sol = self._solve(prob)
+            sol = self._solve(prob, deadline=deadline)
             solver_time += sol.solver_time_s
             compat_relaxed = False
             if prob.forbid is not None and np.any(prob.forbid) and (
@@ -268,11 +272,14 @@ class Controller:
                 forbid = prob.forbid
                 prob = dataclasses.replace(prob, forbid=None)
                 if sol.status == "infeasible":  # a backend that ignored forbid already answered the priced form
-                    sol = self._solve(prob)
+                    sol = self._solve(prob, deadline=deadline)
                     solver_time += sol.solver_time_s
-                compat_relaxed = sol.ok
-            if not sol.ok:
+                compat_relaxed = sol.usable
+            if deadline is not None and sol.status in ("feasible", "timeout"):
+                self.counters["deadline"] += 1  # the deadline stopped the search
+            if not sol.usable:
                 return self._fallback(snap, sol.status, sol.message, t0, solver_time, prob)
+            status = "feasible" if sol.status == "feasible" else "optimal"
             assert sol.u is not None and sol.delta is not None and sol.alpha is not None  # every backend's optimum has them
             viol = prob.max_violation(sol.u, sol.delta, sol.alpha)
             if not viol <= self.config.solution_check_tol:
@@ -285,7 +292,7 @@ class Controller:
             message = ""
             if compat_relaxed:
                 self.counters["compat_relaxed"] += 1
-                self.counters["optimal"] += 1
+                self.counters[status] += 1
                 message = ("no compatible assignment feasible: command of the priced model, previous assignment kept "
                            f"(priced model chose {self._ids(snap, new)})")
                 log.info(message)
@@ -298,18 +305,21 @@ class Controller:
                 return TickResult(
                     accel_enu_mps2=u, assignment=report,
                     diagnostics=TickDiagnostics(
-                        status="optimal", backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
+                        status=status, backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
                         solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=False,
                         message=message, counters=dict(self.counters)))
             if prev is not None and not np.array_equal(new, prev):
                 # the previous assignment must still be feasible (controlled UAVs, available
                 # USVs, compatibility) for its QP to be a candidate to keep
-                if prob.admits_assignment(prev) and self.config.verify_switches:
+                past = deadline is not None and time.perf_counter() >= deadline
+                if past and self.config.verify_switches:
+                    self.counters["switch_check_skipped"] += 1  # no time left: the solver's answer stands
+                if prob.admits_assignment(prev) and self.config.verify_switches and not past:
                     alt = self._solve(prob, fixed=prev)
                     solver_time += alt.solver_time_s
                     self.counters["switch_checks"] += 1
                     alt_obj, sol_obj = alt.objective, sol.objective
-                    if alt.ok and alt_obj is not None and sol_obj is not None:
+                    if alt.usable and alt_obj is not None and sol_obj is not None:
                         scale = 1.0 + abs(sol_obj)
                         if alt_obj < sol_obj - 1e-7 * scale:
                             self.counters["switch_rejected_not_optimal"] += 1
@@ -327,7 +337,13 @@ class Controller:
                 if switched:
                     self.counters["switches"] += 1
             self._prev = new
-            self.counters["optimal"] += 1
+            if status == "feasible" and sol.status == "optimal":  # the kept assignment's QP is exact
+                status = "optimal"
+            self.counters[status] += 1
+            if status == "feasible":
+                gap = sol.extra.get("gap_rel")
+                message = f"{message}; deadline: feasible, relative gap {gap:.2e}" if message else \
+                    f"deadline: feasible, relative gap {gap:.2e}"
             assert sol.u is not None  # the optimum, or the kept assignment's QP (alt.ok)
             u = np.where(prob.controlled[:, None], sol.u, 0.0)
             u = np.clip(u, -prob.xi[:, None], prob.xi[:, None])
@@ -335,7 +351,7 @@ class Controller:
                 accel_enu_mps2=u,
                 assignment=self._ids(snap, new),
                 diagnostics=TickDiagnostics(
-                    status="optimal", backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
+                    status=status, backend=self.backend_name, wall_time_s=time.perf_counter() - t0,  # type: ignore[arg-type]
                     solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=switched,
                     message=message, counters=dict(self.counters),
                 ),

@@ -75,12 +75,14 @@ class FleetSnapshot:
         return len(self.usv_ids)
 
 
-TickStatus = Literal["optimal", "infeasible", "timeout", "error", "invalid_input"]
+TickStatus = Literal["optimal", "feasible", "infeasible", "timeout", "error", "invalid_input"]
 
 
 @dataclass(frozen=True)
 class TickDiagnostics:
-    """What one tick did. ``status`` other than ``optimal`` means the safe fallback was sent."""
+    """What one tick did. ``status`` other than ``optimal`` or ``feasible`` (the tick deadline
+    stopped the search at a feasible point with a proven gap, stated in ``message``) means the
+    safe fallback was sent."""
 
     status: TickStatus
     backend: str

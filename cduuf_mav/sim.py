@@ -9,6 +9,14 @@ USVs follow their scripted paths exactly (``Scenario.usv_states``), with scripte
 (``Scenario.usv_feature_matrix``). A USV that is silent (a ``silent`` event) is passed as
 ``usv_available`` False, with its last published state frozen, as a ground station would see it.
 Frames: ENU metres, z up, sea surface z = 0.
+
+With ``charge_decision_time`` the simulated clock pays for the controller's real speed: the
+command of the tick at t acts from t + w (w = the tick's measured wall time,
+``TickDiagnostics.wall_time_s``); until then the previous command is held (the autopilot keeps
+its last setpoint), and the state is advanced exactly over each piece of the step. A ground
+station busy with a tick starts no other: the ticks whose time falls before t + w are missed
+(no controller call; the row of the trajectory repeats the last assignment and diagnostics) and
+counted in ``SimResult.missed_ticks``. Off (the default), a tick's command acts at once.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ class SimResult:
     trajectory: Trajectory
     wall_time_s: float
     backend: str
+    missed_ticks: int = 0  # with charge_decision_time: grid ticks the busy controller did not run
 
     def summary(self, **kwargs: Any) -> dict[str, Any]:
         """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), plus
@@ -55,6 +64,8 @@ class SimResult:
             "wall_time_s": self.wall_time_s,
             "controller_backend": self.backend,
         }
+        if self.missed_ticks:
+            run["missed_ticks"] = self.missed_ticks
         return {**run, **s}
 
 
@@ -70,6 +81,7 @@ def simulate(
     seed: int | None = None,
     progress: bool | None = None,
     on_tick: OnTick | None = None,
+    charge_decision_time: bool = False,
 ) -> SimResult:
     """Fly ``scenario`` in-process for its ``duration_s``.
 
@@ -77,7 +89,8 @@ def simulate(
     with the scenario's ``[controller]`` table applied). ``seed`` draws the UAV starts (None: the
     scenario's ``uav_start.default_seed``). ``progress``: a tqdm bar on stderr (None: only when
     stderr is a terminal; it appears after 2 s, so short runs stay quiet). ``on_tick(snapshot,
-    result)`` is called after every tick (for live views or recording).
+    result)`` is called after every tick (for live views or recording). ``charge_decision_time``:
+    each command acts as late as its tick took (module docstring).
     """
     from cduuf_mav.controller import Controller
 
@@ -104,19 +117,44 @@ def simulate(
         total=n_steps + 1, desc=scenario.name, unit="tick", delay=2.0, file=sys.stderr,
         disable=not _progress_enabled(progress), leave=False,
     )
+    u_held = np.zeros((n_a, 3))  # charge_decision_time: the command in effect
+    pending: list[tuple[float, np.ndarray]] = []  # (time it acts from, command)
+    busy_until = -np.inf
+    missed = 0
+    result: TickResult | None = None
     try:
         for k in range(n_steps + 1):
             t = k * dt
-            snap = scenario.snapshot(t, q, p, previous=snap)
-            result = controller.tick(snap)
             eta, _, _ = scenario.usv_states(t)  # recorded: where the USVs truly are
-            recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
-            if on_tick is not None:
-                on_tick(snap, result)
-            u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))
-            u = np.clip(u, -xi[:, None], xi[:, None])
-            q += p * dt + 0.5 * u * dt * dt
-            p += u * dt
+            if charge_decision_time and t < busy_until and result is not None:
+                missed += 1  # the controller is still deciding an earlier tick
+                recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
+            else:
+                snap = scenario.snapshot(t, q, p, previous=snap)
+                result = controller.tick(snap)
+                recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
+                if on_tick is not None:
+                    on_tick(snap, result)
+                u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))
+                u = np.clip(u, -xi[:, None], xi[:, None])
+                if not charge_decision_time:
+                    q += p * dt + 0.5 * u * dt * dt
+                    p += u * dt
+                    bar.update(1)
+                    continue
+                late = max(float(result.diagnostics.wall_time_s), 0.0)
+                busy_until = t + late
+                pending.append((t + late, u))
+            t_in, t_end = t, t + dt  # the step in pieces, each under the command then in effect
+            while pending and pending[0][0] < t_end:
+                t_act, u_new = pending.pop(0)
+                h = max(t_act - t_in, 0.0)
+                q += p * h + 0.5 * u_held * h * h
+                p += u_held * h
+                t_in, u_held = max(t_act, t_in), u_new
+            h = t_end - t_in
+            q += p * h + 0.5 * u_held * h * h
+            p += u_held * h
             bar.update(1)
     finally:
         bar.close()
@@ -128,4 +166,5 @@ def simulate(
         trajectory=recorder.trajectory(),
         wall_time_s=wall,
         backend=str(getattr(controller, "backend_name", "?")),
+        missed_ticks=missed,
     )

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override one controller configuration key (repeatable)")
     add_mission_time(ap, old="--duration")
+    ap.add_argument("--charge-decision-time", action="store_true",
+                    help="each tick's command acts as late as the tick took (measured wall time); ticks the busy "
+                         "controller cannot start are missed (see cduuf_mav/sim.py)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     ap.add_argument("--record", type=Path, default=None, metavar="DIR",
@@ -104,7 +107,7 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
 
     try:
         res = simulate(scenario, config, seed=seed, progress=False if args.no_progress else None,
-                       on_tick=check_stop)
+                       on_tick=check_stop, charge_decision_time=args.charge_decision_time)
     except (_Stopped, KeyboardInterrupt):
         print("cduuf sim: interrupted, nothing written", file=sys.stderr)
         return 130

@@ -141,7 +141,8 @@ class TickProblem:
 
 @dataclass
 class Solution:
-    """A backend's answer. ``status``: optimal, infeasible, timeout, error."""
+    """A backend's answer. ``status``: optimal, feasible (a feasible point with a proven gap,
+    ``extra["gap"]``, when the deadline stopped the search), infeasible, timeout, error."""
 
     status: str
     u: np.ndarray | None = None
@@ -155,6 +156,11 @@ class Solution:
     @property
     def ok(self) -> bool:
         return self.status == "optimal" and self.u is not None
+
+    @property
+    def usable(self) -> bool:
+        """Optimal, or feasible with a proven gap: a point that meets every row of (17)."""
+        return self.status in ("optimal", "feasible") and self.u is not None
 
     def assignment(self) -> np.ndarray:
         """(n_a,) 0-based USV index per UAV, -1 where a UAV has none."""

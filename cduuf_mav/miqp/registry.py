@@ -105,6 +105,11 @@ register(BackendSpec(
     "cvxpy", "cduuf_mav.miqp.cvxpy_backend:CvxpyBackend", module="cduuf_mav/miqp/cvxpy_backend.py",
     summary="the rows stated in cvxpy (parameters, compiled once per shape), solved by cvxpy's GUROBI "
             "or SCIP interface: the cross-check"))
+register(BackendSpec(
+    "exact", "cduuf_mav.miqp.exact_backend:ExactBackend", module="cduuf_mav/miqp/exact_backend.py",
+    summary="licence-free, structure-exploiting: the QP of an assignment per component of the CBF interaction "
+            "graph, the assignment by a branch and bound over exact per-pair bounds (Murty k-best, LAP); "
+            "deadline-bounded, optimal or feasible with a proven gap"))
 
 
 if __name__ == "__main__":

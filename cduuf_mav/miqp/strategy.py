@@ -55,12 +55,16 @@ class Capabilities:
     accuracy); ``enumerate_first``: try bounded enumeration before ``solve_miqp`` (its branch
     and bound is slow); ``miqp``: it has a ``solve_miqp`` (False: enumeration is its MIQP);
     ``independent``: a cross-check, every answer its own (no certificate, no enumeration, no
-    dual-method QP: only the guard, the deadline and the counters)."""
+    dual-method QP: only the guard, the deadline and the counters); ``own_search``: the
+    backend's ``solve_miqp`` is a complete, deadline-bounded search that proves its answers
+    and its ``solve_qp`` exploits the structure (no certificate, no enumeration, no
+    dual-method QP: the deadline passed covers the whole search)."""
 
     certify_margin: float = 1e-6
     enumerate_first: bool = False
     miqp: bool = True
     independent: bool = False
+    own_search: bool = False
 
 
 class MiqpBackend(Protocol):
@@ -113,9 +117,12 @@ class Solver:
         self.name = backend.name
         self.capabilities = backend.capabilities
         self.time_limit_s = float(config.time_limit_s)
-        self.certify = bool(config.certify_assignment) and not backend.capabilities.independent
-        self._dual = None if backend.capabilities.independent else DualQPs.for_config(config)
+        caps = backend.capabilities
+        self.certify = bool(config.certify_assignment) and not (caps.independent or caps.own_search)
+        self._dual = None if (caps.independent or caps.own_search) else DualQPs.for_config(config)
         self.counts = {"certified": 0, "enumerated": 0, "miqp": 0, "fixed": 0}
+        if caps.own_search:
+            self.counts["feasible"] = 0  # answers at the deadline, with a proven gap
         self._incumbent: np.ndarray | None = None  # last optimal assignment of the free problem
         self._shape: tuple | None = None
         self._qps = 0
@@ -180,12 +187,14 @@ class Solver:
         sol = self.backend.solve_miqp(prob, bb_deadline, self._incumbent)
         sol.solver_time_s += spent
         sol.extra.update(path="miqp", qps=self._qps)
-        if sol.ok and not prob.admits_assignment(sol.assignment()):
+        if sol.usable and not prob.admits_assignment(sol.assignment()):
             return Solution(status="error", solver_time_s=sol.solver_time_s, extra=sol.extra,
                             message=f"{self.name}: branch and bound's assignment {sol.assignment().tolist()} breaks "
                             "(17e)/(17f), availability or compatibility")
-        if sol.ok:
+        if sol.usable:
             self._incumbent = sol.assignment()
+        if sol.status == "feasible" and "feasible" in self.counts:
+            self.counts["feasible"] += 1
         return sol
 
     def _answer(self, sol: Solution, path: str) -> Solution:

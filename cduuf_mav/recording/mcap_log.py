@@ -101,7 +101,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "diagnostics": {
                 "type": "object",
                 "properties": {
-                    "status": {"type": "string", "enum": ["optimal", "infeasible", "timeout", "error", "invalid_input"]},
+                    "status": {"type": "string", "enum": ["optimal", "feasible", "infeasible", "timeout", "error", "invalid_input"]},
                     "backend": {"type": "string"},
                     "wall_time_s": _NUM,
                     "solver_time_s": _NUM,
