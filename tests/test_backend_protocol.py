@@ -148,7 +148,7 @@ def test_a_registered_backend_is_a_configuration_choice(reference):
     assert r.assignment == grb.assignment
     assert r.diagnostics.objective == pytest.approx(grb.diagnostics.objective, rel=1e-6)
     registry.unregister(reference)
-    with pytest.raises(ConfigError, match="backend must be one of auto, gurobi, scip, cvxpy, got 'reference'"):
+    with pytest.raises(ConfigError, match="backend must be one of auto, gurobi, scip, cvxpy, exact, got 'reference'"):
         default_config(backend=reference)
 
 
@@ -158,7 +158,7 @@ def test_docs_list_the_registry():
     start, end = "<!-- backends: python -m cduuf_mav.miqp.registry -->\n", "<!-- /backends -->"
     assert start in text and end in text
     assert text.split(start, 1)[1].split(end, 1)[0] == registry.markdown()
-    assert registry.names() == ("gurobi", "scip", "cvxpy")
+    assert registry.names() == ("gurobi", "scip", "cvxpy", "exact")
 
 
 class IgnoresForbidReference(ReferenceBackend):

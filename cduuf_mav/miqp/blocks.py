@@ -118,21 +118,41 @@ def interaction_graph(prob: TickProblem) -> Graph:
 
 @dataclass(frozen=True)
 class BlockAnswer:
-    """The QP of one component: ``value`` ((17a) of its members; inf when infeasible), ``u``
-    ((k, 3)) and ``delta`` ((k, n_s)) per member in ``members`` order (None when infeasible)."""
+    """The QP of one component: ``value`` ((17a) of its members, plus the linear term if one
+    was given; inf when infeasible), ``u`` ((k, 3)) and ``delta`` ((k, n_s)) per member in
+    ``members`` order (None when infeasible), ``mu`` the multipliers (>= 0) of the CBF rows
+    passed, in their order."""
 
     value: float
     u: np.ndarray | None
     delta: np.ndarray | None
+    mu: np.ndarray | None = None
 
 
 INFEASIBLE = BlockAnswer(float("inf"), None, None)
 
 
-def solve_block(prob: TickProblem, members: tuple[int, ...], usvs: tuple[int, ...], cbf: np.ndarray) -> BlockAnswer:
+def cbf_linear_terms(prob: TickProblem, cbf: np.ndarray, mu: np.ndarray) -> dict[int, np.ndarray]:
+    """UAV -> (3,) sum of mu_r times row r's coefficients on that UAV's u (rows ``cbf``,
+    g . u_i - g . u_k <= rhs): the linear terms of the Lagrangian that moves those rows into the
+    objective."""
+    out: dict[int, np.ndarray] = {}
+    for r, m in zip(cbf.tolist(), mu.tolist()):
+        if m <= 0:
+            continue
+        g = prob.cbf_g[r]
+        i, k = int(prob.cbf_pairs[r, 0]), int(prob.cbf_pairs[r, 1])
+        out[i] = out.get(i, np.zeros(3)) + m * g
+        out[k] = out.get(k, np.zeros(3)) - m * g
+    return out
+
+
+def solve_block(prob: TickProblem, members: tuple[int, ...], usvs: tuple[int, ...], cbf: np.ndarray,
+                linear: np.ndarray | None = None) -> BlockAnswer:
     """The exact QP of component ``members`` (UAV indices, all controlled) matched to ``usvs``
     (0-based USV per member) with the CBF rows ``cbf`` (indices into ``prob.cbf_pairs``; pass an
-    empty array for the CBF-free relaxation, a valid lower bound of the members' blocks)."""
+    empty array for the CBF-free relaxation, a valid lower bound of the members' blocks).
+    ``linear`` ((k, 3)): a term linear . u added to the objective (a Lagrangian's)."""
     n_s = prob.n_s
     dmax, kap, l_s, w = float(prob.delta_max), float(prob.kappa), float(prob.l_slack), float(prob.w_match)
     t_max = min(prob.matched_slack_cap, dmax, dmax / kap if n_s > 1 else dmax)
@@ -225,12 +245,16 @@ def solve_block(prob: TickProblem, members: tuple[int, ...], usvs: tuple[int, ..
     if not (np.isfinite(cmat).all() and np.isfinite(bv).all()):
         return INFEASIBLE
     gd = np.asarray(g_diag)
+    a_vec = np.zeros(n_x)
+    if linear is not None:
+        a_vec[:3 * k] = -np.asarray(linear, dtype=float).reshape(-1)  # quadprog: min 1/2 x'Gx - a'x
     try:
-        x, half = quadprog.solve_qp(np.diag(1.0 / np.sqrt(gd)), np.zeros(n_x), cmat, bv, 0, True)[:2]
+        out = quadprog.solve_qp(np.diag(1.0 / np.sqrt(gd)), a_vec, cmat, bv, 0, True)
     except ValueError as exc:
         if "inconsistent" in str(exc):
             return INFEASIBLE
         raise
+    x, half, lagr = out[0], out[1], out[4]
     u = np.zeros((k, 3))
     delta = np.zeros((k, n_s))
     for a, (i, j, cd, others, c_o) in enumerate(per):
@@ -243,4 +267,5 @@ def solve_block(prob: TickProblem, members: tuple[int, ...], usvs: tuple[int, ..
         row[others] = np.maximum(row[others], x[c_o])
         row[j] = d
         delta[a] = np.minimum(row, dmax)
-    return BlockAnswer(float(half) + const, u, delta)
+    mu = np.maximum(np.asarray(lagr[n_k - cbf.size:], dtype=float), 0.0) if cbf.size else np.zeros(0)
+    return BlockAnswer(float(half) + const, u, delta, mu)

@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 
-from cduuf_mav.miqp.blocks import INFEASIBLE, BlockAnswer, Graph, interaction_graph, solve_block
+from cduuf_mav.miqp.blocks import INFEASIBLE, BlockAnswer, Graph, cbf_linear_terms, interaction_graph, solve_block
 from cduuf_mav.miqp.bounds import assignment_lower_bounds
 from cduuf_mav.miqp.kbest import KBest
 from cduuf_mav.miqp.problem import Solution, TickProblem, assignment_to_alpha
@@ -54,28 +54,65 @@ class _Tick:
         with np.errstate(all="ignore"):
             low = assignment_lower_bounds(prob)[self.rows]
         self.low = np.where(np.isnan(low), -np.inf, low)  # NaN: no bound (never prunes)
-        self.exact = np.zeros(self.low.shape, dtype=bool)  # low[r, j] is UAV rows[r]'s CBF-free QP value
+        self.exact = np.zeros(self.low.shape, dtype=bool)  # low[r, j] is its pair's exact relaxed value
+        self.row_of = {int(i): r for r, i in enumerate(self.rows.tolist())}
         self.blocks: dict[tuple[int, tuple[int, ...]], BlockAnswer] = {}
         self.singles: dict[tuple[int, int], BlockAnswer] = {}
+        # coupled components whose members' bounds are Lagrangian (CBF rows priced by mu):
+        # UAV -> (linear term (3,), constant share); see _Tick.price
+        self.lagrange: dict[int, tuple[np.ndarray, float]] = {}
+        self.priced: set[int] = set()
         self.qps = 0
 
-    def single(self, i: int, j: int) -> BlockAnswer:
-        """UAV i's QP on USV j without CBF rows (cached)."""
+    def single(self, i: int, j: int) -> float:
+        """The exact relaxed value of pair (i, j) in its bound family: UAV i's QP on USV j without
+        CBF rows, plus its Lagrangian term and minus its constant share when its component is
+        priced (cached)."""
         key = (i, j)
+        lag = self.lagrange.get(i)
         ans = self.singles.get(key)
         if ans is None:
-            ans = self.singles[key] = solve_block(self.prob, (i,), (j,), _EMPTY)
+            ans = self.singles[key] = solve_block(self.prob, (i,), (j,), _EMPTY,
+                                                  None if lag is None else lag[0][None, :])
             self.qps += 1
-        return ans
+        return ans.value - (0.0 if lag is None else lag[1])
+
+    def price(self, c: int, mu: np.ndarray) -> None:
+        """Switch component c's members to the Lagrangian bound family of multipliers ``mu`` >= 0
+        on its CBF rows: for every assignment a of its members, value(a) >= sum_i min over UAV i's
+        own rows of (block i + lambda_i . u_i) - mu . rhs (weak duality), lambda_i = the rows'
+        coefficients on u_i weighted by mu; the constant goes to the first member. Every member's
+        row of bounds is replaced at once (the family is per component), first by the box-only
+        minimum of the Lagrangian block (cheap), then pair by pair by the exact one."""
+        members, rows_c = self.graph.members[c], self.graph.rows[c]
+        self.priced.add(c)
+        if not rows_c.size or not np.any(mu > 0):
+            return  # the CBF-free family already is this one
+        lin = cbf_linear_terms(self.prob, rows_c, mu)
+        const = float(np.dot(mu, self.prob.cbf_rhs[rows_c]))
+        lb, ub = self.prob.u_bounds()
+        mt = np.asarray(self.prob.m).T
+        for n, i in enumerate(members):
+            lam = lin.get(i, np.zeros(3))
+            share = const if n == 0 else 0.0
+            self.lagrange[i] = (lam, share)
+            for j in range(self.prob.n_s):
+                self.singles.pop((i, j), None)
+            r = self.row_of[i]
+            ustar = np.clip(-0.5 * lam, lb[i], ub[i])
+            box = float(np.dot(ustar, ustar) + np.dot(lam, ustar))
+            base = self.prob.c_assign * (1.0 - (mt[i] > 0)) + box - share
+            self.low[r] = np.where(np.isinf(self.low[r]) & (self.low[r] > 0), np.inf, base)
+            self.exact[r] = False
 
     def tighten(self, assign_rows: np.ndarray) -> bool:
-        """Raise the bounds of the pairs (rows[r], assign_rows[r]) to their exact CBF-free values;
-        True if any bound grew."""
+        """Raise the bounds of the pairs (rows[r], assign_rows[r]) to their exact relaxed values
+        (``single``); True if any bound grew."""
         grew = False
         for r, j in enumerate(assign_rows.tolist()):
             if self.exact[r, j]:
                 continue
-            v = self.single(int(self.rows[r]), int(j)).value
+            v = self.single(int(self.rows[r]), int(j))
             self.exact[r, j] = True
             if v > self.low[r, j]:
                 self.low[r, j] = v
@@ -93,7 +130,8 @@ class _Tick:
         for c, members in enumerate(graph.members):
             usvs = tuple(int(assign[i]) for i in members)
             if len(members) == 1 and not graph.rows[c].size:
-                ans = self.single(members[0], usvs[0])
+                self.single(members[0], usvs[0])
+                ans = self.singles[(members[0], usvs[0])]
             else:
                 key = (c, usvs)
                 got = self.blocks.get(key)
@@ -103,6 +141,8 @@ class _Tick:
                 ans = got
             if ans is INFEASIBLE or ans.u is None or ans.delta is None:
                 return Solution(status="infeasible", message=f"exact: component {list(members)} infeasible on {list(usvs)}")
+            if graph.rows[c].size and c not in self.priced and ans.mu is not None:
+                self.price(c, ans.mu)  # its multipliers give the component's bounds from now on
             idx = list(members)
             u[idx] = ans.u
             delta[idx] = ans.delta

@@ -99,7 +99,9 @@ class KBest:
             self.laps += 1
             if got is None:
                 continue
-            node.key, node.assign = max(got[0], node.key), got[1]
+            # the key as pop's check computes it (the same sum, so that a fresh node passes it)
+            node.assign = got[1]
+            node.key = max(float(self.cost[np.arange(got[1].size), got[1]].sum()), node.key)
             if node.key < prune_at:
                 heapq.heappush(self._heap, node)
         return None
