@@ -40,7 +40,7 @@ import numpy as np
 from cduuf_mav.config import ControllerConfig
 from cduuf_mav.constraints import cbf_rows, clf_rows
 from cduuf_mav.features import compatibility
-from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
+from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult, TickStatus
 from cduuf_mav.miqp import BackendUnavailable, Solver, make_backend, registry
 from cduuf_mav.miqp.problem import Solution, TickProblem
 from cduuf_mav.miqp.safety_qp import safety_command
@@ -279,7 +279,7 @@ class Controller:
                 self.counters["deadline"] += 1  # the deadline stopped the search
             if not sol.usable:
                 return self._fallback(snap, sol.status, sol.message, t0, solver_time, prob)
-            status = "feasible" if sol.status == "feasible" else "optimal"
+            status: TickStatus = "feasible" if sol.status == "feasible" else "optimal"
             assert sol.u is not None and sol.delta is not None and sol.alpha is not None  # every backend's optimum has them
             viol = prob.max_violation(sol.u, sol.delta, sol.alpha)
             if not viol <= self.config.solution_check_tol:
@@ -351,7 +351,7 @@ class Controller:
                 accel_enu_mps2=u,
                 assignment=self._ids(snap, new),
                 diagnostics=TickDiagnostics(
-                    status=status, backend=self.backend_name, wall_time_s=time.perf_counter() - t0,  # type: ignore[arg-type]
+                    status=status, backend=self.backend_name, wall_time_s=time.perf_counter() - t0,
                     solver_time_s=solver_time, objective=sol.objective, fallback=False, switched=switched,
                     message=message, counters=dict(self.counters),
                 ),

@@ -11,8 +11,15 @@ import time
 import numpy as np
 import pytest
 
-from builders import (BB_SIZES, REL, exhaustive_optimum, random_assignments, random_snapshot, same_or_tied,
-                      with_silent_usv_and_lost_uav)
+from builders import (
+    BB_SIZES,
+    REL,
+    exhaustive_optimum,
+    random_assignments,
+    random_snapshot,
+    same_or_tied,
+    with_silent_usv_and_lost_uav,
+)
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot

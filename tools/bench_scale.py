@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         snaps: list[FleetSnapshot] = []
         t0 = time.perf_counter()
         res = simulate(sc, load_config(overrides=new_over), seed=args.seed, progress=False,
-                       on_tick=lambda snap, result: snaps.append(snap))
+                       on_tick=lambda snap, result, into=snaps: into.append(snap))
         ticks = res.trajectory.ticks
         wall = np.array([d.wall_time_s for d in ticks])
         statuses: dict[str, int] = {}

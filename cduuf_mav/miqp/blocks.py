@@ -181,19 +181,20 @@ def solve_block(prob: TickProblem, members: tuple[int, ...], usvs: tuple[int, ..
         inc = np.flatnonzero(~compat)
         inc = inc[inc != j]
         bj = b[j]
+        cd: int | None = None
         if cost_d > 0:
-            cd: int | None = n_x
+            c_d = n_x
+            cd = c_d
             n_x += 1
             g_diag.append(2.0 * cost_d)
             # b_j . u - d <= rhs_j  ->  -b_j . u + d >= -rhs_j
-            entries.append([(cu + x, -bj[x]) for x in range(3)] + [(cd, 1.0)])
+            entries.append([(cu + x, -bj[x]) for x in range(3)] + [(c_d, 1.0)])
             bvec.append(-rhs[j])
-            entries.append([(cd, 1.0)])
+            entries.append([(c_d, 1.0)])
             bvec.append(0.0)
-            entries.append([(cd, -1.0)])
+            entries.append([(c_d, -1.0)])
             bvec.append(-t_max)
         else:
-            cd = None
             entries.append([(cu + x, -bj[x]) for x in range(3)])
             bvec.append(-(rhs[j] + t_max))
         c_o = np.arange(n_x, n_x + others.size)
@@ -269,3 +270,106 @@ def solve_block(prob: TickProblem, members: tuple[int, ...], usvs: tuple[int, ..
         delta[a] = np.minimum(row, dmax)
     mu = np.maximum(np.asarray(lagr[n_k - cbf.size:], dtype=float), 0.0) if cbf.size else np.zeros(0)
     return BlockAnswer(float(half) + const, u, delta, mu)
+
+
+def solve_single(prob: TickProblem, i: int, j: int, linear: np.ndarray | None = None) -> BlockAnswer:
+    """``solve_block(prob, (i,), (j,), no CBF rows, linear)`` built with whole-array operations
+    (the search's hot path: one such QP per UAV-USV pair it meets). Same rows, same answer."""
+    n_s = prob.n_s
+    dmax, kap, l_s, w = float(prob.delta_max), float(prob.kappa), float(prob.l_slack), float(prob.w_match)
+    t_max = min(prob.matched_slack_cap, dmax, dmax / kap if n_s > 1 else dmax)
+    lb_all, ub_all = prob.u_bounds()
+    lb, ub = lb_all[i], ub_all[i]
+    b, rhs = np.asarray(prob.clf_b[i], dtype=float), np.asarray(prob.clf_rhs[i], dtype=float)
+    compat = np.asarray(prob.m)[:, i] > 0
+    box_max = np.maximum(b * lb, b * ub).sum(axis=1) - rhs
+    cost_d = l_s * float(compat[j]) + w
+    const = float(prob.c_assign) * (0.0 if compat[j] else 1.0)
+    mask = np.ones(n_s, dtype=bool)
+    mask[j] = False
+    others = np.flatnonzero(compat & mask)
+    inc = np.flatnonzero(~compat & mask)
+    n_o = others.size
+    priced = cost_d > 0
+    cd = 3 if priced else -1
+    c0 = 4 if priced else 3  # first slack column
+    n_x = c0 + n_o
+    bj = b[j]
+    cols: list[np.ndarray] = []
+    rhs_l: list[np.ndarray] = []
+
+    def block(n: int) -> np.ndarray:
+        m = np.zeros((n_x, n))
+        cols.append(m)
+        return m
+
+    if priced:
+        m = block(3)
+        m[:3, 0] = -bj
+        m[cd, 0] = 1.0
+        m[cd, 1] = 1.0
+        m[cd, 2] = -1.0
+        rhs_l.append(np.array([-rhs[j], 0.0, -t_max]))
+    else:
+        m = block(1)
+        m[:3, 0] = -bj
+        rhs_l.append(np.array([-(rhs[j] + t_max)]))
+    if n_o:
+        ko = np.arange(n_o)
+        sel = np.flatnonzero(box_max[others] > 0)
+        if sel.size:  # delta_m >= b_m . u - rhs_m
+            m = block(sel.size)
+            m[:3, :] = -b[others[sel]].T
+            m[c0 + sel, np.arange(sel.size)] = 1.0
+            rhs_l.append(-rhs[others[sel]])
+        m = block(n_o)
+        m[c0 + ko, ko] = 1.0
+        if priced:  # delta_m >= kappa d
+            m[cd, :] = -kap
+            rhs_l.append(np.zeros(n_o))
+        else:  # delta_m >= kappa (b_j . u - rhs_j), delta_m >= 0
+            m[:3, :] = -kap * bj[:, None]
+            rhs_l.append(np.full(n_o, -kap * rhs[j]))
+            m = block(n_o)
+            m[c0 + ko, ko] = 1.0
+            rhs_l.append(np.zeros(n_o))
+        sel = np.flatnonzero(box_max[others] > dmax)
+        if sel.size:
+            m = block(sel.size)
+            m[c0 + sel, np.arange(sel.size)] = -1.0
+            rhs_l.append(np.full(sel.size, -dmax))
+    sel = inc[box_max[inc] > dmax]
+    if sel.size:
+        m = block(sel.size)
+        m[:3, :] = -b[sel].T
+        rhs_l.append(-(rhs[sel] + dmax))
+    m = block(6)
+    m[[0, 1, 2], [0, 1, 2]] = 1.0
+    m[[0, 1, 2], [3, 4, 5]] = -1.0
+    rhs_l.append(np.concatenate([lb, -ub]))
+    cmat = np.concatenate(cols, axis=1)
+    bv = np.concatenate(rhs_l)
+    if not (np.isfinite(cmat).all() and np.isfinite(bv).all()):
+        return INFEASIBLE
+    gd = np.empty(n_x)
+    gd[:3] = 2.0
+    if priced:
+        gd[cd] = 2.0 * cost_d
+    gd[c0:] = 2.0 * l_s
+    a_vec = np.zeros(n_x)
+    if linear is not None:
+        a_vec[:3] = -np.asarray(linear, dtype=float).reshape(3)
+    try:
+        x, half = quadprog.solve_qp(np.diag(1.0 / np.sqrt(gd)), a_vec, cmat, bv, 0, True)[:2]
+    except ValueError as exc:
+        if "inconsistent" in str(exc):
+            return INFEASIBLE
+        raise
+    ui = np.clip(x[:3], lb, ub)
+    reach = b @ ui - rhs
+    d = max(float(x[cd]), 0.0) if priced else max(float(reach[j]), 0.0)
+    d = min(d, t_max)
+    row = np.maximum(np.maximum(reach, 0.0), kap * d)
+    row[others] = np.maximum(row[others], x[c0:])
+    row[j] = d
+    return BlockAnswer(float(half) + const, ui[None, :], np.minimum(row, dmax)[None, :], np.zeros(0))

@@ -34,7 +34,15 @@ import time
 
 import numpy as np
 
-from cduuf_mav.miqp.blocks import INFEASIBLE, BlockAnswer, Graph, cbf_linear_terms, interaction_graph, solve_block
+from cduuf_mav.miqp.blocks import (
+    INFEASIBLE,
+    BlockAnswer,
+    Graph,
+    cbf_linear_terms,
+    interaction_graph,
+    solve_block,
+    solve_single,
+)
 from cduuf_mav.miqp.bounds import assignment_lower_bounds
 from cduuf_mav.miqp.kbest import KBest
 from cduuf_mav.miqp.problem import Solution, TickProblem, assignment_to_alpha
@@ -72,8 +80,7 @@ class _Tick:
         lag = self.lagrange.get(i)
         ans = self.singles.get(key)
         if ans is None:
-            ans = self.singles[key] = solve_block(self.prob, (i,), (j,), _EMPTY,
-                                                  None if lag is None else lag[0][None, :])
+            ans = self.singles[key] = solve_single(self.prob, i, j, None if lag is None else lag[0])
             self.qps += 1
         return ans.value - (0.0 if lag is None else lag[1])
 
