@@ -111,6 +111,8 @@ class Controller:
         if deadline is not None and time.perf_counter() >= deadline:
             return Solution(status="timeout", message="tick deadline passed before the solve")
         try:
+            if deadline is None:  # no tick deadline: the solver's own limits (the call as before)
+                return self._backend.solve(prob, fixed_assignment=fixed)
             return self._backend.solve(prob, fixed_assignment=fixed, deadline=deadline)
         except BackendUnavailable as exc:
             nxt = registry.next_in_auto(self._backend.name) if self.config.backend == registry.AUTO else None
