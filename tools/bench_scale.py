@@ -26,7 +26,7 @@ import numpy as np
 from benchkit import spread
 from cduuf_mav.config import load_config
 from cduuf_mav.controller import Controller
-from cduuf_mav.fleet import FleetSnapshot
+from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.paths import UsvPath
 from cduuf_mav.scenario import Event, FeatureDecl, Scenario, UavDecl, UavStart, UsvDecl
 from cduuf_mav.sim import simulate
@@ -61,7 +61,9 @@ def _sinusoid(offset: float) -> UsvPath:
 def replay(sc: Scenario, cfg_over: dict, snaps: list[FleetSnapshot]) -> dict:
     cfg = load_config(overrides=cfg_over)
     ctl = Controller(cfg, sc.feature_rules, len(sc.uavs), len(sc.usvs))
-    wall, cpu, statuses = [], [], {}
+    wall: list[float] = []
+    cpu: list[float] = []
+    statuses: dict[str, int] = {}
     for snap in snaps:
         c0 = time.thread_time()
         r = ctl.tick(snap)
@@ -99,10 +101,13 @@ def main(argv: list[str] | None = None) -> int:
         sc = fleet(n, args.mission)
         new_over = {"backend": "exact", "tick_deadline_s": args.deadline}
         snaps: list[FleetSnapshot] = []
+
+        def keep(snap: FleetSnapshot, result: TickResult, into: list[FleetSnapshot] = snaps) -> None:
+            into.append(snap)
+
         t0 = time.perf_counter()
-        res = simulate(sc, load_config(overrides=new_over), seed=args.seed, progress=False,
-                       on_tick=lambda snap, result, into=snaps: into.append(snap))
-        ticks = res.trajectory.ticks
+        res = simulate(sc, load_config(overrides=new_over), seed=args.seed, progress=False, on_tick=keep)
+        ticks = res.trajectory.ticks or []
         wall = np.array([d.wall_time_s for d in ticks])
         statuses: dict[str, int] = {}
         for d in ticks:
@@ -111,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         md = summ.get("min_distance") or {}
         print(f"{n}x{n + 1}: closed loop on exact, {len(snaps)} ticks, {time.perf_counter() - t0:.1f} s wall; "
               f"min inter-UAV distance {md.get('distance_m', float('nan')):.3f} m")
-        print(line("exact + deadline, closed loop", wall, int(ticks[-1].counters.get("deadline", 0)), statuses))
+        print(line("exact + deadline, closed loop", wall, int(ticks[-1].counters.get("deadline", 0)) if ticks else 0,
+                   statuses))
         stride = max(1, int(np.ceil(len(snaps) / n_old))) if n_old else 0
         chosen = snaps[1::stride][:n_old] if n_old else []
         if chosen:
