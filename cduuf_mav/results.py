@@ -40,7 +40,9 @@ class Trajectory:
     ``usv_features[k]`` are the USV feature values the controller saw at tick k. ``ticks`` holds
     one :class:`TickDiagnostics` per tick when known (None when read from a CSV without
     ``ticks.csv``). ``uav_features`` (n_a, n_f) and ``feature_rules`` let :func:`summarize` check
-    compatibility; they are None when unknown.
+    compatibility; they are None when unknown. ``uav_accel_enu_mps2`` (T, n_a, 3) is the commanded
+    acceleration of each tick (ENU m/s^2) and ``uav_accel_limit_mps2`` (n_a,) each UAV's per-axis
+    limit xi, both None when unknown (not stored in ``trajectory.csv``).
     """
 
     t_s: np.ndarray
@@ -55,6 +57,8 @@ class Trajectory:
     ticks: list[TickDiagnostics] | None = None
     uav_features: np.ndarray | None = None
     feature_rules: tuple[FeatureRule, ...] | None = None
+    uav_accel_enu_mps2: np.ndarray | None = None
+    uav_accel_limit_mps2: np.ndarray | None = None
 
     @property
     def n_ticks(self) -> int:
@@ -116,6 +120,8 @@ class TrajectoryRecorder:
         self._eta: list[np.ndarray] = []
         self._f: list[np.ndarray] = []
         self._diag: list[TickDiagnostics | None] = []
+        self._u: list[np.ndarray | None] = []
+        self._xi: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self._t)
@@ -129,9 +135,13 @@ class TrajectoryRecorder:
         usv_position_enu_m: np.ndarray,
         usv_features: np.ndarray,
         diagnostics: TickDiagnostics | None = None,
+        accel_enu_mps2: np.ndarray | None = None,
+        accel_limit_mps2: np.ndarray | None = None,
     ) -> None:
         """One tick: UAV states (n_a, 3) ENU m and m/s, assigned USV id per UAV (None: none),
-        USV positions (n_s, 3) ENU m and feature values (n_s, n_f) as the controller saw them."""
+        USV positions (n_s, 3) ENU m and feature values (n_s, n_f) as the controller saw them;
+        optionally the commanded accelerations (n_a, 3) ENU m/s^2 and the UAVs' limits xi (n_a,)
+        m/s^2 (the last given is kept)."""
         n_a, n_s, n_f = len(self.uav_ids), len(self.usv_ids), len(self.feature_names)
         q = np.array(uav_position_enu_m, dtype=float).reshape(n_a, 3)
         p = np.array(uav_velocity_enu_mps, dtype=float).reshape(n_a, 3)
@@ -146,6 +156,9 @@ class TrajectoryRecorder:
         self._eta.append(eta)
         self._f.append(f)
         self._diag.append(diagnostics)
+        self._u.append(None if accel_enu_mps2 is None else np.array(accel_enu_mps2, dtype=float).reshape(n_a, 3))
+        if accel_limit_mps2 is not None:
+            self._xi = np.array(accel_limit_mps2, dtype=float).reshape(n_a)
 
     def record_tick(self, snap: FleetSnapshot, result: TickResult) -> None:
         """One tick from the controller's input snapshot and its output."""
@@ -159,6 +172,8 @@ class TrajectoryRecorder:
             snap.usv_position_enu_m,
             snap.usv_features,
             result.diagnostics,
+            accel_enu_mps2=result.accel_enu_mps2,
+            accel_limit_mps2=snap.uav_accel_limit_mps2,
         )
 
     def trajectory(self) -> Trajectory:
@@ -183,6 +198,8 @@ class TrajectoryRecorder:
             ticks=ticks,
             uav_features=self.uav_features,
             feature_rules=self.feature_rules,
+            uav_accel_enu_mps2=None if T == 0 or any(u is None for u in self._u) else np.stack(self._u),  # type: ignore[arg-type]
+            uav_accel_limit_mps2=self._xi,
         )
 
 

@@ -44,22 +44,31 @@ def trajectory_columns(uav_ids: Sequence[int], usv_ids: Sequence[int], feature_n
 
 
 def write_trajectory_csv(path: str | Path, traj: Trajectory) -> Path:
-    """Write ``trajectory.csv`` (one row per tick; an unassigned UAV has an empty ``_usv``)."""
+    """Write ``trajectory.csv`` (one row per tick; an unassigned UAV has an empty ``_usv``).
+
+    Built as one float matrix in column order and written row by row by ``csv`` (which writes a
+    float as its ``repr``, the shortest text that reads back to the same value)."""
     path = Path(path)
+    n_a, n_s, T = len(traj.uav_ids), len(traj.usv_ids), traj.n_ticks
+    blocks: list[np.ndarray] = [np.asarray(traj.t_s, dtype=float).reshape(T, 1)]
+    for i in range(n_a):
+        blocks += [traj.uav_position_enu_m[:, i], traj.uav_velocity_enu_mps[:, i],
+                   traj.assignment[:, i].reshape(T, 1).astype(float)]
+    for j in range(n_s):
+        blocks += [traj.usv_position_enu_m[:, j], traj.usv_features[:, j]]
+    data = np.concatenate([np.asarray(b, dtype=float).reshape(T, -1) for b in blocks], axis=1) if T else None
+    assign_cols = [1 + 7 * i + 6 for i in range(n_a)]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(trajectory_columns(traj.uav_ids, traj.usv_ids, traj.feature_names))
-        for k in range(traj.n_ticks):
-            row: list[Any] = [repr(float(traj.t_s[k]))]
-            for i in range(len(traj.uav_ids)):
-                row += [repr(float(v)) for v in traj.uav_position_enu_m[k, i]]
-                row += [repr(float(v)) for v in traj.uav_velocity_enu_mps[k, i]]
-                a = int(traj.assignment[k, i])
-                row.append(str(a) if a else "")
-            for j in range(len(traj.usv_ids)):
-                row += [repr(float(v)) for v in traj.usv_position_enu_m[k, j]]
-                row += [repr(float(v)) for v in traj.usv_features[k, j]]
-            w.writerow(row)
+        if data is None:
+            return path
+        rows: list[list[Any]] = data.tolist()
+        assign = traj.assignment.tolist()
+        for row, a in zip(rows, assign):
+            for c, v in zip(assign_cols, a):
+                row[c] = str(v) if v else ""
+        w.writerows(rows)
     return path
 
 
@@ -69,11 +78,11 @@ def write_ticks_csv(path: str | Path, ticks: Sequence[TickDiagnostics], t_s: np.
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(("t",) + _TICK_FIELDS)
-        for t, d in zip(t_s, ticks):
-            w.writerow(
-                [repr(float(t)), d.status, d.backend, repr(float(d.wall_time_s)), repr(float(d.solver_time_s)),
-                 "" if d.objective is None else repr(float(d.objective)), int(d.fallback), int(d.switched), d.message]
-            )
+        w.writerows(
+            [float(t), d.status, d.backend, float(d.wall_time_s), float(d.solver_time_s),
+             "" if d.objective is None else float(d.objective), int(d.fallback), int(d.switched), d.message]
+            for t, d in zip(np.asarray(t_s, dtype=float).tolist(), ticks)
+        )
     return path
 
 

@@ -109,8 +109,12 @@ def simulate(
             t = k * dt
             snap = scenario.snapshot(t, q, p, previous=snap)
             result = controller.tick(snap)
-            eta, _, _ = scenario.usv_states(t)  # recorded: where the USVs truly are
-            recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
+            if snap.usv_available.all():  # recorded: where the USVs truly are (the snapshot's, unless one is silent)
+                eta, feats = snap.usv_position_enu_m, snap.usv_features
+            else:
+                eta, feats = scenario.usv_states(t)[0], scenario.usv_feature_matrix(t)
+            recorder.record(t, q, p, result.assignment, eta, feats, result.diagnostics,
+                            accel_enu_mps2=result.accel_enu_mps2, accel_limit_mps2=xi)
             if on_tick is not None:
                 on_tick(snap, result)
             u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))

@@ -35,8 +35,8 @@ Pure numpy and scipy, no solver; units are those of (17a).
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from cduuf_mav.miqp.lsap import linear_sum_assignment
 from cduuf_mav.miqp.problem import TickProblem
 
 
