@@ -206,8 +206,10 @@ def write_run(
     title: str = "",
 ) -> dict[str, Path]:
     """Write a run folder: ``trajectory.csv``, ``ticks.csv`` (when diagnostics are known),
-    ``summary.json`` and, with ``figures``, the PNG figures of :mod:`cduuf_mav.plots`. Returns the
-    written paths by name."""
+    ``summary.json`` and, with ``figures``, the PNG figures of :mod:`cduuf_mav.plots` (drawn in
+    this process; ``cduuf sim`` and ``cduuf replay`` draw them in a
+    :class:`~cduuf_mav.figure_process.FigureProcess` instead). Returns the written paths by
+    name."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = {"trajectory": write_trajectory_csv(folder / TRAJECTORY_CSV, traj)}
@@ -219,5 +221,5 @@ def write_run(
     if figures and traj.n_ticks:
         from cduuf_mav.plots import write_figures
 
-        out.update(write_figures(folder, traj, d_min_m=d_min_m, title=title))
+        out.update(write_figures(folder, traj, d_min_m=d_min_m, title=title, summary=summary))
     return out

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 
 def test_lsap_gives_scipys_answers_on_random_and_infeasible_matrices():
@@ -20,11 +21,9 @@ def test_lsap_gives_scipys_answers_on_random_and_infeasible_matrices():
         try:
             want = reference(cost)
         except ValueError:
-            try:
+            with pytest.raises(ValueError):
                 linear_sum_assignment(cost)
-            except ValueError:
-                continue
-            raise AssertionError("lsap accepted a matrix scipy calls infeasible")
+            continue
         got = linear_sum_assignment(cost)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 

@@ -57,7 +57,7 @@ def _env(checkout: Path | None) -> dict[str, str] | None:
 def _run(cmd: list[str], cwd: Path, checkout: Path | None = None) -> float:
     """Wall seconds of one run of ``cmd`` (raises when it exits non-zero)."""
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=600,
+    p = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600,
                        env=_env(checkout))
     wall = time.perf_counter() - t0
     if p.returncode != 0:

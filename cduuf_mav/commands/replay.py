@@ -193,13 +193,27 @@ def _main(args: argparse.Namespace, interrupted: StopRequest) -> int:
         return _live(args, interrupted)
     if args.make_mapping is not None:
         return _make_mapping(args)
+    speed = None if args.as_fast_as_possible else args.speed
+    started: list[bool] = []
+    figs = None
+    if not args.no_figures:  # started now: it loads matplotlib while the replay runs
+        from cduuf_mav.figure_process import FigureProcess
+
+        figs = FigureProcess()
+    try:
+        return _replay(args, interrupted, speed, started, figs)
+    finally:
+        if figs is not None:
+            figs.close()
+
+
+def _replay(args: argparse.Namespace, interrupted: StopRequest, speed: float | None, started: list[bool],
+            figs: Any) -> int:
+    """The replay itself (``figs``: the figure process, or None without figures)."""
     from cduuf_mav.config import ConfigError
     from cduuf_mav.recording.manifest import RecordingError
     from cduuf_mav.replay.run import run_replay, write_outputs
     from cduuf_mav.replay.tlog_source import MappingError
-
-    speed = None if args.as_fast_as_possible else args.speed
-    started: list[bool] = []
 
     def stop_polled() -> bool:
         """The replay's stop poll (before every tick): says once on stderr that ticking began."""
@@ -227,7 +241,7 @@ def _main(args: argparse.Namespace, interrupted: StopRequest) -> int:
     src = Path(args.recording).resolve()
     name = src.parent.name if src.name == "recording" else src.stem
     out = args.out if args.out is not None else Path("runs") / f"replay-{name}"
-    paths = write_outputs(run, out, figures=not args.no_figures)
+    paths = write_outputs(run, out, figures=not args.no_figures, figure_process=figs)
     sp = s["setpoint_diff_mps2"]
     print(f"replayed {s['ticks']} ticks ({s['recorded_duration_s']:.1f} s recorded) of {run.source} on {s['backend']}"
           f" in {s['wall_time_s']:.2f} s ({s['ticks_per_s'] or 0:.0f} ticks/s, {s['real_time_factor'] or 0:.1f}x real time)"
@@ -242,9 +256,15 @@ def _main(args: argparse.Namespace, interrupted: StopRequest) -> int:
               f"{s['setpoint_tol_mps2']:g} m/s^2 (diff median {sp['median']:.3g}, p95 {sp['p95']:.3g}, max {sp['max']:.3g})")
     else:
         print("setpoints: nothing recorded to compare with")
+    if figs is not None and figs.submitted:
+        sys.stdout.flush()
+        done = figs.wait("cduuf replay", stop=interrupted.is_set)
+        paths.update(done.paths)
+        for note in done.notes():
+            print(f"cduuf replay: {note}", file=sys.stderr)
     print(f"decisions {'IDENTICAL' if s['identical'] else 'differ'}; wrote {out}/: "
           + ", ".join(sorted(p.name for p in paths.values())))
-    if s["interrupted"]:
+    if s["interrupted"] or interrupted.is_set():
         return 130
     if run.damaged:
         return 3

@@ -7,6 +7,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from cduuf_mav.commands.common import parse_set
 from cduuf_mav.commands.options import add_mission_time, add_scenario
@@ -64,10 +65,7 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     import msgspec
 
     from cduuf_mav.config import ConfigError, load_config
-    from cduuf_mav.results import format_summary
-    from cduuf_mav.run_folder import write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
-    from cduuf_mav.sim import simulate
 
     try:
         scenario = load_scenario(args.scenario)
@@ -84,6 +82,25 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     if problem:
         print(f"cduuf sim: cannot write the run folder {out}: {problem}", file=sys.stderr)
         return 2
+
+    figs = None
+    if not args.no_figures:  # started now: it loads matplotlib while the simulation runs
+        from cduuf_mav.figure_process import FigureProcess
+
+        figs = FigureProcess()
+    try:
+        return _fly(args, stop, scenario, config, seed, out, figs)
+    finally:
+        if figs is not None:
+            figs.close()
+
+
+def _fly(args: argparse.Namespace, stop: StopRequest, scenario: Any, config: Any, seed: int, out: Path,
+         figs: Any) -> int:
+    """The run itself, after the inputs were checked; ``figs``: the figure process or None."""
+    from cduuf_mav.results import format_summary
+    from cduuf_mav.run_folder import write_run
+    from cduuf_mav.sim import simulate
 
     recording = None
     if args.record is not None:
@@ -112,14 +129,21 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
         if recording is not None:
             recording.close()
     summary = res.summary()
+    title = f"{scenario.name} seed {seed}"
+    if figs is not None:
+        figs.submit(out, res.trajectory, config.d_min_m, title, summary)
     try:
-        paths = write_run(out, res.trajectory, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
-                          title=f"{scenario.name} seed {seed}")
+        paths = write_run(out, res.trajectory, summary, figures=False, d_min_m=config.d_min_m, title=title)
     except OSError as exc:
         print(f"cduuf sim: cannot write the run folder {out}: {exc}", file=sys.stderr)
         return 1
     print(f"scenario {scenario.name}  seed {seed}  profile {config.profile}  cbf {config.cbf_enabled}"
           f"  dt {config.dt_s} s  wall {res.wall_time_s:.1f} s")
-    print(format_summary(summary))
+    print(format_summary(summary), flush=True)
+    if figs is not None:
+        done = figs.wait("cduuf sim", stop=stop.is_set)
+        paths.update(done.paths)
+        for note in done.notes():
+            print(f"cduuf sim: {note}", file=sys.stderr)
     print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
-    return 0
+    return 130 if stop.is_set() else 0

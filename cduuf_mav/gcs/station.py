@@ -235,7 +235,11 @@ class GroundStation:
 
     def _warm_up(self) -> None:
         """One tick on the scenario's USV states at t = 0 and the UAVs' current states, so the
-        first real tick does not pay for building the model. Its result is discarded."""
+        first real tick does not pay for building the model. Its result is discarded. Also
+        imports what the fallback and switch-check QPs need (``scipy.sparse``, imported lazily by
+        the solvers so that ``cduuf sim`` and ``cduuf replay`` start fast), so the first
+        fallback tick does not pay for it either."""
+        import scipy.sparse  # noqa: F401
         q = np.zeros((self.n_uav, 3))
         for k, ln in enumerate(self.links):
             smp = ln.latest_sample()

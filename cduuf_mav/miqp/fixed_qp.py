@@ -18,7 +18,6 @@ import time
 
 import clarabel
 import numpy as np
-import scipy.sparse as sp
 
 from cduuf_mav.miqp.problem import Solution, TickProblem, assignment_to_alpha
 from cduuf_mav.miqp.rows import Rows
@@ -54,6 +53,8 @@ def solve_rows_qp(rows: Rows) -> tuple[np.ndarray | None, str]:
     """Clarabel on a continuous ``Rows`` (no alpha columns): (x clipped to the bounds, or None;
     Clarabel's status)."""
     assert rows.index.alpha is None, "a fixed-assignment form (Rows.fixed)"
+    import scipy.sparse as sp  # here, not at import: 0.25 s of start-up for a rare path
+
     n = rows.n
     row, col, val, rhs, equal = rows.coo()
     fixed = rows.ub - rows.lb <= 1e-12

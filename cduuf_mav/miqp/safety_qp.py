@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import clarabel
 import numpy as np
-import scipy.sparse as sp
 
 from cduuf_mav.miqp.problem import TickProblem
 
@@ -62,6 +61,8 @@ def _solve(p_diag: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray):
     """min 1/2 x^T diag(p_diag) x + q^T x  s.t.  a x <= b, via Clarabel; (status, x)."""
     n = len(q)
     settings = clarabel.DefaultSettings()
+    import scipy.sparse as sp  # here, not at import: 0.25 s of start-up for a rare path
+
     settings.verbose = False
     settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = TOL
     settings.tol_infeas_abs = settings.tol_infeas_rel = 1e-10

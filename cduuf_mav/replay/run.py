@@ -9,7 +9,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from cduuf_mav.replay.engine import (
 )
 
 REPLAY_TICKS_CSV = "replay_ticks.csv"
+
+if TYPE_CHECKING:
+    from cduuf_mav.figure_process import FigureProcess
 
 
 @dataclass
@@ -135,37 +138,88 @@ def write_replay_ticks_csv(path: str | Path, report: ReplayReport) -> Path:
 REPLAY_PNG = "replay_diff.png"
 
 
-def plot_replay_diff(report: ReplayReport, path: str | Path, title: str = "") -> Path:
-    """Replayed against recorded over time: the max setpoint difference (m/s^2, log scale, the
-    tolerance dashed) and the number of UAVs whose assigned USV differs, per tick."""
+def replay_diff_data(report: ReplayReport) -> dict[str, Any]:
+    """What ``replay_diff.png`` shows, as plain arrays (picklable for the figure process): per
+    compared tick ``t_s``, the max setpoint difference ``diff_mps2`` (m/s^2, NaN when nothing was
+    recorded) and ``n_differ`` (UAVs assigned differently, NaN when unknown), and ``tol_mps2``."""
+    c = report.comparisons
+    return {
+        "t_s": np.array([x.t_s for x in c], dtype=float),
+        "diff_mps2": np.array([x.setpoint_diff_mps2 for x in c], dtype=float),
+        "n_differ": np.array([np.nan if x.recorded_assignment is None else
+                              sum(1 for a, b in zip(x.recorded_assignment, x.replayed_assignment) if a != b)
+                              for x in c], dtype=float),
+        "tol_mps2": float(report.setpoint_tol_mps2),
+    }
+
+
+def plot_replay_diff_data(path: str | Path, t_s: np.ndarray, diff_mps2: np.ndarray, n_differ: np.ndarray,
+                          tol_mps2: float, title: str = "") -> Path:
+    """``replay_diff.png`` from :func:`replay_diff_data`. When nothing differs (every setpoint
+    within the tolerance, every assignment the same) it is one panel saying so with the counts,
+    not an empty log plot; otherwise the max setpoint difference per tick (m/s^2, log; the
+    tolerance dashed; ticks above it red) over the number of UAVs assigned differently."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.array([c.t_s for c in report.comparisons])
-    d = np.array([c.setpoint_diff_mps2 for c in report.comparisons])
-    nd = np.array([np.nan if c.recorded_assignment is None else
-                   sum(1 for a, b in zip(c.recorded_assignment, c.replayed_assignment) if a != b)
-                   for c in report.comparisons], dtype=float)
+    finite = np.isfinite(diff_mps2)
+    above = finite & (diff_mps2 > tol_mps2)
+    known = np.isfinite(n_differ)
+    differ = known & (n_differ > 0)
+    title = title or "replay against recording"
+    path = Path(path)
+    if not above.any() and not differ.any():
+        fig, ax = plt.subplots(figsize=(8, 2.6))
+        ax.axis("off")
+        if finite.any() or known.any():
+            head = "no differences: the replay reproduced every recorded decision"
+            body = (f"{int(finite.sum())} setpoints compared, max difference "
+                    f"{float(np.max(diff_mps2[finite])) if finite.any() else 0.0:.3g} m/s^2 (tolerance {tol_mps2:g}); "
+                    f"{int(known.sum())} assignments compared, 0 differ")
+        else:
+            head = "nothing to compare: the recording holds no decisions"
+            body = f"{len(t_s)} ticks replayed"
+        ax.text(0.5, 0.62, head, ha="center", va="center", fontsize=13, color="#009E73", weight="bold")
+        ax.text(0.5, 0.3, body, ha="center", va="center", fontsize=9)
+        fig.suptitle(title, fontsize=10)
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return path
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
-    ax1.semilogy(t, np.where(d > 0, d, np.nan), ".", ms=2)
-    ax1.axhline(report.setpoint_tol_mps2, ls="--", c="k", lw=0.8)
+    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.1, top=0.9, hspace=0.12)
+    pos = finite & (diff_mps2 > 0)
+    if pos.any():
+        ax1.semilogy(t_s[pos & ~above], diff_mps2[pos & ~above], ".", ms=2, color="0.5", label="within tolerance")
+        ax1.semilogy(t_s[above], diff_mps2[above], ".", ms=4, color="red", label=f"above ({int(above.sum())} ticks)")
+        ax1.axhline(tol_mps2, ls="--", c="k", lw=0.8, label=f"tolerance {tol_mps2:g}")
+        ax1.legend(fontsize=7, loc="upper right")
+    else:
+        ax1.text(0.5, 0.5, "every setpoint identical", ha="center", va="center", transform=ax1.transAxes)
     ax1.set_ylabel("max |setpoint diff| m/s^2")
-    ax2.step(t, nd, where="post")
+    ax2.step(t_s, np.where(known, n_differ, 0), where="post", color="#D55E00")
     ax2.set_ylabel("UAVs assigned differently")
     ax2.set_xlabel("t s")
-    fig.suptitle(title or "replay against recording")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
+    ax2.set_ylim(bottom=0)
+    fig.suptitle(f"{title}: {int(differ.sum())} ticks assign differently, {int(above.sum())} setpoints differ", fontsize=10)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
 
-def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict[str, Path]:
+def plot_replay_diff(report: ReplayReport, path: str | Path, title: str = "") -> Path:
+    """Replayed against recorded over time (:func:`plot_replay_diff_data` of the report)."""
+    return plot_replay_diff_data(path, **replay_diff_data(report), title=title)
+
+
+def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True,
+                  figure_process: FigureProcess | None = None) -> dict[str, Path]:
     """The run folder of ``cduuf sim`` (trajectory.csv, ticks.csv, summary.json, figures) for the
-    replayed decisions on the recorded states, plus ``replay_ticks.csv``."""
+    replayed decisions on the recorded states, plus ``replay_ticks.csv`` and ``replay_diff.png``.
+    With ``figure_process`` the figures are handed to it (submitted before the CSV files are
+    written; the caller waits for them) and not drawn here."""
+    from cduuf_mav.figure_process import ExtraFigure
     from cduuf_mav.results import TrajectoryRecorder, summarize
     from cduuf_mav.run_folder import write_run
 
@@ -173,6 +227,10 @@ def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
+    src = Path(run.source)
+    extras = [ExtraFigure("replay_diff", "cduuf_mav.replay.run:plot_replay_diff_data",
+                          {**replay_diff_data(rep), "title": f"replay of {src.parent.name}/{src.name}"})] \
+        if figures and rep.comparisons else []
     if rep.snapshots:
         s0 = rep.snapshots[0]
         tr = TrajectoryRecorder(s0.uav_ids, s0.usv_ids, [r.name for r in run.feature_rules], run.uav_features,
@@ -182,9 +240,13 @@ def write_outputs(run: ReplayRun, out: str | Path, figures: bool = True) -> dict
         traj = tr.trajectory()
         d_min = float(getattr(run.config, "d_min_m", 1.0))
         summary = {**summarize(traj, d_min_m=d_min), "replay": run.summary()}
-        paths.update(write_run(out, traj, summary, figures=figures, d_min_m=d_min, title=f"replay {Path(run.source).name}"))
+        title = f"replay {src.name}"
+        if figure_process is not None and figures:
+            figure_process.submit(out, traj, d_min, title, summary, extras)
+            extras = []
+        paths.update(write_run(out, traj, summary, figures=figures and figure_process is None, d_min_m=d_min,
+                               title=title))
     paths["replay_ticks"] = write_replay_ticks_csv(out / REPLAY_TICKS_CSV, rep)
-    if figures and rep.comparisons:
-        src = Path(run.source)
-        paths["replay_diff"] = plot_replay_diff(rep, out / REPLAY_PNG, f"replay of {src.parent.name}/{src.name}")
+    for ex in extras:  # drawn here: no figure process, or no snapshots to hand it
+        paths[ex.name] = plot_replay_diff_data(out / REPLAY_PNG, **ex.kwargs)
     return paths
