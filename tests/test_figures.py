@@ -11,8 +11,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from builders import hand_made_trajectory
 
+from builders import hand_made_trajectory
 from cduuf_mav import plots
 from cduuf_mav.figure_process import FigureProcess, draw_in_process
 from cduuf_mav.results import summarize
