@@ -27,6 +27,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import IO, Any
 
@@ -75,6 +76,10 @@ def _job(folder: Path, traj: Trajectory, d_min_m: float, title: str, summary: di
             "extras": extras}
 
 
+def _extra_call(func: Callable[..., Path | None], path: Path, kwargs: dict[str, Any]) -> Callable[[], Path | None]:
+    return lambda: func(path, **kwargs)
+
+
 def draw_job(job: dict[str, Any], report: Callable[[str], None]) -> None:
     """Draw one job's figures, reporting each as a protocol line (see the module docstring)."""
     from cduuf_mav.plots import figure_plan
@@ -89,8 +94,8 @@ def draw_job(job: dict[str, Any], report: Callable[[str], None]) -> None:
     todo: list[tuple[str, Callable[[], Path | None]]] = list(jobs)
     for ex in extras:
         mod, fn = ex.function.split(":")
-        func = getattr(importlib.import_module(mod), fn)
-        todo.append((ex.name, lambda func=func, ex=ex: func(folder / f"{ex.name}.png", **ex.kwargs)))
+        todo.append((ex.name, _extra_call(getattr(importlib.import_module(mod), fn), folder / f"{ex.name}.png",
+                                          ex.kwargs)))
     for name, draw in todo:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -228,6 +233,9 @@ class FigureProcess:
         self._reader = threading.Thread(target=self._read, name="cduuf-figure-reader", daemon=True)
         self._reader.start()
 
+    def _has_news(self, seen: int) -> bool:
+        return len(self._lines) > seen or self._eof
+
     def _read(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None
         for line in self.proc.stdout:
@@ -250,8 +258,7 @@ class FigureProcess:
         if self.proc is None or self.proc.stdin is None:
             return
         try:
-            pickle.dump(self._job, self.proc.stdin.buffer if hasattr(self.proc.stdin, "buffer") else self.proc.stdin,
-                        protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump(self._job, self.proc.stdin.buffer, protocol=pickle.HIGHEST_PROTOCOL)  # type: ignore[attr-defined]
             self.proc.stdin.close()
         except (OSError, ValueError) as exc:  # the child is gone: wait() draws here
             self.start_error = f"could not hand over the job: {exc}"
@@ -271,7 +278,7 @@ class FigureProcess:
         deadline = time.monotonic() + WAIT_LIMIT_S
         while self.proc is not None and self.start_error is None:
             with self._cond:
-                self._cond.wait_for(lambda n=seen: len(self._lines) > n or self._eof, timeout=0.1)
+                self._cond.wait_for(partial(self._has_news, seen), timeout=0.1)
                 new = self._lines[seen:]
                 seen = len(self._lines)
                 eof = self._eof

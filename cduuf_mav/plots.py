@@ -489,17 +489,17 @@ def plot_summary(traj: Trajectory, path: Path, figures: dict[str, Path], d_min_m
         if p is not None and Path(p).is_file():
             cells[name] = Image.open(p).convert("RGB")
     rows = [row for row in SUMMARY_LAYOUT if any(n in cells for n in row if n is not None and n != "key_numbers")]
-    col_w = [max([cells[r[c]].width for r in rows if r[c] in cells] or [0]) for c in range(2)]
-    heights = [max(cells[n].height for n in row if n in cells) for row in rows]
+    col_w = [max([cells[n].width for r in rows if (n := r[c]) is not None and n in cells] or [0]) for c in range(2)]
+    heights = [max(cells[n].height for n in row if n is not None and n in cells) for row in rows]
     head = Image.open(title_buf).convert("RGB")
     page = Image.new("RGB", (max(sum(col_w), head.width), head.height + sum(heights)), "white")
     page.paste(head, ((page.width - head.width) // 2, 0))
     y = head.height
     for row, h in zip(rows, heights):
         x = 0
-        for c, name in enumerate(row):
-            if name in cells:
-                im = cells[name]
+        for c, cell in enumerate(row):
+            if cell is not None and cell in cells:
+                im = cells[cell]
                 page.paste(im, (x + (col_w[c] - im.width) // 2, y))
             x += col_w[c]
         y += h

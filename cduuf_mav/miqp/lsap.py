@@ -42,7 +42,7 @@ def _load() -> Callable[..., Any]:
     except Exception:  # noqa: BLE001 - any failure: the ordinary (slower) import
         from scipy.optimize import linear_sum_assignment as fallback
 
-        return fallback  # type: ignore[no-any-return]
+        return fallback
 
 
 linear_sum_assignment: Callable[..., Any] = _load()
