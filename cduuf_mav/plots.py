@@ -134,14 +134,17 @@ def _events_or_landings(traj: Trajectory, summary: dict[str, Any] | None) -> lis
     return sorted(ev, key=lambda e: e.t_s)
 
 
-def _mark_feature_events(ax: Axes, events: Sequence[Event]) -> Line2D | None:
-    """Vertical dotted lines at USV feature changes; returns a legend handle (or None)."""
+def _mark_feature_events(ax: Axes, events: Sequence[Event], t_s: np.ndarray | None = None) -> Line2D | None:
+    """Vertical dotted lines at USV feature changes, labelled (to the left of the line in the
+    last third of ``t_s``'s span, so the label stays inside); returns a legend handle (or None)."""
     h = None
+    t0, t1 = (float(t_s[0]), float(t_s[-1])) if t_s is not None and len(t_s) else (0.0, 0.0)
     for e in events:
         if e.kind == "feature":
             h = ax.axvline(e.t_s, color="0.2", ls=":", lw=1.2)
-            ax.annotate(e.label, (e.t_s, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -10),
-                        textcoords="offset points", fontsize=7, color="0.2")
+            left = t1 > t0 and e.t_s > t0 + 0.66 * (t1 - t0)
+            ax.annotate(e.label, (e.t_s, 1.0), xycoords=("data", "axes fraction"), xytext=(-3 if left else 3, -10),
+                        textcoords="offset points", fontsize=7, color="0.2", ha="right" if left else "left")
     if h is not None:
         h.set_label("USV feature change")
     return h
@@ -198,7 +201,7 @@ def draw_landing_errors(ax: Axes, traj: Trajectory, title: str = "", threshold_m
     if landed:
         extra.append(Line2D([], [], ls="none", marker="o", mfc="w", mec="k",
                             label="touchdown" if landed[0].kind == "touchdown" else "landed"))
-    h = _mark_feature_events(ax, events)
+    h = _mark_feature_events(ax, events, traj.t_s)
     if h is not None:
         extra.append(h)
     ax.set_xlabel("t (s)")
@@ -274,7 +277,7 @@ def draw_assignment_timeline(ax: Axes, traj: Trajectory, title: str = "", events
         ax.plot(e.t_s, rows[e.uav], "v", color="k", ms=7, mec="w")  # type: ignore[index]
     if downs:
         handles.append(Line2D([], [], ls="none", marker="v", color="k", label=downs[0].kind))
-    h = _mark_feature_events(ax, events)
+    h = _mark_feature_events(ax, events, traj.t_s)
     if h is not None:
         handles.append(h)
     switches = int(np.any(A[1:] != A[:-1], axis=1).sum()) if traj.n_ticks > 1 else 0

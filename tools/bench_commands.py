@@ -1,7 +1,9 @@
 """End-to-end wall time of the commands users type (a benchmark, not a test).
 
 Each case is a whole fresh process, timed from start to exit, repeated ``--runs`` times; it
-prints min / median / max per case (wall s) and the share of real time the command achieved.
+prints min / median / max per case (wall s), the median CPU time (user + system of the command
+and the processes it waited for: less sensitive to other jobs than wall time) and the share of
+real time the command achieved.
 
     python tools/bench_commands.py [--runs 5] [--cases sim,sim-figures,replay,replay-figures,import]
                                    [--recording DIR] [--importtime] [--checkout DIR --checkout DIR2]
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -54,15 +57,22 @@ def _env(checkout: Path | None) -> dict[str, str] | None:
     return {**os.environ, "PYTHONPATH": str(checkout.resolve())}
 
 
-def _run(cmd: list[str], cwd: Path, checkout: Path | None = None) -> float:
-    """Wall seconds of one run of ``cmd`` (raises when it exits non-zero)."""
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _run(cmd: list[str], cwd: Path, checkout: Path | None = None) -> tuple[float, float]:
+    """Wall seconds and CPU seconds (user + system, the command and the processes it waited
+    for, such as the figure process) of one run of ``cmd`` (raises when it exits non-zero)."""
+    cpu0 = _children_cpu_s()
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600,
                        env=_env(checkout))
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
-    return wall
+    return wall, _children_cpu_s() - cpu0
 
 
 def _make_recording(folder: Path, cwd: Path, checkout: Path | None = None) -> Path:
@@ -133,19 +143,25 @@ def main(argv: list[str] | None = None) -> int:
         for n, c in enumerate(checkouts):
             if c is not None:
                 print(f"checkout {n + 1}: {c}")
-        print(f"{'case':<16} {'co':>2} {'min s':>7} {'median s':>9} {'max s':>7}  {'x real time':>11}  command", flush=True)
+        print(f"{'case':<16} {'co':>2} {'min s':>7} {'median s':>9} {'max s':>7} {'cpu s':>6}  {'x real time':>11}  "
+              "command", flush=True)
         for case in cases:
             cmd, mission_s = cmds[case]
             walls: list[list[float]] = [[] for _ in checkouts]
+            cpus: list[list[float]] = [[] for _ in checkouts]
             for _ in range(args.runs):
                 for n, c in enumerate(checkouts):
-                    walls[n].append(_run(cmd, work, c))
+                    wall, cpu = _run(cmd, work, c)
+                    walls[n].append(wall)
+                    cpus[n].append(cpu)
             shown = " ".join(Path(x).name if x == sys.executable else x for x in cmd).replace(str(work), "TMP")
             meds = [statistics.median(w) for w in walls]
+            cpu_meds = [statistics.median(c) for c in cpus]
             for n, w in enumerate(walls):
                 rt = f"{mission_s / meds[n]:.1f}x" if mission_s else "-"
-                ratio = f"  ({meds[0] / meds[n]:.2f}x faster than checkout 1)" if n else ""
-                print(f"{case:<16} {n + 1:>2} {min(w):7.2f} {meds[n]:9.2f} {max(w):7.2f}  {rt:>11}  "
+                ratio = (f"  (checkout 1 / this: wall {meds[0] / meds[n]:.2f}x, cpu {cpu_meds[0] / cpu_meds[n]:.2f}x)"
+                         if n else "")
+                print(f"{case:<16} {n + 1:>2} {min(w):7.2f} {meds[n]:9.2f} {max(w):7.2f} {cpu_meds[n]:6.2f}  {rt:>11}  "
                       f"{shown[:90] if not n else ''}{ratio}", flush=True)
         if args.importtime:
             for n, c in enumerate(checkouts):
