@@ -96,7 +96,8 @@ class Scenario(_S, frozen=True):
 
     def uav_feature_matrix(self) -> np.ndarray:
         """(n_a, n_f) UAV feature values in feature order."""
-        return np.array([[u.features[n] for n in self.feature_names] for u in self.uavs], dtype=float)
+        names = self.feature_names
+        return np.array([[u.features[n] for n in names] for u in self.uavs], dtype=float)
 
     def uav_accel_limits(self) -> np.ndarray:
         """(n_a,) per-axis acceleration limits xi (m/s^2)."""
@@ -104,11 +105,12 @@ class Scenario(_S, frozen=True):
 
     def usv_feature_matrix(self, t_s: float = 0.0) -> np.ndarray:
         """(n_s, n_f) USV feature values in force at ``t_s`` (events applied, in time order)."""
-        f = np.array([[s.features[n] for n in self.feature_names] for s in self.usvs], dtype=float)
+        names = self.feature_names
+        f = np.array([[s.features[n] for n in names] for s in self.usvs], dtype=float)
         for ev in sorted(self.events, key=lambda e: e.t_s):
             if ev.kind == "set_features" and ev.t_s <= t_s:
                 for n, v in ev.features.items():
-                    f[ev.usv - 1, self.feature_names.index(n)] = v
+                    f[ev.usv - 1, names.index(n)] = v
         return f
 
     def usv_silent(self, t_s: float) -> np.ndarray:

@@ -107,7 +107,7 @@ def simulate(
     try:
         for k in range(n_steps + 1):
             t = k * dt
-            snap = scenario.snapshot(t, q, p, previous=snap)
+            snap = scenario.snapshot(t, q, p, previous=snap, uav_features=uav_features, uav_accel_limit_mps2=xi)
             result = controller.tick(snap)
             if snap.usv_available.all():  # recorded: where the USVs truly are (the snapshot's, unless one is silent)
                 eta, feats = snap.usv_position_enu_m, snap.usv_features

@@ -210,3 +210,32 @@ def test_a_recording_without_margins_reads_as_zero_margins() -> None:
     d = snapshot_to_dict(_snap(np.random.default_rng(2), 0.5), 0)
     del d["uav_margin_m"]  # written before the field existed
     assert np.array_equal(snapshot_from_dict(d).uav_margin_m, np.zeros(3))
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_read_mcap_sees_what_the_mcap_library_sees(tmp_path: Path, compression: str) -> None:
+    """read_mcap scans chunks itself (struct, not one object per record): every message the mcap
+    library's own reader yields is counted under the same topic, at the same log time."""
+    from cduuf_mav.recording.mcap_log import TOPIC_NOTE, McapLogWriter
+
+    rng = np.random.default_rng(5)
+    path = tmp_path / f"{compression}.mcap"
+    log = McapLogWriter(path, chunk_size=4096, compression=compression)
+    snaps = [_snap(rng, 0.02 * k) for k in range(60)]
+    for k, s in enumerate(snaps):
+        t_ns = int((T0 + s.t_s) * 1e9)
+        log.write(TOPIC_SNAPSHOT, "cduuf.FleetSnapshot", snapshot_to_dict(s, k), t_ns)
+        log.write(TOPIC_TICK, "cduuf.TickResult", result_to_dict(_result(rng), k, s.t_s, s.uav_ids), t_ns)
+        if k % 10 == 0:
+            log.write(TOPIC_NOTE, "cduuf.Note", {"text": f"note {k}"}, t_ns)
+    log.close()
+    res = read_mcap(path)
+    with open(path, "rb") as fh:
+        want: dict[str, int] = {}
+        for _, channel, _message in make_reader(fh).iter_messages():
+            want[channel.topic] = want.get(channel.topic, 0) + 1
+    assert res.error is None and res.bad_messages == 0
+    assert res.topics == want and res.messages == sum(want.values())
+    assert [t.tick for t in res.ticks] == list(range(60))
+    assert all(np.array_equal(t.snapshot.uav_position_enu_m, s.uav_position_enu_m) for t, s in zip(res.ticks, snaps))
+    assert res.ticks[7].log_time_ns == int((T0 + 0.14) * 1e9)

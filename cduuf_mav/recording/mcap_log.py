@@ -19,15 +19,17 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Mapping, Sequence
+import struct
+import zlib
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import msgspec
 import numpy as np
-from mcap.records import Attachment, Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
@@ -392,6 +394,57 @@ class McapReadResult:
         return self.error is not None
 
 
+_OP_CHANNEL = 0x04
+_OP_MESSAGE = 0x05
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time (then the data)
+
+
+def _chunk_data(chunk: Chunk, validate_crc: bool) -> bytes:
+    """A chunk's records, decompressed and CRC-checked as the mcap library does."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data: bytes = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame  # type: ignore[import-untyped]
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        raise ValueError(f"unsupported MCAP chunk compression {chunk.compression!r}")
+    if validate_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
+    return data
+
+
+def _chunk_records(chunk: Chunk, validate_crc: bool = True) -> Iterator[tuple[int, int, Any, bytes]]:
+    """A chunk's channels ``(_OP_CHANNEL, id, topic, b"")`` and messages ``(_OP_MESSAGE,
+    channel id, log time ns, data)``, read with ``struct``: the mcap library's own chunk reader
+    builds an object per record, which was most of ``cduuf replay``'s reading time."""
+    data = _chunk_data(chunk, validate_crc)
+    pos, n = 0, len(data)
+    while pos < n:
+        if pos + 9 > n:
+            raise ValueError(f"MCAP chunk record header cut short at byte {pos} of {n}")
+        op = data[pos]
+        body = pos + 9
+        end = body + _U64.unpack_from(data, pos + 1)[0]
+        if end > n:
+            raise ValueError(f"MCAP chunk record cut short at byte {pos} of {n}")
+        if op == _OP_MESSAGE:
+            cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(data, body)
+            yield _OP_MESSAGE, cid, log_time, data[body + _MESSAGE_HEAD.size:end]
+        elif op == _OP_CHANNEL:
+            cid = _U16.unpack_from(data, body)[0]
+            tlen = _U32.unpack_from(data, body + 4)[0]
+            yield _OP_CHANNEL, cid, data[body + 8:body + 8 + tlen].decode(), b""
+        pos = end
+
+
 def read_mcap(path: str | Path, *, with_usv: bool = True) -> McapReadResult:
     """Read a recording's MCAP sequentially (no index needed), tolerating a file cut short or
     corrupt: everything before the damage is returned and ``error`` says what happened.
@@ -408,28 +461,38 @@ def read_mcap(path: str | Path, *, with_usv: bool = True) -> McapReadResult:
     results: dict[int, TickResult] = {}
     dec = msgspec.json.Decoder()
     saw_footer = False
+
+    def message(channel_id: int, log_time: int, data: bytes) -> None:
+        topic = channels.get(channel_id, "?")
+        res.messages += 1
+        res.topics[topic] = res.topics.get(topic, 0) + 1
+        try:
+            if topic == TOPIC_SNAPSHOT:
+                d = dec.decode(data)
+                snaps[int(d["tick"])] = (log_time, snapshot_from_dict(d))
+            elif topic == TOPIC_TICK:
+                d = dec.decode(data)
+                results[int(d["tick"])] = result_from_dict(d)
+            elif with_usv and topic.startswith("/cduuf/usv/"):
+                res.usv_samples.append((log_time, dec.decode(data)))
+            elif topic == TOPIC_NOTE:
+                res.notes.append((log_time, dec.decode(data)))
+        except (msgspec.DecodeError, KeyError, TypeError, ValueError, IndexError):
+            res.bad_messages += 1
+
     try:
-        reader = StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=False, validate_crcs=True)
+        reader = StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=True, validate_crcs=True)
         for rec in reader.records:
-            if isinstance(rec, Channel):
+            if isinstance(rec, Chunk):
+                for op, cid, value, data in _chunk_records(rec):
+                    if op == _OP_CHANNEL:
+                        channels[cid] = value
+                    else:
+                        message(cid, value, data)
+            elif isinstance(rec, Channel):
                 channels[rec.id] = rec.topic
             elif isinstance(rec, Message):
-                topic = channels.get(rec.channel_id, "?")
-                res.messages += 1
-                res.topics[topic] = res.topics.get(topic, 0) + 1
-                try:
-                    if topic == TOPIC_SNAPSHOT:
-                        d = dec.decode(rec.data)
-                        snaps[int(d["tick"])] = (rec.log_time, snapshot_from_dict(d))
-                    elif topic == TOPIC_TICK:
-                        d = dec.decode(rec.data)
-                        results[int(d["tick"])] = result_from_dict(d)
-                    elif with_usv and topic.startswith("/cduuf/usv/"):
-                        res.usv_samples.append((rec.log_time, dec.decode(rec.data)))
-                    elif topic == TOPIC_NOTE:
-                        res.notes.append((rec.log_time, dec.decode(rec.data)))
-                except (msgspec.DecodeError, KeyError, TypeError, ValueError, IndexError):
-                    res.bad_messages += 1
+                message(rec.channel_id, rec.log_time, rec.data)
             elif isinstance(rec, Metadata):
                 res.metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Attachment):
