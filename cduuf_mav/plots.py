@@ -285,7 +285,7 @@ def draw_assignment_timeline(ax: Axes, traj: Trajectory, title: str = "", events
     switches = int(np.any(A[1:] != A[:-1], axis=1).sum()) if traj.n_ticks > 1 else 0
     ax.set_yticks(range(n_a), [f"UAV{u}" for u in traj.uav_ids])
     ax.set_ylim(n_a + 0.3, -0.5)  # a strip below the last UAV for the legend
-    ax.set_xlim(float(t[0]), float(t[-1]) + dt)
+    ax.set_xlim(float(t[0]), float(t[-1]) + (dt if dt > 0 else 1.0))  # one tick: a 1 s wide axis
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3, axis="x")
     ax.legend(handles=handles, fontsize=7, loc="lower center", ncol=min(len(handles), 9), framealpha=0.85,

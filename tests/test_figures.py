@@ -162,3 +162,33 @@ def test_cduuf_sim_and_replay_write_their_figures_without_warnings(tmp_path, cap
     assert "9 figures drawn" in cap.err
     assert all(_png_ok(tmp_path / "replay" / f"{n}.png") for n in ALL | {"replay_diff"})
     assert "replay_diff.png" in cap.out and "summary_page.png" in cap.out
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_a_run_of_one_or_two_ticks_draws_without_a_warning(short_run, tmp_path, n):
+    """A ground station stopped at once leaves a tick or two: every figure still draws cleanly."""
+    import dataclasses
+
+    traj, _ = short_run
+    cut = dataclasses.replace(
+        traj, t_s=traj.t_s[:n], uav_position_enu_m=traj.uav_position_enu_m[:n],
+        uav_velocity_enu_mps=traj.uav_velocity_enu_mps[:n], assignment=traj.assignment[:n],
+        usv_position_enu_m=traj.usv_position_enu_m[:n], usv_features=traj.usv_features[:n],
+        ticks=traj.ticks[:n] if traj.ticks else None, uav_accel_enu_mps2=traj.uav_accel_enu_mps2[:n])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        paths = plots.write_figures(tmp_path, cut, 1.0, "short", summarize(cut))
+    assert [str(w.message) for w in caught] == []
+    assert set(paths) == ALL and all(_png_ok(p) for p in paths.values())
+
+
+def test_unknown_positions_and_an_unassigned_uav_draw_without_a_warning(tmp_path):
+    """The ground station's trajectory can hold NaN (a UAV not heard) and unassigned UAVs."""
+    traj = hand_made_trajectory()
+    traj.uav_position_enu_m[1, 1] = np.nan
+    traj.assignment[2, 0] = 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        paths = plots.write_figures(tmp_path, traj, 1.0, "gaps", summarize(traj))
+    assert [str(w.message) for w in caught] == []
+    assert set(paths) == ALL - {"accelerations"} and all(_png_ok(p) for p in paths.values())
