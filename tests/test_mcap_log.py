@@ -228,6 +228,8 @@ def test_read_mcap_sees_what_the_mcap_library_sees(tmp_path: Path, compression: 
         log.write(TOPIC_TICK, "cduuf.TickResult", result_to_dict(_result(rng), k, s.t_s, s.uav_ids), t_ns)
         if k % 10 == 0:
             log.write(TOPIC_NOTE, "cduuf.Note", {"text": f"note {k}"}, t_ns)
+    log.metadata("cduuf.test", {"a": "1", "b": "two"})
+    log.attach("config.toml", b"dt_s = 0.02\n", "application/toml", int(T0 * 1e9))
     log.close()
     res = read_mcap(path)
     with open(path, "rb") as fh:
@@ -239,3 +241,9 @@ def test_read_mcap_sees_what_the_mcap_library_sees(tmp_path: Path, compression: 
     assert [t.tick for t in res.ticks] == list(range(60))
     assert all(np.array_equal(t.snapshot.uav_position_enu_m, s.uav_position_enu_m) for t, s in zip(res.ticks, snaps))
     assert res.ticks[7].log_time_ns == int((T0 + 0.14) * 1e9)
+    assert res.metadata["cduuf.test"] == {"a": "1", "b": "two"}
+    assert res.attachments["config.toml"] == b"dt_s = 0.02\n"
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    part = read_mcap(cut)
+    assert part.error is not None and "cut short" in part.error and 0 < len(part.ticks) < 60

@@ -17,7 +17,6 @@ fields, the controller configuration and package versions; the configuration is 
 
 from __future__ import annotations
 
-import io
 import math
 import struct
 import zlib
@@ -28,8 +27,6 @@ from typing import Any, BinaryIO
 
 import msgspec
 import numpy as np
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata
-from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
 from cduuf_mav.fleet import FleetSnapshot, TickDiagnostics, TickResult
@@ -394,60 +391,87 @@ class McapReadResult:
         return self.error is not None
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER = 0x02
 _OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
+_OP_CHUNK = 0x06
+_OP_ATTACHMENT = 0x09
+_OP_METADATA = 0x0C
+_OP_DATA_END = 0x0F
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time (then the data)
 
 
-def _chunk_data(chunk: Chunk, validate_crc: bool) -> bytes:
+def _chunk_data(compression: str, payload: bytes, uncompressed_size: int, uncompressed_crc: int,
+                validate_crc: bool) -> bytes:
     """A chunk's records, decompressed and CRC-checked as the mcap library does."""
-    if chunk.compression == "zstd":
+    if compression == "zstd":
         import zstandard
 
-        data: bytes = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
+        data: bytes = zstandard.decompress(payload, uncompressed_size)
+    elif compression == "lz4":
         import lz4.frame  # type: ignore[import-untyped]
 
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = bytes(chunk.data)
+        data = lz4.frame.decompress(payload)
+    elif compression == "":
+        data = bytes(payload)
     else:
-        raise ValueError(f"unsupported MCAP chunk compression {chunk.compression!r}")
-    if validate_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
+        raise ValueError(f"unsupported MCAP chunk compression {compression!r}")
+    if validate_crc and uncompressed_crc != 0 and zlib.crc32(data) != uncompressed_crc:
+        raise ValueError(f"chunk CRC mismatch: expected {uncompressed_crc}, calculated {zlib.crc32(data)}")
     return data
 
 
-def _chunk_records(chunk: Chunk, validate_crc: bool = True) -> Iterator[tuple[int, int, Any, bytes]]:
-    """A chunk's channels ``(_OP_CHANNEL, id, topic, b"")`` and messages ``(_OP_MESSAGE,
-    channel id, log time ns, data)``, read with ``struct``: the mcap library's own chunk reader
-    builds an object per record, which was most of ``cduuf replay``'s reading time."""
-    data = _chunk_data(chunk, validate_crc)
-    pos, n = 0, len(data)
-    while pos < n:
-        if pos + 9 > n:
-            raise ValueError(f"MCAP chunk record header cut short at byte {pos} of {n}")
-        op = data[pos]
-        body = pos + 9
-        end = body + _U64.unpack_from(data, pos + 1)[0]
-        if end > n:
-            raise ValueError(f"MCAP chunk record cut short at byte {pos} of {n}")
-        if op == _OP_MESSAGE:
-            cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(data, body)
-            yield _OP_MESSAGE, cid, log_time, data[body + _MESSAGE_HEAD.size:end]
-        elif op == _OP_CHANNEL:
-            cid = _U16.unpack_from(data, body)[0]
-            tlen = _U32.unpack_from(data, body + 4)[0]
-            yield _OP_CHANNEL, cid, data[body + 8:body + 8 + tlen].decode(), b""
+def _string(data: bytes, at: int) -> tuple[str, int]:
+    """An MCAP string (uint32 length, UTF-8) at ``at``; returns it and the offset after it."""
+    n = _U32.unpack_from(data, at)[0]
+    end = at + 4 + n
+    if end > len(data):
+        raise ValueError(f"string cut short at byte {at}")
+    return data[at + 4:end].decode(), end
+
+
+def _scan_records(data: bytes, start: int, stop: int) -> Iterator[tuple[int, int, int]]:
+    """(opcode, body start, body end) of each record between ``start`` and ``stop``."""
+    pos = start
+    while pos < stop:
+        if pos + 9 > stop:
+            raise ValueError(f"record header cut short at byte {pos} of {stop}")
+        end = pos + 9 + _U64.unpack_from(data, pos + 1)[0]
+        if end > stop:
+            raise ValueError(f"record cut short at byte {pos}: {end - stop} bytes missing")
+        yield data[pos], pos + 9, end
         pos = end
+
+
+def _chunk_records(data: bytes, body: int, end: int, validate_crc: bool = True) -> Iterator[tuple[int, int, Any, bytes]]:
+    """The channels ``(_OP_CHANNEL, id, topic, b"")`` and messages ``(_OP_MESSAGE, channel id,
+    log time ns, data)`` of the chunk record whose body is ``data[body:end]``, read with
+    ``struct``: the mcap library builds an object per record, which was most of ``cduuf
+    replay``'s reading time."""
+    size, crc = _U64.unpack_from(data, body + 16)[0], _U32.unpack_from(data, body + 24)[0]
+    compression, at = _string(data, body + 28)
+    n_records = _U64.unpack_from(data, at)[0]
+    if at + 8 + n_records > end:
+        raise ValueError("chunk records cut short")
+    inner = _chunk_data(compression, data[at + 8:at + 8 + n_records], size, crc, validate_crc)
+    for op, b, e in _scan_records(inner, 0, len(inner)):
+        if op == _OP_MESSAGE:
+            cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(inner, b)
+            yield _OP_MESSAGE, cid, log_time, inner[b + _MESSAGE_HEAD.size:e]
+        elif op == _OP_CHANNEL:
+            yield _OP_CHANNEL, _U16.unpack_from(inner, b)[0], _string(inner, b + 4)[0], b""
 
 
 def read_mcap(path: str | Path, *, with_usv: bool = True) -> McapReadResult:
     """Read a recording's MCAP sequentially (no index needed), tolerating a file cut short or
-    corrupt: everything before the damage is returned and ``error`` says what happened.
+    corrupt: everything before the damage is returned and ``error`` says what happened. The
+    records are scanned with ``struct`` (chunks decompressed, chunk and data-section CRCs checked,
+    as the mcap library's stream reader does; its one object per record was most of ``cduuf
+    replay``'s reading time); a test holds it to the library's reader.
     Ticks come back in tick order; a snapshot without its tick result has ``result`` None."""
     p = Path(path)
     res = McapReadResult(path=str(p))
@@ -481,25 +505,44 @@ def read_mcap(path: str | Path, *, with_usv: bool = True) -> McapReadResult:
             res.bad_messages += 1
 
     try:
-        reader = StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=True, validate_crcs=True)
-        for rec in reader.records:
-            if isinstance(rec, Chunk):
-                for op, cid, value, data in _chunk_records(rec):
-                    if op == _OP_CHANNEL:
+        if raw[:8] != _MAGIC:
+            raise ValueError("not an MCAP file (bad magic)")
+        for op, body, end in _scan_records(raw, 8, len(raw)):
+            if op == _OP_CHUNK:
+                for kind, cid, value, data in _chunk_records(raw, body, end):
+                    if kind == _OP_CHANNEL:
                         channels[cid] = value
                     else:
                         message(cid, value, data)
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec.topic
-            elif isinstance(rec, Message):
-                message(rec.channel_id, rec.log_time, rec.data)
-            elif isinstance(rec, Metadata):
-                res.metadata[rec.name] = dict(rec.metadata)
-            elif isinstance(rec, Attachment):
-                res.attachments[rec.name] = bytes(rec.data)
-            elif type(rec).__name__ == "Footer":
+            elif op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(raw, body)
+                message(cid, log_time, raw[body + _MESSAGE_HEAD.size:end])
+            elif op == _OP_CHANNEL:
+                channels[_U16.unpack_from(raw, body)[0]] = _string(raw, body + 4)[0]
+            elif op == _OP_METADATA:
+                name, at = _string(raw, body)
+                stop = at + 4 + _U32.unpack_from(raw, at)[0]
+                at += 4
+                values: dict[str, str] = {}
+                while at < stop:
+                    key, at = _string(raw, at)
+                    values[key], at = _string(raw, at)
+                res.metadata[name] = values
+            elif op == _OP_ATTACHMENT:
+                name, at = _string(raw, body + 16)
+                _media, at = _string(raw, at)
+                n = _U64.unpack_from(raw, at)[0]
+                res.attachments[name] = bytes(raw[at + 8:at + 8 + n])
+            elif op == _OP_DATA_END:
+                crc = _U32.unpack_from(raw, body)[0]
+                if crc != 0 and zlib.crc32(memoryview(raw)[:body - 9]) != crc:
+                    raise ValueError(f"data section CRC mismatch: expected {crc}")
+            elif op == _OP_FOOTER:
+                if raw[end:end + 8] != _MAGIC:
+                    raise ValueError("no closing magic after the footer")
                 saw_footer = True
-    except Exception as exc:  # noqa: BLE001 - the mcap library raises many kinds on damage
+                break
+    except Exception as exc:  # noqa: BLE001 - damage of any kind (struct, zstd, lz4, UTF-8, ours)
         res.error = f"{p}: MCAP cut short or corrupt after {res.messages} messages ({type(exc).__name__}: {exc})"
     if res.error is None and not saw_footer:
         res.error = f"{p}: MCAP has no footer (recording not closed); {res.messages} messages read"
