@@ -450,8 +450,7 @@ def _scan_records(data: bytes, start: int, stop: int) -> Iterator[tuple[int, int
 def _chunk_records(data: bytes, body: int, end: int, validate_crc: bool = True) -> Iterator[tuple[int, int, Any, bytes]]:
     """The channels ``(_OP_CHANNEL, id, topic, b"")`` and messages ``(_OP_MESSAGE, channel id,
     log time ns, data)`` of the chunk record whose body is ``data[body:end]``, read with
-    ``struct``: the mcap library builds an object per record, which was most of ``cduuf
-    replay``'s reading time."""
+    ``struct`` (the mcap library builds an object per record)."""
     size, crc = _U64.unpack_from(data, body + 16)[0], _U32.unpack_from(data, body + 24)[0]
     compression, at = _string(data, body + 28)
     n_records = _U64.unpack_from(data, at)[0]
@@ -470,8 +469,8 @@ def read_mcap(path: str | Path, *, with_usv: bool = True) -> McapReadResult:
     """Read a recording's MCAP sequentially (no index needed), tolerating a file cut short or
     corrupt: everything before the damage is returned and ``error`` says what happened. The
     records are scanned with ``struct`` (chunks decompressed, chunk and data-section CRCs checked,
-    as the mcap library's stream reader does; its one object per record was most of ``cduuf
-    replay``'s reading time); a test holds it to the library's reader.
+    as the mcap library's stream reader does, at half its CPU time: it builds no object per
+    record); a test holds it to the library's reader.
     Ticks come back in tick order; a snapshot without its tick result has ``result`` None."""
     p = Path(path)
     res = McapReadResult(path=str(p))
