@@ -125,14 +125,20 @@ def simulate(
     try:
         for k in range(n_steps + 1):
             t = k * dt
-            eta, _, _ = scenario.usv_states(t)  # recorded: where the USVs truly are
             if charge_decision_time and t < busy_until and result is not None:
                 missed += 1  # the controller is still deciding an earlier tick
-                recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
+                eta, feats = scenario.usv_states(t)[0], scenario.usv_feature_matrix(t)  # where the USVs truly are
+                recorder.record(t, q, p, result.assignment, eta, feats, result.diagnostics,
+                                accel_enu_mps2=u_held, accel_limit_mps2=xi)
             else:
-                snap = scenario.snapshot(t, q, p, previous=snap)
+                snap = scenario.snapshot(t, q, p, previous=snap, uav_features=uav_features, uav_accel_limit_mps2=xi)
                 result = controller.tick(snap)
-                recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
+                if snap.usv_available.all():  # recorded: where the USVs truly are (the snapshot's, unless one is silent)
+                    eta, feats = snap.usv_position_enu_m, snap.usv_features
+                else:
+                    eta, feats = scenario.usv_states(t)[0], scenario.usv_feature_matrix(t)
+                recorder.record(t, q, p, result.assignment, eta, feats, result.diagnostics,
+                                accel_enu_mps2=result.accel_enu_mps2, accel_limit_mps2=xi)
                 if on_tick is not None:
                     on_tick(snap, result)
                 u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))
