@@ -165,3 +165,31 @@ def exhaustive_optimum(qp_backend, prob):
         if sol.ok and (best is None or sol.objective < best.objective):
             best = sol
     return best
+
+
+def gurobi_instances(cfg, sizes, per_size, seed):
+    """Random instances that gurobi finds feasible, as (TickProblem, gurobi's Solution) pairs."""
+    from cduuf_mav.controller import Controller
+    from cduuf_mav.fleet import PAPER_FEATURES
+    from cduuf_mav.miqp import make_backend
+
+    rng = np.random.default_rng(seed)
+    out = []
+    ref = make_backend(cfg, "gurobi")
+    for n_a, n_s in sizes:
+        ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
+        got = 0
+        for _ in range(20 * per_size):
+            prob = ctl.problem(random_snapshot(rng, n_a, n_s))
+            sol = ref.solve(prob)
+            if sol.ok:
+                out.append((prob, sol))
+                got += 1
+                if got == per_size:
+                    break
+        assert got == per_size, f"could not draw {per_size} feasible instances of {n_a}x{n_s}"
+    return out
+
+
+GUROBI_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 5), (5, 5), (5, 6), (6, 7)]
+"""Fleet sizes of the gurobi cross-check suite (within the pip licence)."""

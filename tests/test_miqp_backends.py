@@ -8,36 +8,21 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from builders import BB_SIZES, REL, REL_SCIP, exhaustive_optimum, gurobi_refuses_qp_of, random_snapshot, same_or_tied
+from builders import (
+    BB_SIZES,
+    GUROBI_SIZES,
+    REL,
+    REL_SCIP,
+    exhaustive_optimum,
+    gurobi_refuses_qp_of,
+    random_snapshot,
+    same_or_tied,
+)
+from builders import gurobi_instances as instances
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES
 from cduuf_mav.miqp import BackendUnavailable, make_backend
-
-
-def instances(cfg, sizes, per_size, seed):
-    """Random instances that gurobi finds feasible, as TickProblems."""
-    rng = np.random.default_rng(seed)
-    out = []
-    ref = make_backend(cfg, "gurobi")
-    for n_a, n_s in sizes:
-        ctl = Controller(cfg, PAPER_FEATURES, n_a, n_s)
-        got = 0
-        for _ in range(20 * per_size):
-            prob = ctl.problem(random_snapshot(rng, n_a, n_s))
-            sol = ref.solve(prob)
-            if sol.ok:
-                out.append((prob, sol))
-                got += 1
-                if got == per_size:
-                    break
-        assert got == per_size, f"could not draw {per_size} feasible instances of {n_a}x{n_s}"
-    return out
-
-
-
-
-GUROBI_SIZES = [(2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 5), (5, 5), (5, 6), (6, 7)]
 
 
 @pytest.mark.parametrize("profile", ["default", "literal"])

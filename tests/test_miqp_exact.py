@@ -13,6 +13,7 @@ import pytest
 
 from builders import (
     BB_SIZES,
+    GUROBI_SIZES,
     REL,
     exhaustive_optimum,
     random_assignments,
@@ -20,12 +21,12 @@ from builders import (
     same_or_tied,
     with_silent_usv_and_lost_uav,
 )
+from builders import gurobi_instances as instances
 from cduuf_mav.config import default_config, literal_config
 from cduuf_mav.controller import Controller
 from cduuf_mav.fleet import PAPER_FEATURES, FleetSnapshot
 from cduuf_mav.miqp import make_backend
 from cduuf_mav.miqp.blocks import interaction_graph
-from test_miqp_backends import GUROBI_SIZES, instances
 
 pytest.importorskip("gurobipy")
 
