@@ -89,6 +89,18 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     surface_barrier: bool = True
     surface_z_m: float = -0.05
     surface_gamma_per_s: float = 1.0
+    # approach corridor (docs/corridor.md): each UAV stays at or above its matched deck's height
+    # plus min(h_safe, h0 + k (sqrt(d^2 + c^2) - c)), d its horizontal distance to that deck (m),
+    # c = corridor_smooth_m rounding the cone's apex; a barrier row per (UAV, USV) pair, on for
+    # the matched pair only (big-M in alpha, (17i)). Braking budget corridor_brake_frac * xi,
+    # class-K rate corridor_gamma_per_s. Off in the literal profile.
+    corridor: bool = True
+    corridor_h_safe_m: float = 5.0
+    corridor_h0_m: float = -0.25
+    corridor_slope: float = 1.0
+    corridor_smooth_m: float = 0.5
+    corridor_brake_frac: float = 0.5
+    corridor_gamma_per_s: float = 1.0
     # --- control tick ----------------------------------------------------------------------
     dt_s: float = 0.02
     # one of cduuf_mav/miqp/registry.py's choices(): "auto" or a registered backend's name
@@ -137,10 +149,20 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
         for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight", "surface_gamma_per_s",
-                     "sampling_margin_scale"):
+                     "sampling_margin_scale", "corridor_slope", "corridor_smooth_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+        for name in ("corridor_h_safe_m", "corridor_h0_m"):
+            if not np.isfinite(getattr(self, name)):
+                raise ConfigError(f"{name} must be finite, got {getattr(self, name)!r}")
+        if self.corridor_h_safe_m < self.corridor_h0_m:
+            raise ConfigError(f"corridor_h_safe_m must be >= corridor_h0_m, got {self.corridor_h_safe_m!r} < "
+                              f"{self.corridor_h0_m!r}")
+        if not (0.0 < self.corridor_brake_frac <= 1.0):
+            raise ConfigError(f"corridor_brake_frac must be in (0, 1], got {self.corridor_brake_frac!r}")
+        if not (np.isfinite(self.corridor_gamma_per_s) and self.corridor_gamma_per_s > 0):
+            raise ConfigError(f"corridor_gamma_per_s must be a finite number > 0, got {self.corridor_gamma_per_s!r}")
         if self.hysteresis_rel >= 1:
             raise ConfigError(f"hysteresis_rel must be < 1, got {self.hysteresis_rel!r}")
         if self.kappa <= 1:
@@ -191,6 +213,7 @@ _LITERAL: dict[str, Any] = {
     "hysteresis_rel": 0.0,
     "hard_compatibility": False,
     "surface_barrier": False,
+    "corridor": False,
     "fallback": "brake",
     "sampling_margin_scale": 0.0,
 }

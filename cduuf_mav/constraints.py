@@ -146,3 +146,84 @@ def cbf_rows(
     if clip:
         rhs = np.minimum(rhs, np.abs(g).sum(axis=1) * xi_sum + 1.0)
     return CbfRows(pairs=pairs, g=g, rhs=rhs, h=h, dist=dist)
+
+
+CORRIDOR_CLIP_MARGIN = 1e-3
+"""How far (m/s^2) below the strongest climb the box allows a clipped corridor row asks for."""
+
+
+@dataclass(frozen=True)
+class CorridorRows:
+    """The approach corridor's barrier row (17i) for every (UAV i, USV j), to hold when UAV i is
+    matched to USV j: ``g[i, j] @ u_i <= rhs[i, j]``. Also the barrier y[i, j] (m): height above
+    the corridor floor (negative below it)."""
+
+    g: np.ndarray  # (n_a, n_s, 3)
+    rhs: np.ndarray  # (n_a, n_s)
+    y: np.ndarray  # (n_a, n_s)
+    ydot: np.ndarray  # (n_a, n_s) y-dot, m/s
+    c0: np.ndarray  # (n_a, n_s) the drift of y-ddot = -g . u_i + c0, m/s^2
+
+
+def corridor_rows(
+    uav_pos: np.ndarray,
+    uav_vel: np.ndarray,
+    usv_pos: np.ndarray,
+    usv_vel: np.ndarray,
+    usv_acc: np.ndarray,
+    xi: np.ndarray,
+    h_safe: float,
+    h0: float,
+    slope: float,
+    smooth: float,
+    brake_frac: float,
+    gamma: float,
+) -> CorridorRows:
+    """(17i) in linear form (ENU; arrays (n_a, 3), (n_s, 3), xi (n_a,) m/s^2).
+
+    With r = q_i - eta_j, w = p_i - nu_j, s = sqrt(|r_h|^2 + c^2) (c = ``smooth``) the floor is
+    F = min(h_safe, h0 + k (s - c)) above the deck and the barrier y = r_z - F. On the cone
+    (h0 + k (s - c) < h_safe) F-dot = k r_h.w_h / s and
+    F-ddot = k [(|w_h|^2 + r_h.(u_h - tau_h)) / s - (r_h.w_h)^2 / s^3]; on the flat top F is
+    constant. So y-ddot = a . u_i + c0, affine in u_i, and the row asks y-ddot >= L with
+
+    - descending (y-dot < 0): the braking barrier of (15) against the floor,
+      H = 2 beta y - y-dot^2 (beta = ``brake_frac`` xi_i), H-dot >= -gamma H, i.e.
+      L = beta - gamma H / (2 |y-dot|);
+    - not descending and below the floor (y < 0): L = -2 gamma y-dot - gamma^2 y (back up,
+      critically damped);
+    - otherwise no row (L = -inf).
+
+    Stored as g = -a, rhs = c0 - L, clipped to at least min over the box |u| <= xi of g . u so
+    that the row alone can always be met (it then asks for the strongest climb the box has, less
+    ``CORRIDOR_CLIP_MARGIN``)."""
+    r = uav_pos[:, None, :] - usv_pos[None, :, :]  # (n_a, n_s, 3)
+    w = uav_vel[:, None, :] - usv_vel[None, :, :]
+    tau = np.broadcast_to(usv_acc[None, :, :], r.shape)
+    rh, wh, th = r[..., :2], w[..., :2], tau[..., :2]
+    s = np.sqrt((rh * rh).sum(-1) + smooth * smooth)
+    cone = h0 + slope * (s - smooth)
+    on_cone = cone < h_safe
+    k = np.where(on_cone, slope, 0.0)
+    rw = (rh * wh).sum(-1)
+    floor = np.minimum(cone, h_safe)
+    fdot = k * rw / s
+    y = r[..., 2] - floor
+    ydot = w[..., 2] - fdot
+    # y-ddot = u_z - tau_z - F-ddot = a . u + c0
+    a = np.concatenate([-(k / s)[..., None] * rh, np.ones(r.shape[:2] + (1,))], axis=-1)
+    c0 = -tau[..., 2] + (k / s) * (rh * th).sum(-1) - k * ((wh * wh).sum(-1) / s - rw**2 / s**3)
+    beta = brake_frac * np.broadcast_to(np.asarray(xi, dtype=float)[:, None], y.shape)
+    desc = ydot < 0.0
+    h_brake = 2.0 * beta * y - ydot**2
+    lo = np.where(desc, beta - gamma * h_brake / (2.0 * np.maximum(-ydot, 1e-9)),
+                  np.where(y < 0.0, -2.0 * gamma * ydot - gamma * gamma * y, -np.inf))
+    g = -a
+    g_l1 = np.abs(g).sum(-1)
+    xi_b = np.broadcast_to(np.asarray(xi, dtype=float)[:, None], y.shape)
+    # min over the box of g . u, plus CORRIDOR_CLIP_MARGIN: a row clipped to the strongest climb
+    # leaves a small face of the box feasible, not one vertex (a one-point set is numerically fragile)
+    floor_rhs = -xi_b * g_l1 + CORRIDOR_CLIP_MARGIN
+    rhs = np.maximum(c0 - lo, floor_rhs)
+    rhs = np.minimum(rhs, xi_b * g_l1 + 1.0)  # above max over the box the row cannot bind
+    return CorridorRows(g=g, rhs=rhs, y=y, ydot=ydot, c0=c0)

@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.constraints import cbf_rows, clf_rows
+from cduuf_mav.constraints import cbf_rows, clf_rows, corridor_rows
 from cduuf_mav.features import compatibility
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.miqp import BackendUnavailable, Solver, make_backend, registry
@@ -205,6 +205,13 @@ class Controller:
             drop |= ~(ctl[cbf.pairs[:, 0]] | ctl[cbf.pairs[:, 1]])  # nobody to command
             g[drop] = 0.0
             crhs[drop] = 1.0
+        cor_g = cor_rhs = None
+        if cfg.corridor:  # (17i): the matched pair's corridor barrier (docs/corridor.md)
+            cor = corridor_rows(qa, pa, qs, vs, ts, xi, cfg.corridor_h_safe_m, cfg.corridor_h0_m, cfg.corridor_slope,
+                                cfg.corridor_smooth_m, cfg.corridor_brake_frac, cfg.corridor_gamma_per_s)
+            cor_g, cor_rhs = cor.g.copy(), cor.rhs.copy()
+            cor_g[off] = 0.0  # the same pairs as the CLF rows switched off: 0 <= 0
+            cor_rhs[off] = 0.0
         forbid = None
         if cfg.hard_compatibility:
             # alpha[j, i] = 0 where M[j, i] = 0, for a controlled UAV with a compatible available USV
@@ -213,7 +220,7 @@ class Controller:
             forbid=forbid, m=m, clf_b=b, clf_rhs=rhs, cbf_pairs=cbf.pairs, cbf_g=g, cbf_rhs=crhs, xi=xi, controlled=ctl,
             available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
             matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
-            w_match=cfg.matched_slack_weight,
+            w_match=cfg.matched_slack_weight, corridor_g=cor_g, corridor_rhs=cor_rhs,
             u_lb_z=surface_lower_bound(qa, pa, xi, cfg.surface_z_m, cfg.surface_gamma_per_s)
             if cfg.surface_barrier else None,
         )

@@ -106,7 +106,7 @@ class CvxpyBackend:
     @staticmethod
     def _shape_key(prob: TickProblem) -> tuple:
         return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-                prob.kappa, prob.delta_max, prob.has_soft_cap)
+                prob.kappa, prob.delta_max, prob.has_soft_cap, prob.has_corridor)
 
     def _options(self, solver: str) -> dict:
         cfg = self.cfg

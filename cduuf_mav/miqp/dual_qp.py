@@ -46,7 +46,7 @@ def layout_key(prob: TickProblem, assign: np.ndarray) -> tuple:
     """What the reduced QP's layout depends on (the numbers aside)."""
     return (tuple(int(j) for j in assign), np.asarray(prob.m, dtype=np.int8).tobytes(), prob.n_pairs,
             prob.cbf_pairs[: prob.n_pairs].tobytes(), prob.kappa, prob.delta_max, prob.matched_slack_cap,
-            prob.l_slack, prob.w_match, prob.c_assign)
+            prob.l_slack, prob.w_match, prob.c_assign, prob.has_corridor)
 
 
 class AssignmentQP:
@@ -80,9 +80,11 @@ class AssignmentQP:
         self.rinv = np.diag(1.0 / np.sqrt(self.g_diag)) if self.ok else None
         # rows (constraint k is column k of C: C[:, k] @ x >= b[k]), in this order:
         # matched (17b) [n_c], d >= 0 [n_c], -d >= -d_hi [n_c], other (17b) [n_o], other (17d) [n_o],
-        # delta_o >= 0 [n_o], -delta_o >= -dmax [n_o], u >= lb [n_u], -u >= -ub [n_u], (17c) [n_p]
+        # delta_o >= 0 [n_o], -delta_o >= -dmax [n_o], u >= lb [n_u], -u >= -ub [n_u], (17c) [n_p],
+        # matched (17i) [n_c] (with the corridor: the row of the matched pair alone)
         n_p = prob.n_pairs
-        n_k = 3 * n_c + 4 * n_o + 2 * n_u + n_p
+        n_cor = n_c if prob.has_corridor else 0
+        n_k = 3 * n_c + 4 * n_o + 2 * n_u + n_p + n_cor
         c0 = np.zeros((n_x, n_k))
         ar = np.arange(n_c)
         c0[i_d, ar] = 1.0
@@ -114,6 +116,8 @@ class AssignmentQP:
         self.idx_gi = ((ci[self.cbf_i][:, None] + ax) * n_k + kp[self.cbf_i][:, None]).ravel()
         self.idx_gk = ((ck[self.cbf_k][:, None] + ax) * n_k + kp[self.cbf_k][:, None]).ravel()
         self.cbf_none = np.flatnonzero((ci < 0) & (ck < 0))  # rows with no variable: checked, not solved
+        self.k_cor = self.k_cbf + n_p
+        self.idx_cor = ((iu[:, None] + ax) * n_k + (self.k_cor + ar)[:, None]).ravel() if n_cor else None
         self.d_hi = np.full(n_c, min(prob.matched_slack_cap, dmax, dmax / kap if n_s > 1 else dmax))
         self.n_k = n_k
         self.const = float(prob.c_assign * np.sum(prob.pi * assignment_to_alpha(self.assign, n_s)))
@@ -155,7 +159,11 @@ class AssignmentQP:
                                 solver_time_s=time.perf_counter() - t0, extra={"qp": "dual"})
             flat[self.idx_gi] = -g[self.cbf_i].ravel()
             flat[self.idx_gk] = g[self.cbf_k].ravel()
-            bvec[self.k_cbf:] = -crhs
+            bvec[self.k_cbf:self.k_cbf + n_p] = -crhs
+        if self.idx_cor is not None:
+            assert prob.corridor_g is not None and prob.corridor_rhs is not None
+            flat[self.idx_cor] = -np.asarray(prob.corridor_g)[ctl, js].ravel()
+            bvec[self.k_cor:] = -np.asarray(prob.corridor_rhs)[ctl, js]
         if not (np.isfinite(flat).all() and np.isfinite(bvec).all()):
             return None
         ts = time.perf_counter()

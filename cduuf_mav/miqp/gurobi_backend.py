@@ -49,7 +49,7 @@ FIXED_MODELS_KEPT = 4  # QP models of recent assignments (incumbent, switch chec
 
 def _shape_key(prob: TickProblem) -> tuple:
     return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-            prob.kappa, prob.delta_max, prob.has_soft_cap)
+            prob.kappa, prob.delta_max, prob.has_soft_cap, prob.has_corridor)
 
 
 class _Formulation:

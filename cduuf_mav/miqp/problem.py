@@ -7,7 +7,7 @@ Variables (0-based indices; UAV i, USV j):
 
 The numbers: (17b) b[i, j] @ u_i - delta[i, j] <= clf_rhs[i, j]; (17c) g[p] @ (u_i - u_k) <=
 cbf_rhs[p]; the paper's parameters C, l, kappa, delta_max; the refinements' cap (17d') and
-price w_match (17d''); the box xi (17g) and the surface bound on u_z; which UAVs are controlled
+price w_match (17d''); the approach corridor's rows (17i); the box xi (17g) and the surface bound on u_z; which UAVs are controlled
 (17e), which USVs available (17f) and which pairs forbidden (hard compatibility). The rows,
 bounds and objective of (17) built from them are stated once, as matrices, in
 cduuf_mav/miqp/rows.py (``TickProblem.rows``); every backend and ``max_violation`` use them.
@@ -45,6 +45,8 @@ class TickProblem:
     w_match: float = 0.0
     u_lb_z: np.ndarray | None = None  # (n_a,) lower bound on u_z (surface barrier), None = -xi
     forbid: np.ndarray | None = None  # (n_s, n_a) bool: alpha[j, i] fixed to 0 (hard compatibility)
+    corridor_g: np.ndarray | None = None  # (n_a, n_s, 3) approach corridor (17i): g @ u_i <= rhs when matched
+    corridor_rhs: np.ndarray | None = None  # (n_a, n_s)
     _u_bounds: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False, compare=False)
     _rows: dict[bool, Rows] = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -67,6 +69,10 @@ class TickProblem:
     @property
     def has_cap(self) -> bool:
         return bool(np.isfinite(self.matched_slack_cap))
+
+    @property
+    def has_corridor(self) -> bool:
+        return self.corridor_g is not None
 
     @property
     def has_soft_cap(self) -> bool:

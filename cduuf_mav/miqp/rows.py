@@ -20,6 +20,10 @@ order (the entries of a row in the order listed):
                         kappa delta_ij - delta_im + kappa dmax alpha_ji <= kappa dmax  (as written)
   17d'   (i, j)        delta_ij + dmax alpha_ji <= cap + dmax               (cap finite)
   17d''  (i, j)        delta_ij - s_i + dmax alpha_ji <= dmax               (w_match > 0)
+  17i    (i, j)        g[i, j] . u_i + M_ij alpha_ji <= corr_rhs[i, j] + M_ij  (corridor on)
+                        the approach corridor's barrier, held for the matched pair only:
+                        M_ij = max(0, max over u_i's box of g . u_i - corr_rhs[i, j]), so that
+                        with alpha_ji = 0 the row is implied by the bounds
   17e    i             sum_j alpha_ji == 1 (controlled UAV), 0 (uncontrolled)
   17f    j             sum_i alpha_ji <= 1
 
@@ -47,11 +51,11 @@ import numpy as np
 if TYPE_CHECKING:
     from cduuf_mav.miqp.problem import TickProblem
 
-BIG_M_BLOCKS = ("17d", "17d'", "17d''")  # rows whose last entry is alpha_ji's big-M term
+BIG_M_BLOCKS = ("17d", "17d'", "17d''", "17i")  # rows whose last entry is alpha_ji's big-M term
 # what a tick changes within one layout: entries (block -> which entries of each row), right
 # sides (blocks), bounds of u and alpha, and the objective (p, c: with M)
-TICK_ENTRIES = {"17b": slice(0, 3), "17c": slice(0, 6)}
-TICK_RHS = ("17b", "17c", "17e")
+TICK_ENTRIES = {"17b": slice(0, 3), "17c": slice(0, 6), "17i": slice(0, 4)}
+TICK_RHS = ("17b", "17c", "17i", "17e")
 
 
 @dataclass(frozen=True)
@@ -240,7 +244,7 @@ def layout_key(prob: TickProblem, scaled: bool) -> tuple:
     """What the layout (columns, fixed entries, fixed right sides) depends on."""
     n_p = prob.n_pairs
     return (prob.n_a, prob.n_s, n_p, prob.cbf_pairs[:n_p].tobytes(), prob.has_cap, float(prob.matched_slack_cap),
-            prob.has_soft_cap, float(prob.kappa), float(prob.delta_max), bool(scaled))
+            prob.has_soft_cap, float(prob.kappa), float(prob.delta_max), bool(scaled), prob.has_corridor)
 
 
 @dataclass(frozen=True)
@@ -303,6 +307,8 @@ def _build_layout(prob: TickProblem, scaled: bool) -> _Layout:
     if prob.has_soft_cap:  # (17d'')
         blocks.append(Block("17d''", np.column_stack([idl[ii, jj], isv[ii], ial[jj, ii]]),
                             np.column_stack([np.ones(nd), np.full(nd, -1.0), np.full(nd, dm)]), np.full(nd, dm)))
+    if prob.has_corridor:  # (17i): every entry and the right side are the tick's
+        blocks.append(Block("17i", np.column_stack([iu[ii], ial[jj, ii]]), np.zeros((nd, 4)), np.zeros(nd)))
     blocks.append(Block("17e", ial.T.copy(), np.ones((n_a, n_s)), np.zeros(n_a), equal=True))
     blocks.append(Block("17f", ial.copy(), np.ones((n_s, n_a)), np.ones(n_s)))
     spans, row, col, val, rhs = _flatten(tuple(blocks))
@@ -344,6 +350,15 @@ def build_rows(prob: TickProblem, scaled: bool | None = None) -> Rows:
         rhs[lay.tick_rhs["17c"]] = np.asarray(prob.cbf_rhs[:n_p], dtype=float)
     rhs[lay.tick_rhs["17e"]] = np.asarray(prob.controlled, dtype=float)
     lo, hi = prob.u_bounds()
+    if "17i" in lay.tick_val:
+        assert prob.corridor_g is not None and prob.corridor_rhs is not None
+        cg = np.asarray(prob.corridor_g, dtype=float).reshape(-1, 3)  # (i, j) order
+        crhs = np.asarray(prob.corridor_rhs, dtype=float).ravel()
+        ii = np.repeat(np.arange(n_a), prob.n_s)
+        top = np.maximum(cg * lo[ii], cg * hi[ii]).sum(axis=1)
+        big_m = np.maximum(top - crhs, 0.0)
+        val[lay.tick_val["17i"]] = np.column_stack([cg, big_m]).ravel()
+        rhs[lay.tick_rhs["17i"]] = crhs + big_m
     assert idx.alpha is not None
     avail = np.asarray(prob.available, dtype=bool)
     forbid = None if prob.forbid is None else np.asarray(prob.forbid, dtype=bool)

@@ -118,7 +118,7 @@ class ScipBackend(BackendBase):
     @staticmethod
     def _shape_key(prob: TickProblem) -> tuple:
         return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-                prob.kappa, prob.delta_max, prob.has_soft_cap, prob.w_match, prob.l_slack)
+                prob.kappa, prob.delta_max, prob.has_soft_cap, prob.has_corridor, prob.w_match, prob.l_slack)
 
     def _update(self, rows: Rows, fixed: np.ndarray | None) -> None:
         m = self.model
@@ -134,7 +134,7 @@ class ScipBackend(BackendBase):
                 for r, c in enumerate(cs):
                     for k, a in zip(b.cols[r, tick], b.vals[r, tick]):
                         m.chgCoefLinear(c, x[k], float(a))
-            if b.name == "17b":
+            if b.name in ("17b", "17i"):
                 for r, c in enumerate(cs):
                     m.chgRhs(c, float(b.rhs[r]))
             elif b.name == "17c":

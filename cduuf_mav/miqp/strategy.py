@@ -101,7 +101,7 @@ class BackendBase:
 def _shape_key(prob: TickProblem) -> tuple:
     """A fleet shape: a change forgets the incumbent (and a backend rebuilds its models)."""
     return (prob.n_a, prob.n_s, prob.n_pairs, prob.has_cap, prob.matched_slack_cap, prob.scale_17d,
-            prob.kappa, prob.delta_max, prob.has_soft_cap)
+            prob.kappa, prob.delta_max, prob.has_soft_cap, prob.has_corridor)
 
 
 class Solver:
