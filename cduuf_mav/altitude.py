@@ -44,6 +44,12 @@ class AltitudeLimits:
     corridor_tol_m: float = 0.05
 
 
+def altitude_limits(config: Any) -> AltitudeLimits:
+    """The thresholds with the corridor of a :class:`~cduuf_mav.config.ControllerConfig`."""
+    return AltitudeLimits(corridor_h_safe_m=config.corridor_h_safe_m, corridor_h0_m=config.corridor_h0_m,
+                          corridor_slope=config.corridor_slope, corridor_smooth_m=config.corridor_smooth_m)
+
+
 def corridor_floor_m(d_m: np.ndarray | float, h_safe_m: float, h0_m: float, slope: float,
                      smooth_m: float) -> np.ndarray:
     """Height (m) above the deck below which the corridor forbids a UAV at horizontal distance
@@ -53,7 +59,7 @@ def corridor_floor_m(d_m: np.ndarray | float, h_safe_m: float, h0_m: float, slop
     return np.minimum(h_safe_m, h0_m + slope * (np.sqrt(d * d + smooth_m * smooth_m) - smooth_m))
 
 
-def _matched(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+def matched_deck(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     """(T, n_a) horizontal distance (m) to the matched deck and height (m) above it; NaN where
     a UAV has no assignment."""
     col = {sid: k for k, sid in enumerate(traj.usv_ids)}
@@ -86,7 +92,7 @@ def altitude_summary(traj: Trajectory, limits: AltitudeLimits | None = None) -> 
         return out
     t = traj.t_s
     step = np.diff(t, append=t[-1] + (t[-1] - t[-2] if T > 1 else 0.0))
-    d, h = _matched(traj)
+    d, h = matched_deck(traj)
     with np.errstate(invalid="ignore"):
         low_far = (h < lim.low_m) & (d > lim.far_m)
         floor = corridor_floor_m(np.nan_to_num(d, nan=np.inf), lim.corridor_h_safe_m, lim.corridor_h0_m,
@@ -113,3 +119,21 @@ def altitude_summary(traj: Trajectory, limits: AltitudeLimits | None = None) -> 
     else:
         out["first_sea_contact"] = None
     return out
+
+
+def format_altitude(a: dict[str, Any], uav_ids: list[int] | tuple[int, ...]) -> str:
+    """The altitude lines of a run's printout (from :func:`altitude_summary`)."""
+    lines = []
+    low = "  ".join(f"UAV{i} {v:.2f}" for i, v in zip(uav_ids, a["low_far_s"]))
+    lines.append(f"time below {a['low_m']:g} m more than {a['far_m']:g} m from the matched deck s: {low}")
+    below = "  ".join(f"UAV{i} {v:.2f}" for i, v in zip(uav_ids, a["below_corridor_s"]))
+    lines.append(f"time below the approach corridor s: {below}")
+    fc = a.get("first_sea_contact")
+    if fc:
+        dist = fc["matched_deck_distance_m"]
+        at = "" if dist is None else f", {dist:.2f} m from its deck"
+        lines.append(f"SEA CONTACTS {a['sea_contacts_total']} (per UAV {a['sea_contacts']}); first UAV{fc['uav']} at "
+                     f"t = {fc['t_s']:.2f} s{at}")
+    else:
+        lines.append("sea contacts: none")
+    return "\n".join(lines)

@@ -101,6 +101,11 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     corridor_smooth_m: float = 0.5
     corridor_brake_frac: float = 0.5
     corridor_gamma_per_s: float = 1.0
+    # with the corridor, the CLF (12)-(13) tracks a target on the glide slope, corridor_glide_margin_m
+    # above the corridor's floor (the deck itself once the floor is that far below it), not the
+    # deck: without it the CLF, asking V to fall while the corridor holds z, fights the barrier
+    corridor_clf_glide: bool = True
+    corridor_glide_margin_m: float = 0.25
     # --- control tick ----------------------------------------------------------------------
     dt_s: float = 0.02
     # one of cduuf_mav/miqp/registry.py's choices(): "auto" or a registered backend's name
@@ -149,7 +154,7 @@ class ControllerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
         for name in ("mip_gap", "hysteresis_rel", "brake_gain_per_s", "matched_slack_weight", "surface_gamma_per_s",
-                     "sampling_margin_scale", "corridor_slope", "corridor_smooth_m"):
+                     "sampling_margin_scale", "corridor_slope", "corridor_smooth_m", "corridor_glide_margin_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")

@@ -68,6 +68,37 @@ def w3_value(v: np.ndarray, form: W3Form, rate: float, sat_v: float, rate_far: f
     raise ValueError(f"unknown W3 form {form!r}")
 
 
+@dataclass(frozen=True)
+class GlideReference:
+    """The CLF's vertical target on the glide slope: R(d) = clip(F, -margin, h_safe) + margin
+    above the deck, F = h0 + k (s - c) the corridor's cone, s = sqrt(d^2 + c^2), d the horizontal
+    distance (m) to the deck: ``margin`` (m) above the corridor's floor, and the deck itself
+    (R = 0) once the floor is ``margin`` below it."""
+
+    h_safe: float
+    h0: float
+    slope: float
+    smooth: float
+    margin: float
+
+    def shift(self, e: np.ndarray, edot: np.ndarray, acc: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(e - R e_z, e-dot - R-dot e_z, tau', -R' r_h / s) for rows of e = q_i - eta_j (m),
+        e-dot (m/s), tau (m/s^2): e-ddot = u + (-R' r_h / s) u_z-row - tau'."""
+        rh, wh, th = e[:, :2], edot[:, :2], acc[:, :2]
+        s = np.sqrt((rh * rh).sum(axis=1) + self.smooth**2)
+        raw = self.h0 + self.slope * (s - self.smooth)  # the corridor's floor on the cone
+        r = np.clip(raw, -self.margin, self.h_safe) + self.margin
+        k = np.where((raw > -self.margin) & (raw < self.h_safe), self.slope, 0.0)
+        sdot = (rh * wh).sum(axis=1) / s
+        e2, ed2, acc2 = e.copy(), edot.copy(), acc.copy()
+        e2[:, 2] -= r
+        ed2[:, 2] -= k * sdot
+        # R-ddot = k s-ddot, s-ddot = (|w_h|^2 + r_h.(u_h - tau_h)) / s - s-dot^2 / s
+        acc2[:, 2] += k * (((wh * wh).sum(axis=1) - (rh * th).sum(axis=1)) / s - sdot**2 / s)
+        return e2, ed2, acc2, -(k / s)[:, None] * rh
+
+
 def clf_rows(
     uav_pos: np.ndarray,
     uav_vel: np.ndarray,
@@ -81,15 +112,30 @@ def clf_rows(
     w3_rate: float,
     w3_sat_v: float,
     w3_rate_far: float = 0.5,
+    glide: GlideReference | None = None,
 ) -> ClfRows:
-    """(17b) in linear form for every UAV-USV pair (arrays (n_a, 3) and (n_s, 3), ENU)."""
+    """(17b) in linear form for every UAV-USV pair (arrays (n_a, 3) and (n_s, 3), ENU).
+
+    With ``glide`` (default profile with the approach corridor) the CLF's target is not the deck
+    but the point R(d) above it on the glide slope (:class:`GlideReference`): e = q_i - eta_j -
+    R e_z. Then e-ddot = A u_i - tau' with A = I but A[z, :2] = -R'(s) r_h / s, so V-dot is still
+    affine in u_i: b is replaced by A^T b and tau by tau' (docs/corridor.md)."""
     e = (uav_pos[:, None, :] - usv_pos[None, :, :]).reshape(-1, 3)  # (n_a n_s, 3) rows (i, j)
     edot = (uav_vel[:, None, :] - usv_vel[None, :, :]).reshape(-1, 3)
+    acc = np.broadcast_to(usv_acc[None, :, :], (uav_pos.shape[0], usv_pos.shape[0], 3)).reshape(-1, 3)
+    lift_rh = None
+    if glide is not None:
+        e, edot, acc, lift_rh = glide.shift(e, edot, acc)
     e_p1, e_p2 = e @ p1, e @ p2
     b = e_p2 + edot @ p3.T  # rows of b^T = e^T P2 + e-dot^T P3^T
-    acc = np.broadcast_to(usv_acc[None, :, :], (uav_pos.shape[0], usv_pos.shape[0], 3)).reshape(-1, 3)
+    if lift_rh is not None:  # b^T A u = (A^T b) . u, drift with tau' (computed with b before A^T)
+        drift_b = b
+        b = b.copy()
+        b[:, :2] += lift_rh * b[:, 2:3]
+    else:
+        drift_b = b
     # e^T P1 e-dot + e-dot^T P2^T e-dot - b^T tau, and V = 1/2 (e^T P1 e + 2 e^T P2 e-dot + e-dot^T P3 e-dot)
-    drift = (e_p1 * edot).sum(axis=1) + ((edot @ p2) * edot).sum(axis=1) - (b * acc).sum(axis=1)
+    drift = (e_p1 * edot).sum(axis=1) + ((edot @ p2) * edot).sum(axis=1) - (drift_b * acc).sum(axis=1)
     v = 0.5 * ((e_p1 * e).sum(axis=1) + 2.0 * (e_p2 * edot).sum(axis=1) + ((edot @ p3) * edot).sum(axis=1))
     shape = (uav_pos.shape[0], usv_pos.shape[0])
     v = v.reshape(shape)

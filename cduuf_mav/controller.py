@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.constraints import cbf_rows, clf_rows, corridor_rows
+from cduuf_mav.constraints import GlideReference, cbf_rows, clf_rows, corridor_rows
 from cduuf_mav.features import compatibility
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult
 from cduuf_mav.miqp import BackendUnavailable, Solver, make_backend, registry
@@ -183,8 +183,10 @@ class Controller:
             self._m_cache = compatibility(_finite(fa, nan=np.inf), _finite(fs, nan=-np.inf), self.rules)
             self._m_key = key
         m = self._m_cache * avail[:, None]  # an unavailable USV leaves the problem: no slack cost, alpha = 0
+        glide = GlideReference(cfg.corridor_h_safe_m, cfg.corridor_h0_m, cfg.corridor_slope, cfg.corridor_smooth_m,
+                               cfg.corridor_glide_margin_m) if cfg.corridor and cfg.corridor_clf_glide else None
         clf = clf_rows(qa, pa, qs, vs, ts, self._p1, self._p2, self._p3, cfg.w3_form, cfg.w3_rate, cfg.w3_sat_v,
-                       cfg.w3_rate_far)
+                       cfg.w3_rate_far, glide=glide)
         b = clf.b.copy()
         rhs = clf.rhs.copy()
         off = ~ctl[:, None] | ~avail[None, :]  # rows switched off: -delta <= 0

@@ -4,6 +4,7 @@
 - ``top_view.png``: the same seen from above (Fig. 3b).
 - ``landing_errors.png``: |q_i - eta_j| to the assigned USV over time, log scale (Figs. 4, 6 top).
 - ``inter_uav_distances.png``: every |q_i - q_k| over time with D_min drawn (Figs. 4, 6, 7).
+- ``altitude.png``: each UAV's height with its matched deck's (cduuf_mav/altitude_plot.py).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from cduuf_mav.altitude_plot import plot_altitude
 from cduuf_mav.results import Trajectory
 
 _UAV_COLORS = plt.get_cmap("tab10")
@@ -128,7 +130,7 @@ def plot_inter_uav_distances(traj: Trajectory, path: Path, d_min_m: float = 1.0,
 
 
 def write_figures(folder: str | Path, traj: Trajectory, d_min_m: float = 1.0, title: str = "") -> dict[str, Path]:
-    """Write the four PNG figures into ``folder``; returns their paths by name."""
+    """Write the PNG figures into ``folder``; returns their paths by name."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     return {
@@ -136,4 +138,5 @@ def write_figures(folder: str | Path, traj: Trajectory, d_min_m: float = 1.0, ti
         "top_view": plot_top_view(traj, folder / "top_view.png", title),
         "landing_errors": plot_landing_errors(traj, folder / "landing_errors.png", title),
         "inter_uav_distances": plot_inter_uav_distances(traj, folder / "inter_uav_distances.png", d_min_m, title),
+        "altitude": plot_altitude(traj, folder / "altitude.png", title),
     }

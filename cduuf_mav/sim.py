@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from cduuf_mav.altitude import altitude_limits, altitude_summary
 from cduuf_mav.config import ControllerConfig, load_config
 from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.results import Trajectory, TrajectoryRecorder, summarize
@@ -42,10 +43,12 @@ class SimResult:
     backend: str
 
     def summary(self, **kwargs: Any) -> dict[str, Any]:
-        """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), plus
-        the run's scenario, seed, profile, step and wall time."""
+        """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), its
+        ``altitude`` (:func:`cduuf_mav.altitude.altitude_summary`, the corridor of the config),
+        plus the run's scenario, seed, profile, step and wall time."""
         kwargs.setdefault("d_min_m", self.config.d_min_m)
         s = summarize(self.trajectory, **kwargs)
+        s["altitude"] = altitude_summary(self.trajectory, altitude_limits(self.config))
         run = {
             "scenario": self.scenario.name,
             "seed": self.seed,

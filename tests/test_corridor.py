@@ -197,3 +197,45 @@ def test_altitude_summary_counts_contacts_and_low_far_time():
     assert b["sea_contacts"][0] == 1 and b["first_sea_contact"]["uav"] == traj.uav_ids[0]
     if traj.assignment[:, 0].all():
         assert b["low_far_s"][0] == pytest.approx(traj.t_s[-1] - traj.t_s[0] + (traj.t_s[-1] - traj.t_s[-2]))
+
+
+def test_glide_clf_matches_finite_differences():
+    """With the glide reference, V of the shifted error and its V-dot = b . u - rhs - W3 (the
+    row's) against central differences of the true dynamics (UAV with u, USV with tau)."""
+    from cduuf_mav.constraints import GlideReference, clf_rows, clf_value
+
+    glide = GlideReference(h_safe=5.0, h0=-0.25, slope=1.0, smooth=0.5, margin=0.25)
+    cfg = default_config()
+    p1, p2, p3 = (np.asarray(m, dtype=float) for m in (cfg.p1, cfg.p2, cfg.p3))
+    rng = np.random.default_rng(4)
+
+    def target(d):
+        raw = glide.h0 + glide.slope * (np.hypot(d, glide.smooth) - glide.smooth)
+        return np.clip(raw, -glide.margin, glide.h_safe) + glide.margin, raw
+
+    def err(q, p, eta, nu, u, tau, t):
+        qt, et = q + p * t + 0.5 * u * t * t, eta + nu * t + 0.5 * tau * t * t
+        e = qt - et
+        return e - np.array([0.0, 0.0, target(np.linalg.norm(e[:2]))[0]])
+
+    checked = 0
+    for _ in range(60):
+        q = np.array([*rng.uniform(-8, 8, 2), rng.uniform(0.0, 8.0)])
+        p, u = rng.normal(size=3), rng.uniform(-10, 10, 3)
+        eta, nu, tau = np.array([*rng.uniform(-8, 8, 2), 0.0]), rng.normal(size=3), rng.normal(size=3)
+        raw = target(np.linalg.norm(q[:2] - eta[:2]))[1]
+        if min(abs(raw + glide.margin), abs(raw - glide.h_safe)) < 0.3:  # the kinks of clip()
+            continue
+        rows = clf_rows(q[None], p[None], eta[None], nu[None], tau[None], p1, p2, p3, "linear", 0.5, 5.0, glide=glide)
+        h, h1 = 1e-5, 1e-3
+
+        def v_at(t):
+            e = err(q, p, eta, nu, u, tau, t)
+            edot = (err(q, p, eta, nu, u, tau, t + h) - err(q, p, eta, nu, u, tau, t - h)) / (2 * h)
+            return float(clf_value(e, edot, p1, p2, p3))
+
+        assert rows.v[0, 0] == pytest.approx(v_at(0.0), rel=1e-6, abs=1e-8)
+        vdot = rows.b[0, 0] @ u - rows.rhs[0, 0] - rows.w3[0, 0]
+        assert vdot == pytest.approx((v_at(h1) - v_at(-h1)) / (2 * h1), rel=1e-4, abs=1e-4)
+        checked += 1
+    assert checked >= 30

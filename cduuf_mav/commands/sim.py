@@ -1,5 +1,6 @@
 """``cduuf sim``: fly a scenario in-process (no sockets), print a short summary and write the run
-folder (trajectory.csv, ticks.csv, summary.json, PNG figures)."""
+folder (trajectory.csv, ticks.csv, summary.json, PNG figures). Exit status 1 when a UAV met the
+sea away from every deck (cduuf_mav/altitude.py), 2 on bad input, 130 when stopped."""
 
 from __future__ import annotations
 
@@ -55,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cduuf sim``; returns the exit status (2 on bad input, 130 when stopped
+    """Entry point of ``cduuf sim``; returns the exit status (1 on a sea contact, 2 on bad input, 130 when stopped
     by Ctrl-C or SIGTERM)."""
     return run_main("cduuf sim", build_parser(), _run, argv)
 
@@ -63,6 +64,7 @@ def main(argv: list[str]) -> int:
 def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     import msgspec
 
+    from cduuf_mav.altitude import format_altitude
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.results import format_summary
     from cduuf_mav.run_folder import write_run
@@ -121,5 +123,12 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     print(f"scenario {scenario.name}  seed {seed}  profile {config.profile}  cbf {config.cbf_enabled}"
           f"  dt {config.dt_s} s  wall {res.wall_time_s:.1f} s")
     print(format_summary(summary))
+    alt = summary["altitude"]
+    print(format_altitude(alt, summary["uav_ids"]))
     print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
+    if alt["sea_contacts_total"]:
+        fc = alt["first_sea_contact"]
+        print(f"cduuf sim: FAILED: {alt['sea_contacts_total']} sea contact(s) away from every deck (first UAV{fc['uav']} "
+              f"at t = {fc['t_s']:.2f} s)", file=sys.stderr)
+        return 1
     return 0
