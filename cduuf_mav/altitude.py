@@ -8,9 +8,9 @@ Per UAV, against the USV assigned at each tick (its *matched* boat, ENU):
 - ``below_corridor_s``: time (s) below the approach corridor
   z_deck + min(h_safe, h_0 + k d) (:func:`corridor_floor_m`, the controller's parameters),
   less ``corridor_tol_m``;
-- ``sea_contacts``: how many times the UAV reached the sea surface (height above the local
-  mean surface <= ``contact_m``) while more than ``deck_radius_m`` horizontally from every deck:
-  a contact with the sea, not a landing; ``first_sea_contact`` its first (t, UAV, distance to the
+- ``sea_contacts``: how many times the UAV came down to the sea surface (height above the mean
+  surface <= ``contact_m`` after a tick above it) while more than ``deck_radius_m``
+  horizontally from every deck: a contact with the sea, not a landing; ``first_sea_contact`` its first (t, UAV, distance to the
   matched deck).
 
 Heights are measured from the recorded USV z (the deck: 0 m in a calm sea) for the matched boat,
@@ -79,8 +79,10 @@ def matched_deck(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
 
 def altitude_summary(traj: Trajectory, limits: AltitudeLimits | None = None) -> dict[str, Any]:
     """The altitude figures of the module docstring (JSON-ready): per UAV lists ``low_far_s``,
-    ``below_corridor_s``, ``sea_contacts``, and the totals ``low_far_total_s``,
-    ``sea_contacts_total``, ``first_sea_contact`` (or None) and the thresholds used."""
+    ``below_corridor_s``, ``sea_contacts``, every contact's onset ``contacts`` (``{uav, t_s,
+    distance_m}``, distance to the nearest deck, the form :func:`~cduuf_mav.gcs.verdict.mission_verdict`
+    takes), and the totals ``low_far_total_s``, ``sea_contacts_total``, ``first_sea_contact`` (or
+    None) and the thresholds used."""
     lim = limits or AltitudeLimits()
     T = traj.n_ticks
     n_a = len(traj.uav_ids)
@@ -88,7 +90,7 @@ def altitude_summary(traj: Trajectory, limits: AltitudeLimits | None = None) -> 
                            "deck_radius_m": lim.deck_radius_m}
     if T == 0:
         out.update(low_far_s=[0.0] * n_a, below_corridor_s=[0.0] * n_a, sea_contacts=[0] * n_a, low_far_total_s=0.0,
-                   sea_contacts_total=0, first_sea_contact=None)
+                   sea_contacts_total=0, first_sea_contact=None, contacts=[])
         return out
     t = traj.t_s
     step = np.diff(t, append=t[-1] + (t[-1] - t[-2] if T > 1 else 0.0))
@@ -105,12 +107,18 @@ def altitude_summary(traj: Trajectory, limits: AltitudeLimits | None = None) -> 
     near_deck = (dh_all <= lim.deck_radius_m).any(axis=2) if eta.shape[1] else np.zeros((T, n_a), dtype=bool)
     with np.errstate(invalid="ignore"):
         at_sea = (q[:, :, 2] <= lim.contact_m) & ~near_deck
-    onset = at_sea & ~np.vstack([np.zeros((1, n_a), dtype=bool), at_sea[:-1]])
+    # an onset is a tick at the surface after one above it (a UAV that starts on the water has
+    # not met the sea yet: it meets it when it comes back down)
+    onset = at_sea & ~np.vstack([np.ones((1, n_a), dtype=bool), at_sea[:-1]])
     out["low_far_s"] = [float((step * low_far[:, i]).sum()) for i in range(n_a)]
     out["below_corridor_s"] = [float((step * below[:, i]).sum()) for i in range(n_a)]
     out["sea_contacts"] = [int(onset[:, i].sum()) for i in range(n_a)]
     out["low_far_total_s"] = float(sum(out["low_far_s"]))
     out["sea_contacts_total"] = int(onset.sum())
+    near = dh_all.min(axis=2) if eta.shape[1] else np.full((T, n_a), np.nan)
+    out["contacts"] = [{"uav": traj.uav_ids[int(i)], "t_s": float(t[int(k)]),
+                        "distance_m": None if not np.isfinite(near[k, i]) else float(near[k, i])}
+                       for k, i in np.argwhere(onset)]
     ks = np.argwhere(onset)
     if ks.size:
         k, i = (int(v) for v in ks[0])

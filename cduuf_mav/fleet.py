@@ -41,6 +41,9 @@ class FleetSnapshot:
     does not publish its acceleration (tau_j = 0, see docs/paper.md). ``uav_margin_m[i]`` (m,
     >= 0, default 0) widens every separation involving UAV i: the CBF (15) of pair (i, k) uses
     D_min + margin_i + margin_k (the ground station grows it for a UAV whose link is lost).
+    The USV position's z is its deck's height (0 m in a calm sea); ``usv_deck_attitude_rad``
+    its deck's roll and pitch where known (recorded by the touchdown rule, not used by the
+    controller).
     """
 
     t_s: float
@@ -57,6 +60,9 @@ class FleetSnapshot:
     usv_available: np.ndarray = None  # type: ignore[assignment]  # None: filled in __post_init__
     uav_controlled: np.ndarray = None  # type: ignore[assignment]  # None: filled in __post_init__
     uav_margin_m: np.ndarray = None  # type: ignore[assignment]  # None: filled in __post_init__
+    # (n_s, 2) each deck's (roll, pitch), rad (hull frame: roll positive starboard down, pitch
+    # bow up; cduuf_mav/sea_state.py), None where the USV states carry no attitude (a calm deck)
+    usv_deck_attitude_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.uav_margin_m is None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,7 @@ from cduuf_mav.config import ControllerConfig, load_config
 from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.results import Trajectory, TrajectoryRecorder, summarize
 from cduuf_mav.scenario import Scenario
+from cduuf_mav.touchdown import Touchdown, TouchdownDetector, TouchdownRules
 
 OnTick = Callable[[FleetSnapshot, TickResult], None]
 
@@ -41,14 +42,21 @@ class SimResult:
     trajectory: Trajectory
     wall_time_s: float
     backend: str
+    touchdowns: dict[int, Touchdown] = field(default_factory=dict)
 
     def summary(self, **kwargs: Any) -> dict[str, Any]:
         """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), its
         ``altitude`` (:func:`cduuf_mav.altitude.altitude_summary`, the corridor of the config),
-        plus the run's scenario, seed, profile, step and wall time."""
+        ``touchdowns`` (by UAV id, :meth:`cduuf_mav.touchdown.Touchdown.as_dict`), ``landed`` and
+        ``all_landed`` (the touchdown rule's), plus the run's scenario, seed, profile, step and
+        wall time."""
         kwargs.setdefault("d_min_m", self.config.d_min_m)
         s = summarize(self.trajectory, **kwargs)
         s["altitude"] = altitude_summary(self.trajectory, altitude_limits(self.config))
+        tds = self.touchdowns
+        s["touchdowns"] = {str(u): tds[u].as_dict() for u in sorted(tds)}
+        s["landed"] = len(tds)
+        s["all_landed"] = all(u in tds for u in s["uav_ids"])
         run = {
             "scenario": self.scenario.name,
             "seed": self.seed,
@@ -73,6 +81,7 @@ def simulate(
     seed: int | None = None,
     progress: bool | None = None,
     on_tick: OnTick | None = None,
+    touchdown: TouchdownRules | None = None,
 ) -> SimResult:
     """Fly ``scenario`` in-process for its ``duration_s``.
 
@@ -80,7 +89,9 @@ def simulate(
     with the scenario's ``[controller]`` table applied). ``seed`` draws the UAV starts (None: the
     scenario's ``uav_start.default_seed``). ``progress``: a tqdm bar on stderr (None: only when
     stderr is a terminal; it appears after 2 s, so short runs stay quiet). ``on_tick(snapshot,
-    result)`` is called after every tick (for live views or recording).
+    result)`` is called after every tick (for live views or recording). ``touchdown``: the
+    touchdown rule's thresholds (default: the ground station's, :class:`TouchdownRules`), applied
+    to every tick's true state and assignment (:attr:`SimResult.touchdowns`).
     """
     from cduuf_mav.controller import Controller
 
@@ -101,6 +112,7 @@ def simulate(
     controller = Controller(cfg, scenario.feature_rules, n_a, n_s)
     recorder = TrajectoryRecorder(uav_ids, usv_ids, scenario.feature_names, uav_features, scenario.feature_rules)
     snap: FleetSnapshot | None = None  # the previous tick's (a silent USV keeps what it last published)
+    detector = TouchdownDetector(touchdown or TouchdownRules())
 
     t0 = time.perf_counter()
     bar = tqdm(
@@ -114,6 +126,7 @@ def simulate(
             result = controller.tick(snap)
             eta, _, _ = scenario.usv_states(t)  # recorded: where the USVs truly are
             recorder.record(t, q, p, result.assignment, eta, scenario.usv_feature_matrix(t), result.diagnostics)
+            detector.update(snap, result.assignment)
             if on_tick is not None:
                 on_tick(snap, result)
             u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))
@@ -131,4 +144,5 @@ def simulate(
         trajectory=recorder.trajectory(),
         wall_time_s=wall,
         backend=str(getattr(controller, "backend_name", "?")),
+        touchdowns=dict(detector.down),
     )

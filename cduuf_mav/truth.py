@@ -208,3 +208,28 @@ def touchdown_errors(uav: Truth, usv: Truth, touchdowns: dict[int, tuple[int, fl
         pv = [float(np.interp(t, tv, usv.position_enu_m[:, j, c])) for c in range(3)]
         out[str(u)] = float(math.dist(pu, pv))
     return out
+
+
+def sea_contacts(uav: Truth, usv: Truth, epoch_unix_s: float, window_s: tuple[float, float] | None = None,
+                 contact_m: float = 0.02, deck_radius_m: float = 1.0) -> list[dict[str, Any]]:
+    """Every time a UAV came down to the sea surface (ENU z <= ``contact_m`` after a sample above
+    it) more than ``deck_radius_m`` horizontally from every USV (USV positions interpolated onto
+    the UAV's samples), within the mission window (s) if given: ``{uav, t_s, distance_m}``
+    (mission time, distance to the nearest USV, m), the form of cduuf_mav/altitude.py."""
+    tu = uav.t_unix_s - epoch_unix_s
+    tv = usv.t_unix_s - epoch_unix_s
+    if not len(tu) or not len(tv):
+        return []
+    keep = np.ones(len(tu), dtype=bool) if window_s is None else (tu >= window_s[0]) & (tu <= window_s[1])
+    t = tu[keep]
+    q = uav.position_enu_m[keep]
+    eta = np.stack([np.stack([np.interp(t, tv, usv.position_enu_m[:, j, c]) for c in range(3)], axis=-1)
+                    for j in range(len(usv.ids))], axis=1)  # (T, n_s, 3)
+    out: list[dict[str, Any]] = []
+    for i, u in enumerate(uav.ids):
+        dist = np.linalg.norm(q[:, i, None, :2] - eta[:, :, :2], axis=-1).min(axis=1)
+        with np.errstate(invalid="ignore"):
+            at_sea = (q[:, i, 2] <= contact_m) & (dist > deck_radius_m)
+        onset = at_sea & ~np.concatenate([[True], at_sea[:-1]])
+        out += [{"uav": int(u), "t_s": float(t[k]), "distance_m": float(dist[k])} for k in np.flatnonzero(onset)]
+    return sorted(out, key=lambda c: c["t_s"])

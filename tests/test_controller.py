@@ -431,13 +431,19 @@ def test_hard_compatibility_never_reports_an_incompatible_usv(sin):
     ('previous assignment's QP infeasible'): the CBF of the UAV 4-5 pair (h < 0 after the late
     commands) leaves no compatible assignment whose matched CLF slack fits (17d)'s 0.1. With it
     on, the command is the priced model's (it meets every row) and the previous assignment is
-    kept; random perturbations of that state never report an incompatible USV either."""
-    priced, hard = [], []
-    cfg_priced = default_config(hard_compatibility=False)
+    kept; random perturbations of that state never report an incompatible USV either.
+    The approach corridor is off here: the state is that of the flight without it. With it the
+    same delayed flight meets such a tick earlier (2.94 s, UAV 5 -> USV 3 in the priced form),
+    and the hard rule again reports no incompatible USV."""
+    priced, hard, hard_corridor = [], [], []
+    cfg_priced = default_config(hard_compatibility=False, corridor=False)
     _delayed_loop(sin, cfg_priced, 7.0, on_tick=lambda c, s, r: _incompatible_picks(c, s, r, priced))
     assert priced and priced[0][1:3] == (4, 6) and "QP infeasible" in priced[0][3]
-    ctl, q, p = _delayed_loop(sin, default_config(), 6.84, on_tick=lambda c, s, r: _incompatible_picks(c, s, r, hard))
+    ctl, q, p = _delayed_loop(sin, default_config(corridor=False), 6.84,
+                              on_tick=lambda c, s, r: _incompatible_picks(c, s, r, hard))
     assert not hard
+    _delayed_loop(sin, default_config(), 3.2, on_tick=lambda c, s, r: _incompatible_picks(c, s, r, hard_corridor))
+    assert not hard_corridor
     rng = np.random.default_rng(5)
     relaxed = 0
     for _ in range(15):

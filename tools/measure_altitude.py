@@ -21,11 +21,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cduuf_mav.altitude import AltitudeLimits, altitude_summary  # noqa: E402
-from cduuf_mav.commands.common import parse_set  # noqa: E402
-from cduuf_mav.config import load_config  # noqa: E402
-from cduuf_mav.scenario import load_scenario  # noqa: E402
-from cduuf_mav.sim import simulate  # noqa: E402
+from cduuf_mav.altitude import AltitudeLimits, altitude_summary
+from cduuf_mav.commands.common import parse_set
+from cduuf_mav.config import load_config
+from cduuf_mav.scenario import load_scenario
+from cduuf_mav.sim import simulate
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -182,6 +182,7 @@ def main(argv: list[str]) -> int:
 
 
 def _main(args: argparse.Namespace, stop: StopRequest) -> int:
+    from cduuf_mav.altitude import altitude_limits, altitude_summary
     from cduuf_mav.config import ConfigError, load_config
     from cduuf_mav.gcs.snapshot import StaleRules
     from cduuf_mav.gcs.station import (
@@ -303,10 +304,12 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
         print(f"cduuf gcs: stopped before the mission started ({outcome.reason}); UAVs commanded to land", file=sys.stderr)
         return 130
     traj = outcome.recorder.trajectory()
+    altitude = altitude_summary(traj, altitude_limits(config))
     verdict = mission_verdict(traj, {u: (td.usv_id, td.t_s) for u, td in outcome.touchdowns.items()}, outcome.reason,
-                              config.d_min_m, outcome.lost_uavs)
+                              config.d_min_m, outcome.lost_uavs, sea_contacts=altitude["contacts"])
     summary = {"scenario": scenario.name, "profile": config.profile, "cbf_enabled": config.cbf_enabled,
-               **summarize(traj, d_min_m=config.d_min_m), **summary_extras(outcome, settings, station.uav_ids),
+               **summarize(traj, d_min_m=config.d_min_m), "altitude": altitude,
+               **summary_extras(outcome, settings, station.uav_ids),
                "verdict": {"ok": verdict.ok, "reasons": list(verdict.reasons)}}
     paths = write_run(out, traj, summary, figures=not args.no_figures, d_min_m=config.d_min_m,
                       title=f"{scenario.name} over {args.link}")

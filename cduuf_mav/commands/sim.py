@@ -70,6 +70,7 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     from cduuf_mav.run_folder import write_run
     from cduuf_mav.scenario import ScenarioError, load_scenario
     from cduuf_mav.sim import simulate
+    from cduuf_mav.touchdown import format_touchdowns
 
     try:
         scenario = load_scenario(args.scenario)
@@ -125,6 +126,8 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
     print(format_summary(summary))
     alt = summary["altitude"]
     print(format_altitude(alt, summary["uav_ids"]))
+    print(f"touchdowns (the touchdown rule, as the ground station's): {summary['landed']} of {len(summary['uav_ids'])}")
+    print(format_touchdowns(res.touchdowns, summary["uav_ids"]))
     print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
     if alt["sea_contacts_total"]:
         fc = alt["first_sea_contact"]

@@ -413,7 +413,7 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
     person, the Verdict)."""
     from cduuf_mav.gcs.verdict import Verdict, mission_verdict
     from cduuf_mav.run_folder import read_trajectory_csv, write_summary_json
-    from cduuf_mav.truth import read_truth, separation_report, touchdown_errors
+    from cduuf_mav.truth import read_truth, sea_contacts, separation_report, touchdown_errors
 
     summ = json.loads((out / "summary.json").read_text())
     d_min = float(summ.get("d_min_m", 1.0))
@@ -453,6 +453,7 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
         try:
             usv = read_truth(out / TRUTH_USV)
             section["touchdown_error_m"] = touchdown_errors(uav, usv, tds, epoch)
+            section["sea_contacts"] = sea_contacts(uav, usv, epoch, window)
         except (OSError, ValueError) as exc:
             section["touchdown_error_m"] = None
             if tds:
@@ -461,7 +462,8 @@ def judge_on_truth(out: Path, scenario: Any, epoch: float | None, profile: Any =
         line = f"truth: {missing}"
     v = mission_verdict(traj, tds, str(g.get("end_reason", "?")), d_min, g.get("lost_uavs") or (),
                         min_distance_m=min_d, distance_basis="the emulators' truth",
-                        touchdown_truth_m=section.get("touchdown_error_m") if not missing else None)
+                        touchdown_truth_m=section.get("touchdown_error_m") if not missing else None,
+                        sea_contacts=section.get("sea_contacts") or ())
     if missing:
         v = Verdict(False, (*v.reasons, missing))
     summ["truth"] = section

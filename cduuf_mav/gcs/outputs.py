@@ -7,6 +7,7 @@ and the run folder's ground-station files beside what :mod:`cduuf_mav.results` w
 from __future__ import annotations
 
 import csv
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,7 +91,7 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "rate_hz": settings.rate_hz,
             "end_reason": outcome.reason,
             "ticks": outcome.ticks,
-            "touchdowns": {str(u): {"usv": tds[u].usv_id, "t_s": tds[u].t_s, "error_m": tds[u].error_m} for u in sorted(tds)},
+            "touchdowns": {str(u): tds[u].as_dict() for u in sorted(tds)},
             "landed": len(tds),
             "all_landed": all(u in tds for u in uav_ids),
             "lost_uavs": outcome.lost_uavs,
@@ -112,7 +113,6 @@ def summary_extras(outcome: RunOutcome, settings: GcsSettings, uav_ids: Sequence
             "signing": None if settings.signing_key is None else {"key_id": settings.signing_key.key_id},
             "security": {str(u): c for u, c in sorted(outcome.security.items())},
             "plausibility": outcome.plausibility,
-            "touchdown_rules": {"error_m": settings.touchdown.error_m, "speed_mps": settings.touchdown.speed_mps,
-                                "hold_s": settings.touchdown.hold_s},
+            "touchdown_rules": dataclasses.asdict(settings.touchdown),
         }
     }

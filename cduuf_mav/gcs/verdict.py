@@ -2,7 +2,7 @@
 
 A mission succeeded when every UAV is down (the touchdown rule) on a USV that was compatible
 with it when it touched down, at most one UAV per USV, within the time limit, and no two UAVs
-came closer than D_min at any tick; judged on the emulators' truth (``cduuf up``), also every
+came closer than D_min at any tick, and no UAV met the sea away from a deck; judged on the emulators' truth (``cduuf up``), also every
 touchdown within :data:`TOUCHDOWN_TRUTH_MAX_M` of its USV. A UAV lost for a while (its link silent, or out of offboard)
 and re-taken before it touched down is not a failure; one lost and never down is. Anything else is a failure with a one-line reason. Pure:
 no I/O; reads the trajectory and the touchdowns.
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -42,14 +43,17 @@ def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]
                     d_min_m: float, lost_uavs: Sequence[int] = (), min_distance_m: float | None = None,
                     distance_basis: str | None = None,
                     touchdown_truth_m: Mapping[str, float | None] | None = None,
-                    touchdown_truth_max_m: float = TOUCHDOWN_TRUTH_MAX_M) -> Verdict:
+                    touchdown_truth_max_m: float = TOUCHDOWN_TRUTH_MAX_M,
+                    sea_contacts: Sequence[Mapping[str, Any]] = ()) -> Verdict:
     """The verdict of a run. ``touchdowns``: UAV id -> (USV id, mission time s); ``end_reason``:
     the loop's (``all down``, ``time limit``, ``stopped``); ``min_distance_m``: the smallest
     inter-UAV distance (m) if measured elsewhere (e.g. on the emulators' truth), else the
     trajectory's; ``distance_basis``: where it was measured, named in the reason
     (``two UAVs 0.912 m apart on the emulators' truth``); ``touchdown_truth_m``: per UAV id (str)
     its true distance (m) to its USV at the declared touchdown (None: the truth does not cover that
-    moment), checked against ``touchdown_truth_max_m``."""
+    moment), checked against ``touchdown_truth_max_m``; ``sea_contacts``: each UAV's contacts with
+    the sea away from every deck (``{uav, t_s, distance_m}``, distance to the nearest deck, m, or
+    None; cduuf_mav/altitude.py), every one a failure."""
     reasons: list[str] = []
     lost = sorted(set(lost_uavs) - set(touchdowns))  # lost for a while and re-taken, then down: not a failure
     missing = [u for u in traj.uav_ids if u not in touchdowns and u not in lost]
@@ -80,6 +84,17 @@ def mission_verdict(traj: Trajectory, touchdowns: Mapping[int, tuple[int, float]
             elif not e <= touchdown_truth_max_m:  # NaN fails too
                 reasons.append(f"UAV {u} declared down on USV {v} at t = {t:.2f} s but {e:.2f} m from it on the "
                                f"emulators' truth (> {touchdown_truth_max_m:g} m: off the deck)")
+    seen: set[int] = set()
+    for c in sea_contacts:
+        u = int(c["uav"])
+        if u in seen:
+            continue
+        seen.add(u)
+        n = sum(1 for x in sea_contacts if int(x["uav"]) == u)
+        dist = c.get("distance_m")
+        away = "" if dist is None else f", {dist:.2f} m from the nearest deck"
+        reasons.append(f"UAV {u} met the sea at t = {float(c['t_s']):.2f} s{away}"
+                       + (f" ({n} sea contacts)" if n > 1 else ""))
     d = min_distance_m if min_distance_m is not None else _min_distance(traj)
     if d < d_min_m:
         on = f" on {distance_basis}" if distance_basis else ""
