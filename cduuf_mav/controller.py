@@ -60,6 +60,22 @@ def surface_lower_bound(q: np.ndarray, p: np.ndarray, xi: np.ndarray, z_floor: f
     return np.clip(lb, -xi, xi)
 
 
+def surface_floor_m(surface_z_m: float, gamma: float, usv_pos: np.ndarray, usv_vel: np.ndarray,
+                    available: np.ndarray) -> float:
+    """The surface barrier's floor (m, ENU z): ``surface_z_m`` below the mean sea surface in a
+    calm sea (every deck at z = 0, at rest: the floor unchanged); in waves below the lowest
+    available deck too, by the decks' largest heave rate over ``gamma`` more, so that a UAV
+    riding any deck down at that rate is not braked by the barrier (it needs |v_z| <= gamma
+    (z - floor)). The approach corridor, not this floor, keeps UAVs off the waves away from their
+    decks."""
+    ok = np.asarray(available, dtype=bool) & np.all(np.isfinite(usv_pos), axis=1) & np.all(np.isfinite(usv_vel), axis=1)
+    if not ok.any():
+        return float(surface_z_m)
+    low = min(0.0, float(np.min(np.asarray(usv_pos)[ok, 2])))
+    rate = float(np.max(np.abs(np.asarray(usv_vel)[ok, 2])))
+    return float(surface_z_m + low - rate / gamma)
+
+
 def _finite(x: np.ndarray, *, nan: float = 0.0, posinf: float | None = None, neginf: float | None = None) -> np.ndarray:
     """``np.nan_to_num(x, nan=, posinf=, neginf=)``, without its cost when ``x`` is already finite."""
     return x if np.isfinite(x).all() else np.nan_to_num(x, nan=nan, posinf=posinf, neginf=neginf)
@@ -223,9 +239,14 @@ class Controller:
             available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
             matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
             w_match=cfg.matched_slack_weight, corridor_g=cor_g, corridor_rhs=cor_rhs,
-            u_lb_z=surface_lower_bound(qa, pa, xi, cfg.surface_z_m, cfg.surface_gamma_per_s)
-            if cfg.surface_barrier else None,
+            u_lb_z=self._surface_bound(qa, pa, xi, qs, vs, avail) if cfg.surface_barrier else None,
         )
+
+    def _surface_bound(self, qa: np.ndarray, pa: np.ndarray, xi: np.ndarray, qs: np.ndarray, vs: np.ndarray,
+                       avail: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        floor = surface_floor_m(cfg.surface_z_m, cfg.surface_gamma_per_s, qs, vs, avail)
+        return surface_lower_bound(qa, pa, xi, floor, cfg.surface_gamma_per_s)
 
     def prewarm(self, snap: FleetSnapshot) -> None:
         """Run a tick's pure parts once on ``snap`` and discard the result (input check, the

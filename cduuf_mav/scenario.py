@@ -8,6 +8,8 @@ fleet datum ``datum = [lat_deg, lon_deg, alt_m]``; ids are 1-based in file order
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
@@ -19,6 +21,10 @@ import numpy as np
 from cduuf_mav import tomlfile
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot
 from cduuf_mav.paths import UsvPath
+from cduuf_mav.sea_state import SEA_STATE_HS_M, WaveField
+
+DECK_ACCEL_STEP_S = 1e-3
+"""Step (s) of the central difference that gives a deck's heave acceleration."""
 
 
 class ScenarioError(ValueError):
@@ -71,6 +77,30 @@ class Event(_S, frozen=True):
     features: dict[str, float] = {}
 
 
+class SeaDecl(_S, frozen=True):
+    """The sea the USVs float on (cduuf_mav/sea_state.py): WMO sea state ``state`` 0..6 (0: calm,
+    the paper's sea, every deck flat at z = 0), or a significant wave height ``hs_m`` (m) that
+    overrides it; ``peak_period_s`` (s, default the fully developed sea's), the waves' mean
+    direction ``heading_deg`` (ENU, counter-clockwise from east) and the wave field's ``seed``."""
+
+    state: int = 0
+    hs_m: float | None = None
+    peak_period_s: float | None = None
+    heading_deg: float = 0.0
+    seed: int = 0
+
+    @property
+    def calm(self) -> bool:
+        return (self.hs_m if self.hs_m is not None else SEA_STATE_HS_M[self.state]) == 0.0
+
+
+@functools.lru_cache(maxsize=16)
+def wave_field(sea: SeaDecl) -> WaveField:
+    """The (cached, immutable) wave field of ``sea``."""
+    hs = sea.hs_m if sea.hs_m is not None else SEA_STATE_HS_M[sea.state]
+    return WaveField(hs, peak_period_s=sea.peak_period_s, heading_rad=math.radians(sea.heading_deg), seed=sea.seed)
+
+
 class Scenario(_S, frozen=True):
     name: str
     description: str = ""
@@ -84,6 +114,7 @@ class Scenario(_S, frozen=True):
     usvs: list[UsvDecl] = []
     events: list[Event] = []
     controller: dict[str, Any] = {}
+    sea: SeaDecl = SeaDecl()
 
     # ---- derived views -------------------------------------------------------------------
     @property
@@ -120,10 +151,32 @@ class Scenario(_S, frozen=True):
         return silent
 
     def usv_states(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(n_s, 3) positions m, velocities m/s, accelerations m/s^2 (ENU) at ``t_s``."""
+        """(n_s, 3) positions m, velocities m/s, accelerations m/s^2 (ENU) at ``t_s``: the path's,
+        and in a sea that is not calm the deck's heave in z (height, rate and, by a central
+        difference over +-``DECK_ACCEL_STEP_S``, acceleration)."""
         states = [s.path.state(t_s) for s in self.usvs]
         pos, vel, acc = (np.array([st[k] for st in states]) for k in range(3))
+        if not self.sea.calm:
+            wf = wave_field(self.sea)
+            h = DECK_ACCEL_STEP_S
+            for j, usv in enumerate(self.usvs):
+                d = wf.deck(t_s, pos[j], vel[j], acc[j])
+                rates = [wf.deck(t, *usv.path.state(t)).z_rate_mps for t in (t_s - h, t_s + h)]
+                pos[j, 2] += d.z_m
+                vel[j, 2] += d.z_rate_mps
+                acc[j, 2] += (rates[1] - rates[0]) / (2.0 * h)
         return pos, vel, acc
+
+    def usv_deck_attitude(self, t_s: float) -> np.ndarray | None:
+        """(n_s, 2) each deck's (roll, pitch), rad, at ``t_s``; None in a calm sea."""
+        if self.sea.calm:
+            return None
+        wf = wave_field(self.sea)
+        out = np.zeros((len(self.usvs), 2))
+        for j, usv in enumerate(self.usvs):
+            d = wf.deck(t_s, *usv.path.state(t_s))
+            out[j] = (d.roll_rad, d.pitch_rad)
+        return out
 
     def snapshot(
         self,
@@ -144,6 +197,7 @@ class Scenario(_S, frozen=True):
         vehicles). Ids are 1-based in file order; every UAV is controlled.
         """
         eta, nu, tau = self.usv_states(t_s)
+        att = self.usv_deck_attitude(t_s)
         feats = self.usv_feature_matrix(t_s)
         silent = self.usv_silent(t_s)
         if previous is not None and silent.any():
@@ -151,6 +205,8 @@ class Scenario(_S, frozen=True):
             nu[silent] = previous.usv_velocity_enu_mps[silent]
             tau[silent] = previous.usv_accel_enu_mps2[silent]
             feats[silent] = previous.usv_features[silent]
+            if att is not None and previous.usv_deck_attitude_rad is not None:
+                att[silent] = previous.usv_deck_attitude_rad[silent]
         n_a = len(self.uavs)
         return FleetSnapshot(
             t_s=t_s,
@@ -167,6 +223,7 @@ class Scenario(_S, frozen=True):
             usv_features=feats,
             usv_available=~silent,
             uav_controlled=np.ones(n_a, dtype=bool),
+            usv_deck_attitude_rad=att,
         )
 
     def uav_initial_states(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -225,6 +282,13 @@ class Scenario(_S, frozen=True):
             unknown = set(ev.features) - set(names)
             if unknown:
                 raise ScenarioError(f"{where}: events[{k}].features: unknown {sorted(unknown)}")
+        sea = self.sea
+        if not 0 <= sea.state < len(SEA_STATE_HS_M):
+            raise ScenarioError(f"{where}: sea.state must be a WMO sea state 0..{len(SEA_STATE_HS_M) - 1}")
+        if sea.hs_m is not None and not (math.isfinite(sea.hs_m) and sea.hs_m >= 0):
+            raise ScenarioError(f"{where}: sea.hs_m must be >= 0 m")
+        if sea.peak_period_s is not None and not (math.isfinite(sea.peak_period_s) and sea.peak_period_s > 0):
+            raise ScenarioError(f"{where}: sea.peak_period_s must be > 0 s")
         if self.duration_s <= 0:
             raise ScenarioError(f"{where}: duration_s must be > 0")
         st = self.uav_start

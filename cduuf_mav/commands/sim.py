@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", type=Path, default=None, metavar="FILE", help="controller configuration TOML")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override one controller configuration key (repeatable)")
+    ap.add_argument("--sea-state", type=int, default=None, metavar="CODE",
+                    help="WMO sea state 0..6 of the USVs' sea, replacing the scenario's [sea] state (0: calm)")
     add_mission_time(ap, old="--duration")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
@@ -76,6 +78,10 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
         scenario = load_scenario(args.scenario)
         if args.mission_time_s is not None:
             scenario = msgspec.structs.replace(scenario, duration_s=args.mission_time_s)
+        if args.sea_state is not None:
+            scenario = msgspec.structs.replace(scenario, sea=msgspec.structs.replace(scenario.sea, state=args.sea_state,
+                                                                                     hs_m=None))
+            scenario.validate()
         overrides = {**scenario.controller, **parse_set(args.sets)}
         config = load_config(args.config, overrides)
     except (ScenarioError, ConfigError, ValueError) as exc:
