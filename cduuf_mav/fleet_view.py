@@ -108,6 +108,9 @@ class FleetViewSnapshot:
     error_m: np.ndarray | None = None
     error_bound_m: float = math.inf
     horizon_s: float = math.inf
+    # (n, 2) each deck's (roll, pitch), rad, from cduuf.usv_state.v2 samples (0 where a USV sends
+    # none); None when no held sample carries a deck (v1 publishers, a calm sea's view)
+    deck_attitude_rad: np.ndarray | None = None
     conflict: np.ndarray | None = None
     """Per USV: its samples conflict (two sources; cduuf_mav.plausibility): not available."""
 
@@ -360,6 +363,8 @@ class FleetView:
         zero3, nan_f = (0.0, 0.0, 0.0), (math.nan,) * nf
         cols: tuple[list[Any], ...] = ([], [], [], [], [], [], [], [], [])
         pos_l, vel_l, acc_l, feat_l, known_l, age_l, t_l, status, ival_l = cols
+        att_l: list[tuple[float, float]] = []
+        any_deck = False
         for uid in ids:  # plain lists, one array per field after the loop
             h = held.get(uid)
             row: tuple[Any, ...]
@@ -371,6 +376,12 @@ class FleetView:
                 row = (st.position_enu_m, st.velocity_enu_mps, st.accel_enu_mps2 if known else zero3,
                        tuple(st.features[name] for name in names), known, self._age(h, now), st.t_s, st.status,
                        h.interval_s)
+            deck = getattr(st, "deck", None) if h is not None else None
+            if deck is not None:
+                any_deck = True
+                att_l.append((deck.roll_rad, deck.pitch_rad))
+            else:
+                att_l.append((0.0, 0.0))
             for out, value in zip(cols, row):
                 out.append(value)
         pos = np.array(pos_l, dtype=float).reshape(n, 3)
@@ -387,6 +398,7 @@ class FleetView:
         available = (error <= self.error_bound_m) & ~conflict & np.array(
             [st != "unavailable" and st != "unheard" for st in status], dtype=bool)
         return FleetViewSnapshot(
+            deck_attitude_rad=np.array(att_l, dtype=float).reshape(n, 2) if any_deck else None,
             now_unix_s=now,
             usv_ids=tuple(ids),
             feature_names=self.feature_names,

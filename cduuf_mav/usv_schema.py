@@ -10,7 +10,8 @@ Key space (``<fleet>`` matches ``[A-Za-z0-9_.-]+``; default ``default``):
   diagnostics.
 
 Payloads are UTF-8 JSON objects (Zenoh encoding ``application/json``) carrying a ``schema``
-string naming the payload type and its version (``cduuf.usv_state.v1``, ...). A reader rejects
+string naming the payload type and its version (``cduuf.usv_state.v1``, ...; a USV state may
+also come as ``cduuf.usv_state.v2``, which adds the deck's attitude, :class:`UsvStateV2`). A reader rejects
 a sample whose ``schema`` it does not know. Frames and units: ENU metres about the fleet datum
 (z up, sea surface z = 0), SI units, times in seconds. ``t_s`` is the fleet's mission clock (s)
 at measurement; ``stamp_unix_s`` is the publisher's wall clock (Unix time, s) at measurement.
@@ -26,6 +27,7 @@ from typing import Annotated, Literal, TypeVar, overload
 import msgspec
 
 USV_STATE_SCHEMA = "cduuf.usv_state.v1"
+USV_STATE_SCHEMA_V2 = "cduuf.usv_state.v2"
 GCS_ASSIGNMENT_SCHEMA = "cduuf.gcs_assignment.v1"
 GCS_DIAGNOSTICS_SCHEMA = "cduuf.gcs_diagnostics.v1"
 ENCODING = "application/json"
@@ -100,6 +102,35 @@ class UsvState(_Msg, frozen=True, tag=USV_STATE_SCHEMA):
     source: Annotated[str, msgspec.Meta(max_length=128)] = ""
 
 
+AngleRad = Annotated[float, msgspec.Meta(ge=-1.6, le=1.6)]
+"""A deck's roll or pitch, rad (|angle| < pi / 2)."""
+AngleRateRadps = Annotated[float, msgspec.Meta(ge=-100.0, le=100.0)]
+"""A deck's roll or pitch rate, rad/s."""
+
+
+class DeckState(msgspec.Struct, frozen=True, forbid_unknown_fields=False):
+    """A deck's motion in the waves (cduuf_mav/sea_state.py): height ``z_m`` (m, ENU z) and its
+    rate (m/s), ``roll_rad`` (positive starboard down) and ``pitch_rad`` (positive bow up) in the
+    hull frame and their rates (rad/s)."""
+
+    z_m: PositionM
+    roll_rad: AngleRad
+    pitch_rad: AngleRad
+    z_rate_mps: VelocityMps
+    roll_rate_radps: AngleRateRadps = 0.0
+    pitch_rate_radps: AngleRateRadps = 0.0
+
+
+class UsvStateV2(UsvState, frozen=True, tag=USV_STATE_SCHEMA_V2):
+    """``cduuf.usv_state.v2``: :class:`UsvState` (v1, still accepted) plus the deck. In v2
+    ``position_enu_m``, ``velocity_enu_mps`` and ``accel_enu_mps2`` are those of the deck's
+    reference point, the landing point (their z: the deck's height, heave rate and heave
+    acceleration; 0 in a calm sea, as in v1); ``deck`` repeats the height and rate and adds the
+    deck's roll and pitch and their rates (``null``: not known, a v1 reader's view)."""
+
+    deck: DeckState | None = None
+
+
 class GcsAssignment(_Msg, frozen=True, tag=GCS_ASSIGNMENT_SCHEMA):
     """The ground station's assignment at one tick (``cduuf/<fleet>/gcs/assignment``).
 
@@ -156,10 +187,11 @@ class GcsDiagnostics(_Msg, frozen=True, tag=GCS_DIAGNOSTICS_SCHEMA):
     conflict_usvs: list[VehicleId] = []
 
 
-Message = UsvState | GcsAssignment | GcsDiagnostics
+Message = UsvState | UsvStateV2 | GcsAssignment | GcsDiagnostics
 _M = TypeVar("_M", UsvState, GcsAssignment, GcsDiagnostics)
 SCHEMAS: dict[str, type[Message]] = {
     USV_STATE_SCHEMA: UsvState,
+    USV_STATE_SCHEMA_V2: UsvStateV2,
     GCS_ASSIGNMENT_SCHEMA: GcsAssignment,
     GCS_DIAGNOSTICS_SCHEMA: GcsDiagnostics,
 }

@@ -1,6 +1,8 @@
 """USV emulators: a scenario's USVs following their paths and publishing their state on Zenoh.
 
-Each USV publishes a :class:`~cduuf_mav.usv_schema.UsvState` on ``cduuf/<fleet>/usv/<id>/state``
+Each USV publishes a :class:`~cduuf_mav.usv_schema.UsvStateV2` (``cduuf.usv_state.v2``: the
+deck's reference point, heaving in the scenario's sea, and the deck's roll and pitch; calm by
+default, every deck flat at z = 0) on ``cduuf/<fleet>/usv/<id>/state``
 at ``rate_hz``. Time is the fleet's mission clock ``t_s = clock() - epoch_unix_s`` (pass the same
 epoch to every process of a run to share one clock). Scripted events of the scenario apply at
 their ``t_s``: ``set_features`` changes the published features (the paper's USV-6 charging
@@ -17,9 +19,17 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
-from cduuf_mav.scenario import Scenario
+from cduuf_mav.scenario import Scenario, wave_field
+from cduuf_mav.sea_state import CALM_DECK
 from cduuf_mav.truth import TruthWriter
-from cduuf_mav.usv_schema import DEFAULT_FLEET, ENCODING, UsvState, encode_unchecked, usv_state_key
+from cduuf_mav.usv_schema import (
+    DEFAULT_FLEET,
+    ENCODING,
+    DeckState,
+    UsvStateV2,
+    encode_unchecked,
+    usv_state_key,
+)
 from cduuf_mav.zenoh_config import STATE_QOS, PublisherQos
 
 if TYPE_CHECKING:
@@ -102,7 +112,8 @@ class UsvEmulator:
                 self._silent_override[int(usv_id)] = bool(silent)
 
     def record_truth(self, path: str) -> None:
-        """From now on :meth:`run` writes every USV's true (path) position, silent ones included,
+        """From now on :meth:`run` writes every USV's true position (its deck's reference point: the
+        path's, heaving in the scenario's sea), silent ones included,
         to ``path`` at each publishing period (``cduuf_mav.truth`` format: Unix time, mission time)."""
         self.truth = TruthWriter(path, self.usv_ids, prefix="usv")
 
@@ -110,7 +121,8 @@ class UsvEmulator:
         """One truth row at mission time ``t_s`` (no-op without :meth:`record_truth`)."""
         if self.truth is None:
             return
-        rows = [self.scenario.usvs[uid - 1].path.state(t_s)[0] for uid in self.usv_ids]
+        pos = self.scenario.usv_states(t_s)[0]  # the deck's reference point (heave included)
+        rows = [pos[uid - 1] for uid in self.usv_ids]
         self.truth.write(self.epoch_unix_s + t_s, t_s, rows)
         if self.truth.failed:
             self.truth = None
@@ -135,10 +147,12 @@ class UsvEmulator:
                 silent = ev.kind == "silent"
         return feats, silent
 
-    def states(self, t_s: float) -> list[UsvState]:
+    def states(self, t_s: float) -> list[UsvStateV2]:
         """The samples the publishing USVs send at mission time ``t_s`` (silent ones left out)."""
         stamp = self.epoch_unix_s + t_s
         out = []
+        calm = self.scenario.sea.calm
+        rows = self.scenario.usv_states(t_s)
         with self._lock:
             self._seq += 1
             seq = self._seq
@@ -150,12 +164,17 @@ class UsvEmulator:
             if silent:
                 continue
             feats.update(overrides.get(uid, {}))
-            pos, vel, acc = self.scenario.usvs[uid - 1].path.state(t_s)
+            # the deck's reference point, heaving in the scenario's sea (the path's own in a calm one)
+            pos, vel, acc = (a[uid - 1] for a in rows)
+            deck = CALM_DECK if calm else wave_field(self.scenario.sea).deck(t_s, *self.scenario.usvs[uid - 1].path.state(t_s))
             vx, vy = float(vel[0]), float(vel[1])
             if math.hypot(vx, vy) > 1e-6:
                 self._heading[uid] = math.atan2(vy, vx)
             out.append(
-                UsvState(
+                UsvStateV2(
+                    deck=DeckState(z_m=float(pos[2]), roll_rad=deck.roll_rad, pitch_rad=deck.pitch_rad,
+                                   z_rate_mps=float(vel[2]), roll_rate_radps=deck.roll_rate_radps,
+                                   pitch_rate_radps=deck.pitch_rate_radps),
                     usv_id=uid,
                     t_s=float(t_s),
                     stamp_unix_s=float(stamp),

@@ -65,7 +65,8 @@ def test_optional_fields_default_and_unknown_fields_ignored() -> None:
         (b'{"schema": "cduuf.usv_state.v1", "t_s": NaN}', "json"),
         (b"[]", "schema"),
         (b'{"usv_id": 1}', "schema"),
-        (b'{"schema": "cduuf.usv_state.v2"}', "schema"),
+        (b'{"schema": "cduuf.usv_state.v3"}', "schema"),
+        (b'{"schema": "cduuf.usv_state.v2"}', "invalid"),  # known since the deck's attitude: fields missing
         (b'{"schema": 1}', "schema"),
     ],
 )

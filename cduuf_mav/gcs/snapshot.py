@@ -244,6 +244,7 @@ def build_snapshot(
         usv_available=np.asarray(f.available, dtype=bool).copy(),
         uav_controlled=controlled,
         uav_margin_m=margin,
+        usv_deck_attitude_rad=getattr(f, "deck_attitude_rad", None),
     )
     return snap, age
 
