@@ -190,13 +190,16 @@ def test_altitude_summary_counts_contacts_and_low_far_time():
     lim = AltitudeLimits(deck_radius_m=0.0)
     a = altitude_summary(traj, lim)
     assert len(a["sea_contacts"]) == len(traj.uav_ids) and a["low_far_total_s"] >= 0.0
-    # push UAV 1 down to the surface far from every boat for the whole run
+    # UAV 1 comes down to the surface far from every boat at t = 1 s and stays there
     q = traj.uav_position_enu_m.copy()
-    q[:, 0, :] = [500.0, 500.0, 0.0]
+    q[1:, 0, :] = [500.0, 500.0, 0.0]
     b = altitude_summary(dataclasses.replace(traj, uav_position_enu_m=q), lim)
     assert b["sea_contacts"][0] == 1 and b["first_sea_contact"]["uav"] == traj.uav_ids[0]
-    if traj.assignment[:, 0].all():
-        assert b["low_far_s"][0] == pytest.approx(traj.t_s[-1] - traj.t_s[0] + (traj.t_s[-1] - traj.t_s[-2]))
+    assert b["first_sea_contact"]["t_s"] == traj.t_s[1]
+    assert b["low_far_s"][0] == pytest.approx(traj.t_s[-1] - traj.t_s[1] + (traj.t_s[-1] - traj.t_s[-2]))
+    q[0, 0, :] = [500.0, 500.0, 0.0]  # on the water from the start: not a contact until it comes back down
+    c = altitude_summary(dataclasses.replace(traj, uav_position_enu_m=q), lim)
+    assert c["sea_contacts"][0] == 0
 
 
 def test_glide_clf_matches_finite_differences():

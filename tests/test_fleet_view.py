@@ -276,7 +276,7 @@ def _malformed(rng: random.Random, fleet: str, good_t: dict[int, float]) -> tupl
     elif kind == 7:
         return key, json.dumps(obj).replace('"t_s": ', '"t_s": 1e999, "y": ').encode()  # inf
     elif kind == 8:
-        obj["schema"] = rng.choice(["cduuf.usv_state.v2", "cduuf.usv_state.v0", "", 1, None])
+        obj["schema"] = rng.choice(["cduuf.usv_state.v3", "cduuf.usv_state.v0", "", 1, None])
     elif kind == 9:
         del obj["schema"]
     elif kind == 10:

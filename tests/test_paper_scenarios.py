@@ -36,7 +36,8 @@ PAPER_SEED = 19  # paper-sinusoid seed 19 flies the paper's assignments (README)
 PAPER_SINUSOID = [((4, 2, 3, 6, 5), 0.0, 2.98), ((3, 1, 2, 4, 5), 3.0, 30.0)]  # (assignment, t from, t to) s
 PAPER_CIRCLES_SEED = 5  # starts on the paper's {3,1,2,5,4}, settles on {1,2,3,5,4} (README)
 NOCBF = "paper-sinusoid-nocbf"
-NOCBF_SEED = 20  # a seed whose no-CBF run loses separation after the reassignment (like Fig. 7)
+NOCBF_SEED = 2  # a seed whose no-CBF run loses separation after the reassignment (like Fig. 7): 0.52 m at 8.28 s
+# with the default profile's approach corridor (seed 20, the one before it, now keeps 1 m without the CBF)
 FINAL_WINDOW_S = 2.0  # the landing error is the max over the final 2 s (NOTES: not the last tick)
 LANDING_TOL_M = 0.1
 FAILURE_T_S = 3.0  # USV-6's charging failure in paper-sinusoid
@@ -227,8 +228,9 @@ def test_seed_19_flies_the_papers_assignments(runs):
 
 
 def test_circles_seed_5_starts_on_the_papers_assignment(runs):
-    """README: paper-circles seed 5 starts on the paper's {3,1,2,5,4} and settles on {1,2,3,5,4}
-    (UAVs 1 and 2, 3 and 4, have identical features: a swap of identical UAVs)."""
+    """README: paper-circles seed 5 starts on the paper's {3,1,2,5,4} and settles on {1,2,3,4,5}
+    with the default profile's approach corridor ({1,2,3,5,4} before it; UAVs 1 and 2 have
+    identical features, and USVs 4 and 5 too, which both UAVs 4 and 5 can take)."""
     segs = _segments(runs[("paper-circles", PAPER_CIRCLES_SEED)][0])
     assert segs[0][0] == (3, 1, 2, 5, 4) and segs[0][1] == 0.0
-    assert segs[-1][0] == (1, 2, 3, 5, 4) and segs[-1][2] == 30.0
+    assert segs[-1][0] == (1, 2, 3, 4, 5) and segs[-1][2] == 30.0
