@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cduuf_mav.config import ControllerConfig
-from cduuf_mav.constraints import cbf_rows, clf_rows
+from cduuf_mav.constraints import GlideReference, cbf_rows, clf_rows, corridor_rows
 from cduuf_mav.features import compatibility
 from cduuf_mav.fleet import FeatureRule, FleetSnapshot, TickDiagnostics, TickResult, TickStatus
 from cduuf_mav.miqp import BackendUnavailable, Solver, make_backend, registry
@@ -58,6 +58,22 @@ def surface_lower_bound(q: np.ndarray, p: np.ndarray, xi: np.ndarray, z_floor: f
     h = 2.0 * xi * (q[:, 2] - z_floor) - vz**2
     lb = np.where(vz < -1e-9, xi - gamma * h / (2.0 * np.maximum(-vz, 1e-9)), -np.inf)
     return np.clip(lb, -xi, xi)
+
+
+def surface_floor_m(surface_z_m: float, gamma: float, usv_pos: np.ndarray, usv_vel: np.ndarray,
+                    available: np.ndarray) -> float:
+    """The surface barrier's floor (m, ENU z): ``surface_z_m`` below the mean sea surface in a
+    calm sea (every deck at z = 0, at rest: the floor unchanged); in waves below the lowest
+    available deck too, by the decks' largest heave rate over ``gamma`` more, so that a UAV
+    riding any deck down at that rate is not braked by the barrier (it needs |v_z| <= gamma
+    (z - floor)). The approach corridor, not this floor, keeps UAVs off the waves away from their
+    decks."""
+    ok = np.asarray(available, dtype=bool) & np.all(np.isfinite(usv_pos), axis=1) & np.all(np.isfinite(usv_vel), axis=1)
+    if not ok.any():
+        return float(surface_z_m)
+    low = min(0.0, float(np.min(np.asarray(usv_pos)[ok, 2])))
+    rate = float(np.max(np.abs(np.asarray(usv_vel)[ok, 2])))
+    return float(surface_z_m + low - rate / gamma)
 
 
 def _finite(x: np.ndarray, *, nan: float = 0.0, posinf: float | None = None, neginf: float | None = None) -> np.ndarray:
@@ -187,8 +203,10 @@ class Controller:
             self._m_cache = compatibility(_finite(fa, nan=np.inf), _finite(fs, nan=-np.inf), self.rules)
             self._m_key = key
         m = self._m_cache * avail[:, None]  # an unavailable USV leaves the problem: no slack cost, alpha = 0
+        glide = GlideReference(cfg.corridor_h_safe_m, cfg.corridor_h0_m, cfg.corridor_slope, cfg.corridor_smooth_m,
+                               cfg.corridor_glide_margin_m) if cfg.corridor and cfg.corridor_clf_glide else None
         clf = clf_rows(qa, pa, qs, vs, ts, self._p1, self._p2, self._p3, cfg.w3_form, cfg.w3_rate, cfg.w3_sat_v,
-                       cfg.w3_rate_far)
+                       cfg.w3_rate_far, glide=glide)
         b = clf.b.copy()
         rhs = clf.rhs.copy()
         off = ~ctl[:, None] | ~avail[None, :]  # rows switched off: -delta <= 0
@@ -209,6 +227,13 @@ class Controller:
             drop |= ~(ctl[cbf.pairs[:, 0]] | ctl[cbf.pairs[:, 1]])  # nobody to command
             g[drop] = 0.0
             crhs[drop] = 1.0
+        cor_g = cor_rhs = None
+        if cfg.corridor:  # (17i): the matched pair's corridor barrier (docs/corridor.md)
+            cor = corridor_rows(qa, pa, qs, vs, ts, xi, cfg.corridor_h_safe_m, cfg.corridor_h0_m, cfg.corridor_slope,
+                                cfg.corridor_smooth_m, cfg.corridor_brake_frac, cfg.corridor_gamma_per_s)
+            cor_g, cor_rhs = cor.g.copy(), cor.rhs.copy()
+            cor_g[off] = 0.0  # the same pairs as the CLF rows switched off: 0 <= 0
+            cor_rhs[off] = 0.0
         forbid = None
         if cfg.hard_compatibility:
             # alpha[j, i] = 0 where M[j, i] = 0, for a controlled UAV with a compatible available USV
@@ -217,10 +242,15 @@ class Controller:
             forbid=forbid, m=m, clf_b=b, clf_rhs=rhs, cbf_pairs=cbf.pairs, cbf_g=g, cbf_rhs=crhs, xi=xi, controlled=ctl,
             available=avail, c_assign=cfg.c_assign, l_slack=cfg.l_slack, kappa=cfg.kappa, delta_max=cfg.delta_max,
             matched_slack_cap=cfg.matched_slack_cap, scale_17d=cfg.scale_17d, cbf_enabled=cfg.cbf_enabled,
-            w_match=cfg.matched_slack_weight,
-            u_lb_z=surface_lower_bound(qa, pa, xi, cfg.surface_z_m, cfg.surface_gamma_per_s)
-            if cfg.surface_barrier else None,
+            w_match=cfg.matched_slack_weight, corridor_g=cor_g, corridor_rhs=cor_rhs,
+            u_lb_z=self._surface_bound(qa, pa, xi, qs, vs, avail) if cfg.surface_barrier else None,
         )
+
+    def _surface_bound(self, qa: np.ndarray, pa: np.ndarray, xi: np.ndarray, qs: np.ndarray, vs: np.ndarray,
+                       avail: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        floor = surface_floor_m(cfg.surface_z_m, cfg.surface_gamma_per_s, qs, vs, avail)
+        return surface_lower_bound(qa, pa, xi, floor, cfg.surface_gamma_per_s)
 
     def prewarm(self, snap: FleetSnapshot) -> None:
         """Run a tick's pure parts once on ``snap`` and discard the result (input check, the

@@ -13,6 +13,8 @@ Agg backend, no display).
   per-axis limit xi (only when the commands are known: not for a ``trajectory.csv`` read back).
 - ``solver_times.png``: per-tick solver and tick wall time (ms, log) against the control period
   (the tick's deadline), non-optimal ticks marked (only when the tick diagnostics are known).
+- ``altitude.png``: each UAV's height with its matched deck's and the corridor floor
+  (cduuf_mav/altitude_plot.py).
 - ``summary_page.png``: one page of the above (top view, 3D, timeline, key numbers, errors,
   distances, accelerations, solver time, and a slot for an altitude figure), composed from their
   PNGs.
@@ -42,6 +44,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.ticker import NullLocator
 
+from cduuf_mav.altitude_plot import plot_altitude
 from cduuf_mav.results import DEFAULT_LANDING_THRESHOLD_M, Trajectory
 
 DPI = 100
@@ -564,6 +567,7 @@ def figure_plan(folder: str | Path, traj: Trajectory, d_min_m: float = 1.0, titl
     else:
         skipped["solver_times"] = "no tick diagnostics (no ticks.csv)"
     jobs.append(keep("trajectories_3d", lambda p: plot_trajectories_3d(traj, p, title)))
+    jobs.append(keep("altitude", lambda p: plot_altitude(traj, p, title)))
     jobs.append(("summary_page", lambda: plot_summary(traj, folder / "summary_page.png", drawn, d_min_m, title, summary)))
     return jobs, skipped
 

@@ -24,16 +24,18 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from cduuf_mav.altitude import altitude_limits, altitude_summary
 from cduuf_mav.config import ControllerConfig, load_config
 from cduuf_mav.fleet import FleetSnapshot, TickResult
 from cduuf_mav.results import Trajectory, TrajectoryRecorder, summarize
 from cduuf_mav.scenario import Scenario
+from cduuf_mav.touchdown import Touchdown, TouchdownDetector, TouchdownRules
 
 OnTick = Callable[[FleetSnapshot, TickResult], None]
 
@@ -49,12 +51,21 @@ class SimResult:
     wall_time_s: float
     backend: str
     missed_ticks: int = 0  # with charge_decision_time: grid ticks the busy controller did not run
+    touchdowns: dict[int, Touchdown] = field(default_factory=dict)
 
     def summary(self, **kwargs: Any) -> dict[str, Any]:
-        """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), plus
-        the run's scenario, seed, profile, step and wall time."""
+        """:func:`cduuf_mav.results.summarize` of the trajectory (D_min from the config), its
+        ``altitude`` (:func:`cduuf_mav.altitude.altitude_summary`, the corridor of the config),
+        ``touchdowns`` (by UAV id, :meth:`cduuf_mav.touchdown.Touchdown.as_dict`), ``landed`` and
+        ``all_landed`` (the touchdown rule's), plus the run's scenario, seed, profile, step and
+        wall time."""
         kwargs.setdefault("d_min_m", self.config.d_min_m)
         s = summarize(self.trajectory, **kwargs)
+        s["altitude"] = altitude_summary(self.trajectory, altitude_limits(self.config))
+        tds = self.touchdowns
+        s["touchdowns"] = {str(u): tds[u].as_dict() for u in sorted(tds)}
+        s["landed"] = len(tds)
+        s["all_landed"] = all(u in tds for u in s["uav_ids"])
         run = {
             "scenario": self.scenario.name,
             "seed": self.seed,
@@ -82,6 +93,7 @@ def simulate(
     progress: bool | None = None,
     on_tick: OnTick | None = None,
     charge_decision_time: bool = False,
+    touchdown: TouchdownRules | None = None,
 ) -> SimResult:
     """Fly ``scenario`` in-process for its ``duration_s``.
 
@@ -90,7 +102,9 @@ def simulate(
     scenario's ``uav_start.default_seed``). ``progress``: a tqdm bar on stderr (None: only when
     stderr is a terminal; it appears after 2 s, so short runs stay quiet). ``on_tick(snapshot,
     result)`` is called after every tick (for live views or recording). ``charge_decision_time``:
-    each command acts as late as its tick took (module docstring).
+    each command acts as late as its tick took (module docstring). ``touchdown``: the touchdown
+    rule's thresholds (default: the ground station's, :class:`TouchdownRules`), applied to every
+    decided tick's true state and assignment (:attr:`SimResult.touchdowns`).
     """
     from cduuf_mav.controller import make_controller
 
@@ -111,6 +125,7 @@ def simulate(
     controller = make_controller(cfg, scenario.feature_rules, n_a, n_s)
     recorder = TrajectoryRecorder(uav_ids, usv_ids, scenario.feature_names, uav_features, scenario.feature_rules)
     snap: FleetSnapshot | None = None  # the previous tick's (a silent USV keeps what it last published)
+    detector = TouchdownDetector(touchdown or TouchdownRules())
 
     t0 = time.perf_counter()
     bar = tqdm(
@@ -139,6 +154,7 @@ def simulate(
                     eta, feats = scenario.usv_states(t)[0], scenario.usv_feature_matrix(t)
                 recorder.record(t, q, p, result.assignment, eta, feats, result.diagnostics,
                                 accel_enu_mps2=result.accel_enu_mps2, accel_limit_mps2=xi)
+                detector.update(snap, result.assignment)
                 if on_tick is not None:
                     on_tick(snap, result)
                 u = np.nan_to_num(np.asarray(result.accel_enu_mps2, dtype=float).reshape(n_a, 3))
@@ -173,4 +189,5 @@ def simulate(
         wall_time_s=wall,
         backend=str(getattr(controller, "backend_name", "?")),
         missed_ticks=missed,
+        touchdowns=dict(detector.down),
     )

@@ -1,5 +1,6 @@
 """``cduuf sim``: fly a scenario in-process (no sockets), print a short summary and write the run
-folder (trajectory.csv, ticks.csv, summary.json, PNG figures)."""
+folder (trajectory.csv, ticks.csv, summary.json, PNG figures). Exit status 1 when a UAV met the
+sea away from every deck (cduuf_mav/altitude.py), 2 on bad input, 130 when stopped."""
 
 from __future__ import annotations
 
@@ -46,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", type=Path, default=None, metavar="FILE", help="controller configuration TOML")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override one controller configuration key (repeatable)")
+    ap.add_argument("--sea-state", type=int, default=None, metavar="CODE",
+                    help="WMO sea state 0..6 of the USVs' sea, replacing the scenario's [sea] state (0: calm)")
     add_mission_time(ap, old="--duration")
     ap.add_argument("--charge-decision-time", action="store_true",
                     help="each tick's command acts as late as the tick took (measured wall time); ticks the busy "
@@ -59,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cduuf sim``; returns the exit status (2 on bad input, 130 when stopped
+    """Entry point of ``cduuf sim``; returns the exit status (1 on a sea contact, 2 on bad input, 130 when stopped
     by Ctrl-C or SIGTERM)."""
     return run_main("cduuf sim", build_parser(), _run, argv)
 
@@ -74,6 +77,10 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
         scenario = load_scenario(args.scenario)
         if args.mission_time_s is not None:
             scenario = msgspec.structs.replace(scenario, duration_s=args.mission_time_s)
+        if args.sea_state is not None:
+            scenario = msgspec.structs.replace(scenario, sea=msgspec.structs.replace(scenario.sea, state=args.sea_state,
+                                                                                     hs_m=None))
+            scenario.validate()
         overrides = {**scenario.controller, **parse_set(args.sets)}
         config = load_config(args.config, overrides)
     except (ScenarioError, ConfigError, ValueError) as exc:
@@ -101,9 +108,11 @@ def _run(args: argparse.Namespace, stop: StopRequest) -> int:
 def _fly(args: argparse.Namespace, stop: StopRequest, scenario: Any, config: Any, seed: int, out: Path,
          figs: Any) -> int:
     """The run itself, after the inputs were checked; ``figs``: the figure process or None."""
+    from cduuf_mav.altitude import format_altitude
     from cduuf_mav.results import format_summary
     from cduuf_mav.run_folder import write_run
     from cduuf_mav.sim import simulate
+    from cduuf_mav.touchdown import format_touchdowns
 
     recording = None
     if args.record is not None:
@@ -142,11 +151,22 @@ def _fly(args: argparse.Namespace, stop: StopRequest, scenario: Any, config: Any
         return 1
     print(f"scenario {scenario.name}  seed {seed}  profile {config.profile}  cbf {config.cbf_enabled}"
           f"  dt {config.dt_s} s  wall {res.wall_time_s:.1f} s")
-    print(format_summary(summary), flush=True)
+    print(format_summary(summary))
+    alt = summary["altitude"]
+    print(format_altitude(alt, summary["uav_ids"]))
+    print(f"touchdowns (the touchdown rule, as the ground station's): {summary['landed']} of {len(summary['uav_ids'])}")
+    print(format_touchdowns(res.touchdowns, summary["uav_ids"]), flush=True)
     if figs is not None:
         done = figs.wait("cduuf sim", stop=stop.is_set)
         paths.update(done.paths)
         for note in done.notes():
             print(f"cduuf sim: {note}", file=sys.stderr)
     print(f"wrote {out}/: " + ", ".join(p.name for p in paths.values()))
-    return 130 if stop.is_set() else 0
+    if stop.is_set():
+        return 130
+    if alt["sea_contacts_total"]:
+        fc = alt["first_sea_contact"]
+        print(f"cduuf sim: FAILED: {alt['sea_contacts_total']} sea contact(s) away from every deck (first UAV{fc['uav']} "
+              f"at t = {fc['t_s']:.2f} s)", file=sys.stderr)
+        return 1
+    return 0
