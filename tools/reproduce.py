@@ -51,8 +51,8 @@ PAPER_SINUSOID_SWITCH_S = 3.0
 PAPER_CIRCLES_FIRST = (3, 1, 2, 5, 4)  # the paper's scenario-1 assignment
 PAPER_CIRCLES_SEED = 5  # docs: seed 5 starts on the paper's {3,1,2,5,4} and settles on {1,2,3,5,4}
 PAPER_SEED = 19  # docs: paper-sinusoid seed 19 reproduces the paper's assignments
-FIG7_SEED = 20  # docs: the no-CBF analogue of Fig. 7 (separation lost after the reassignment)
-NAMED_SINUSOID_SEEDS = (0, PAPER_SEED, FIG7_SEED)
+FIG7_SEED = 19  # docs: the no-CBF analogue of Fig. 7 (separation lost after the reassignment; the paper's seed)
+NAMED_SINUSOID_SEEDS = tuple(dict.fromkeys((0, PAPER_SEED, FIG7_SEED)))
 
 
 @dataclass(frozen=True)
