@@ -134,7 +134,7 @@ def read_assignments(out: Path) -> tuple[np.ndarray, np.ndarray]:
         rows = list(csv.DictReader(fh))
     n_a = sum(1 for k in rows[0] if k.startswith("uav") and k.endswith("_usv"))
     t = np.array([float(r["t"]) for r in rows])
-    a = np.array([[int(float(r[f"uav{i}_usv"])) for i in range(1, n_a + 1)] for r in rows])
+    a = np.array([[int(float(r[f"uav{i}_usv"] or 0)) for i in range(1, n_a + 1)] for r in rows])  # empty: none
     return t, a
 
 

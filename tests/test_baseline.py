@@ -80,7 +80,9 @@ def test_a_uav_whose_qp_is_infeasible_brakes_alone():
     # UAVs 1 and 2 inside D_min closing at 4 m/s: no command within |u| <= 1 meets their CBF half
     snap = _snap(q=[[0, 0, 5], [0.6, 0, 5], [20, 0, 5]], v=[[2, 0, 0], [-2, 0, 0], [0, 0, 0]],
                  usv_q=[[-10, 0, 0], [10, 0, 0], [20, 5, 0]], uav_f=np.full((3, 2), 0.5), usv_f=np.full((3, 2), 1.0))
-    ctl = BaselineController(load_config(overrides={"controller": "baseline"}), PAPER_FEATURES, 3, 3)
+    # corridor off: UAV 3, 5 m up and 5 m from its deck, is under the corridor's floor, which |u| <= 1
+    # cannot climb to at once: its own QP would be infeasible too (the test is about the CBF halves)
+    ctl = BaselineController(load_config(overrides={"controller": "baseline", "corridor": False}), PAPER_FEATURES, 3, 3)
     res = ctl.tick(snap)
     d = res.diagnostics
     assert d.status == "infeasible" and d.fallback and "UAV 1, 2" in d.message

@@ -80,10 +80,13 @@ def test_certified_ticks_equal_branch_and_bound(name, profile, seconds):
     assert off._backend.counts["certified"] == 0
 
 
-def test_certification_never_accepts_a_worse_assignment():
+@pytest.mark.parametrize("corridor", [False, True])
+def test_certification_never_accepts_a_worse_assignment(corridor):
     """Random unrelated instances in a row: the incumbent of one is usually not optimal for the
-    next; whatever the backend answers must be the MIQP's optimum."""
-    cfg = default_config()
+    next; whatever the backend answers must be the MIQP's optimum. With the approach corridor on,
+    these random states (UAVs low and far from the decks) leave the certificate nothing to prove
+    (on the paper flights it still answers 1481 of 1501 ticks): agreement is asserted, not use."""
+    cfg = default_config(corridor=corridor)
     rng = np.random.default_rng(5)
     on = make_backend(msgspec.structs.replace(cfg, certify_assignment=True), "gurobi")
     off = make_backend(msgspec.structs.replace(cfg, certify_assignment=False), "gurobi")
@@ -106,7 +109,8 @@ def test_certification_never_accepts_a_worse_assignment():
                 alt = off.solve(prob, fixed_assignment=a.assignment())
                 assert alt.objective == pytest.approx(b.objective, rel=OBJ_REL)
     # the jumps change the optimal assignment: the previous one is then not what gets proven
-    assert n_ok >= 40 and on.counts["certified"] > 0 and len(answers) >= 2
+    assert n_ok >= 40 and len(answers) >= 2
+    assert on.counts["certified"] > 0 or corridor, on.counts
 
 
 def test_second_best_bound_with_threshold_decides_like_the_exact_one():

@@ -20,7 +20,7 @@ from cduuf_mav.run_folder import read_trajectory_csv, write_run
 
 PNG = b"\x89PNG\r\n\x1a\n"
 ALL = {"top_view", "assignment_timeline", "landing_errors", "inter_uav_distances", "accelerations", "solver_times",
-       "trajectories_3d", "summary_page"}
+       "trajectories_3d", "altitude", "summary_page"}
 
 
 def _png_ok(p: Path) -> bool:
@@ -127,7 +127,7 @@ def test_figure_process_draws_the_set_and_reports_progress(short_run, tmp_path):
     assert out.where == "figure process" and out.errors == {} and out.warnings == [] and not out.stopped
     assert set(out.paths) == ALL and all(_png_ok(p) for p in out.paths.values())
     text = stream.getvalue()
-    assert "test: drawing 8 figures" in text and "test: 8 figures drawn in" in text
+    assert "test: drawing 9 figures" in text and "test: 9 figures drawn in" in text
     assert fp.proc is not None and fp.proc.poll() == 0
 
 
@@ -152,14 +152,14 @@ def test_cduuf_sim_and_replay_write_their_figures_without_warnings(tmp_path, cap
                        str(rec), "--out", str(tmp_path / "sim"), "--no-progress"])
     assert rc == 0
     err = capfd.readouterr().err
-    assert "cduuf sim: drawing 8 figures" in err and "cduuf sim: 8 figures drawn" in err
+    assert "cduuf sim: drawing 9 figures" in err and "cduuf sim: 9 figures drawn" in err
     assert "Warning" not in err and "warning" not in err
     assert all(_png_ok(tmp_path / "sim" / f"{n}.png") for n in ALL)
     rc = replay_cmd.main([str(rec), "--out", str(tmp_path / "replay")])
     assert rc == 0
     cap = capfd.readouterr()
     assert "Warning" not in cap.err and "warning" not in cap.err
-    assert "9 figures drawn" in cap.err
+    assert "10 figures drawn" in cap.err
     assert all(_png_ok(tmp_path / "replay" / f"{n}.png") for n in ALL | {"replay_diff"})
     assert "replay_diff.png" in cap.out and "summary_page.png" in cap.out
 

@@ -63,7 +63,9 @@ def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path, pinned):
     settings, start, sched, wait, outcome, spun = _fly(tmp_path, 22800 if pinned else 22700, "telemetry",
                                                        loop_cpu=loop_cpu)
     assert spun is pinned  # auto: poll in the slot only on a CPU of its own
-    assert outcome.fallback_counts == {}
+    # with the approach corridor (17) is infeasible on a few ticks under heavy load (2-9 of about
+    # 125 beside a soak stream; docs/corridor.md): those fly the safety QP; no other fallback
+    assert set(outcome.fallback_counts) <= {"infeasible"}, outcome.fallback_counts
     assert len(start) >= 10 and outcome.ticks == len(start)
     # slots in order (a phase shift moves the next one earlier by less than a period)
     assert np.all(np.diff(sched) > 0), np.diff(sched).min()
@@ -83,7 +85,9 @@ def test_telemetry_triggered_ticks_start_when_the_burst_is_in(tmp_path, pinned):
 def test_clock_ticks_start_on_schedule(tmp_path):
     """Clock ticks never start before their scheduled time, on samples that arrived before it."""
     settings, start, sched, wait, outcome, _ = _fly(tmp_path, 22750, "clock")
-    assert outcome.fallback_counts == {}
+    # with the approach corridor (17) is infeasible on a few ticks under heavy load (2-9 of about
+    # 125 beside a soak stream; docs/corridor.md): those fly the safety QP; no other fallback
+    assert set(outcome.fallback_counts) <= {"infeasible"}, outcome.fallback_counts
     assert len(start) >= 10
     assert np.all(np.diff(sched) > 0), np.diff(sched).min()
     assert np.all(start >= sched - 1e-6), (start - sched).min()
