@@ -796,8 +796,10 @@ def _main(args: argparse.Namespace, stop: StopRequest) -> int:
         except subprocess.TimeoutExpired:
             pass
         code = gcs.proc.poll()
+        # died mid-mission: killed by a signal, or gone without a summary once the mission ran (a
+        # ground station that gives up before it, e.g. no USV heard, says why in its log instead)
         crashed = (not stop_requested and summary_text is None and usv is not None and code is not None and code != 0
-                   and args.failsafe_grace >= 0)
+                   and (code < 0 or math.isfinite(last_t)) and args.failsafe_grace >= 0)
         if crashed:
             died.append(f"the ground station died (code {code}) at mission t = {last_t:.2f} s")
             print(f"\ncduuf up: {died[-1]}; its vehicles are left to their own failsafe (offboard loss: Hold) for "
