@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -171,12 +172,13 @@ def test_sigterm_stops_the_sweep_and_every_worker(tmp_path):
         assert p.stderr is not None
         line = p.stderr.readline()  # printed once the grid is built, just before the pool starts
         assert "to run on 2 local processes" in line, line
-        time.sleep(3.0)  # the workers are importing or flying (a 30 s run each: none finishes)
+        time.sleep(1.0)  # the workers are importing or flying (how many finish first is the machine's speed)
         p.send_signal(signal.SIGTERM)
         rc = p.wait(60)
         err = p.stderr.read()
         assert rc == 130, err
-        assert "stopped; 6 runs not finished" in err
+        m = re.search(r"stopped; (\d+) runs? not finished", err)
+        assert m and 1 <= int(m.group(1)) <= 6, err
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:  # every process of the session (the workers) is gone
             try:

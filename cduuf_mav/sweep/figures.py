@@ -23,6 +23,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
+def _save(fig: Any, path: Path) -> Path:
+    """Lay out, write (110 dpi) and close ``fig``; returns ``path``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "scenario"
 
@@ -75,11 +82,7 @@ def plot_scenario(rows: Sequence[dict[str, Any]], scenario: str, out_dir: Path, 
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle(f"{scenario}: {sum(len(r) for r in groups.values())} runs")
-    fig.tight_layout()
-    p = out_dir / f"{_safe(scenario)}-cdf.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / f"{_safe(scenario)}-cdf.png"))
 
     fields = (("landing_time_s", "fleet landing time (s)", True), ("min_distance_m", "min inter-UAV distance (m)", False),
               ("switches", "assignment switches", False), ("tick_ms_median", "tick wall time, median (ms)", False))
@@ -97,11 +100,7 @@ def plot_scenario(rows: Sequence[dict[str, Any]], scenario: str, out_dir: Path, 
         if field == "min_distance_m":
             ax.axhline(d_min_m, color="red", ls="--", lw=1)
     fig.suptitle(f"{scenario}: per group")
-    fig.tight_layout()
-    p = out_dir / f"{_safe(scenario)}-box.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / f"{_safe(scenario)}-box.png"))
     return paths
 
 
